@@ -1,0 +1,1 @@
+"""Nominal policies: goal-seeking, PPO-backed and the MPC-only baseline."""

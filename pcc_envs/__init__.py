@@ -1,0 +1,1 @@
+"""Uncertain unicycles and quadrotors with EKF beliefs: PettingZoo and Gymnasium environments."""

@@ -1,0 +1,115 @@
+"""Extended Kalman filter over a :class:`~pcc_envs.models.RobotModel`, batched over robots.
+
+Motion model ``x_{k+1} = f(x_k, u_k) + n_k``, ``n_k ~ N(0, process_cov)``; measurement
+``z_k = x_k[model.measurement_indices] + v_k``, ``v_k ~ N(0, measurement_cov)`` (a pose sensor
+such as motion capture, as in the paper). Jacobians come from the model's CasADi definition.
+
+All arrays carry a leading robot axis: means ``(n, nx)``, covariances ``(n, nx, nx)``, inputs
+``(n, nu)``, measurements ``(n, nz)``. Covariances are kept symmetric; the update uses the
+Joseph form. Angle components (``model.angle_indices``) have their innovation wrapped to
+``(-pi, pi]`` and their mean wrapped after the update; quaternion means (quadrotor) are
+renormalised after the update.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pcc_envs.models import RobotModel
+
+
+def _symmetrise(cov: np.ndarray) -> np.ndarray:
+    return 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Wrap angles (rad) to ``(-pi, pi]``."""
+    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
+
+
+class ExtendedKalmanFilter:
+    """EKF for ``n`` robots sharing one model and noise covariances.
+
+    Args:
+        model: the robot model (dynamics and Jacobians).
+        process_cov: ``(nx, nx)`` covariance of the additive process noise per step.
+        measurement_cov: ``(nz, nz)`` covariance of the pose measurement noise.
+    """
+
+    def __init__(self, model: RobotModel, process_cov: np.ndarray, measurement_cov: np.ndarray):
+        self.model = model
+        self.process_cov = _checked_cov(process_cov, model.state_dim, "process_cov")
+        self.measurement_cov = _checked_cov(
+            measurement_cov, model.measurement_dim, "measurement_cov", strictly_positive=True
+        )
+        self._h = np.zeros((model.measurement_dim, model.state_dim))
+        self._h[np.arange(model.measurement_dim), list(model.measurement_indices)] = 1.0
+        self._angle_rows = [model.measurement_indices.index(i) for i in model.angle_indices]
+
+    def predict(
+        self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Propagate beliefs one step: ``mean+ = f(mean, u)``, ``cov+ = A cov A^T + Q``."""
+        a, _ = self.model.jacobians_batch(mean, u)
+        mean_next = self.model.step_batch(mean, u)
+        cov_next = a @ cov @ np.swapaxes(a, -1, -2) + self.process_cov
+        return mean_next, _symmetrise(cov_next)
+
+    def update(
+        self, mean: np.ndarray, cov: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse pose measurements ``z`` ``(n, nz)`` (Joseph-form covariance update)."""
+        h = self._h
+        innovation = z - mean @ h.T
+        if self._angle_rows:
+            innovation[:, self._angle_rows] = wrap_angle(innovation[:, self._angle_rows])
+        s = h @ cov @ h.T + self.measurement_cov
+        gain = np.swapaxes(np.linalg.solve(s, h @ np.swapaxes(cov, -1, -2)), -1, -2)
+        mean_next = mean + np.einsum("nij,nj->ni", gain, innovation)
+        i_kh = np.eye(self.model.state_dim) - gain @ h
+        cov_next = i_kh @ cov @ np.swapaxes(
+            i_kh, -1, -2
+        ) + gain @ self.measurement_cov @ np.swapaxes(gain, -1, -2)
+        return self._normalise(mean_next), _symmetrise(cov_next)
+
+    def predict_along(
+        self, mean: np.ndarray, cov: np.ndarray, inputs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Open-loop prediction of one robot's belief along an input sequence.
+
+        ``mean`` ``(nx,)``, ``cov`` ``(nx, nx)``, ``inputs`` ``(N, nu)``; returns means
+        ``(N + 1, nx)`` and covariances ``(N + 1, nx, nx)`` (index 0 is the given belief). This
+        is the paper's "last-loop" covariance propagation used by the MPC.
+        """
+        means = [np.asarray(mean, dtype=float)]
+        covs = [np.asarray(cov, dtype=float)]
+        for u in np.atleast_2d(inputs):
+            m, c = self.predict(means[-1][None], covs[-1][None], u[None])
+            means.append(m[0])
+            covs.append(c[0])
+        return np.stack(means), np.stack(covs)
+
+    def _normalise(self, mean: np.ndarray) -> np.ndarray:
+        if self.model.angle_indices:
+            idx = list(self.model.angle_indices)
+            mean[:, idx] = wrap_angle(mean[:, idx])
+        if self.model.name == "quadrotor":
+            mean[:, 3:7] /= np.linalg.norm(mean[:, 3:7], axis=1, keepdims=True)
+        return mean
+
+
+def _checked_cov(
+    cov: np.ndarray, dim: int, name: str, strictly_positive: bool = False
+) -> np.ndarray:
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (dim, dim):
+        raise ValueError(f"{name} must have shape ({dim}, {dim}), got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise ValueError(f"{name} must be finite")
+    if not np.allclose(cov, cov.T, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric")
+    eig_min = np.linalg.eigvalsh(cov).min()
+    if eig_min < -1e-12 or (strictly_positive and eig_min <= 0):
+        kind = "positive definite" if strictly_positive else "positive semi-definite"
+        raise ValueError(f"{name} must be {kind} (smallest eigenvalue {eig_min:.3g})")
+    return cov

@@ -1,0 +1,258 @@
+"""Robot models, written once in CasADi and reused by the simulator, the EKF and the MPC.
+
+Every model is a :class:`RobotModel`: a discrete-time map ``x_next = f(x, u)`` over one control
+period ``dt`` (seconds), built from CasADi ``SX`` symbols, so the same definition gives
+
+* numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many, one compiled
+  CasADi call either way),
+* exact Jacobians ``A = df/dx``, ``B = df/du`` for the EKF (``model.jacobians_batch``),
+* symbolic expressions for the MPC (call ``model.f`` on ``MX``/``SX`` arguments).
+
+Conventions: SI units (m, s, rad); the world frame is x-y(-z) with z up; the position of a robot
+is always ``x[..., :model.position_dim]``. Inputs are physical (m/s, rad/s, m/s^2), bounded by
+``model.u_low``/``model.u_high``.
+
+Models:
+
+* ``unicycle`` -- state ``(x, y, theta)``, input ``(v, omega)``; exact arc integration
+  ``x+ = x + v dt sinc(omega dt / 2) cos(theta + omega dt / 2)`` (and ``sin`` for ``y``),
+  ``theta+ = theta + omega dt``, which is the paper's kinematics written so that the limit
+  ``omega -> 0`` (straight line) is smooth: ``sinc`` switches to its Taylor series near 0.
+  Default bounds ``0 <= v <= 0.5`` m/s (no reversing unless ``v_min < 0`` is configured),
+  ``|omega| <= 1.5`` rad/s.
+* ``quadrotor`` -- the RPG-MPC model: state ``(p (3), q (4, unit quaternion w-x-y-z), v (3))``,
+  input ``(T, w_x, w_y, w_z)``: mass-normalised collective thrust (m/s^2, body z axis) and body
+  rates (rad/s); ``p' = v``, ``q' = 0.5 q (x) (0, w)``, ``v' = R(q) (0, 0, T) - (0, 0, g)``.
+  Integrated with RK4 over ``substeps`` sub-intervals, the quaternion renormalised at the end.
+  Bounds ``T in [2, 20]``, ``|w_x|, |w_y| <= 3``, ``|w_z| <= 1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cache
+
+import casadi as ca
+import numpy as np
+
+GRAVITY = 9.8066  # m/s^2, the value used by RPG-MPC and the paper
+
+MODEL_NAMES = ("unicycle", "quadrotor")
+
+
+@dataclass(frozen=True, eq=False)
+class RobotModel:
+    """A discrete-time robot model ``x_next = f(x, u)`` with CasADi and numpy faces.
+
+    Attributes:
+        name: ``"unicycle"`` or ``"quadrotor"``.
+        dt: control period in seconds (one call of ``f``).
+        state_names / input_names: labels of the state and input components.
+        position_dim: 2 (planar) or 3; the position is ``x[:position_dim]``.
+        u_low / u_high: physical input bounds (same units as ``input_names``).
+        f: ``casadi.Function`` ``(x, u) -> x_next`` (SX-based, accepts SX/MX/DM arguments).
+        measurement_indices: state components measured by the pose sensor (mocap-like).
+        angle_indices: state components that are angles (wrapped to (-pi, pi] in innovations).
+        fallback_input: the documented safe input (unicycle: brake ``(0, 0)``; quadrotor: hover
+            ``(g, 0, 0, 0)``).
+    """
+
+    name: str
+    dt: float
+    state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    position_dim: int
+    u_low: np.ndarray
+    u_high: np.ndarray
+    f: ca.Function
+    measurement_indices: tuple[int, ...]
+    angle_indices: tuple[int, ...]
+    fallback_input: np.ndarray
+    _jacobian: ca.Function = field(repr=False)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def measurement_dim(self) -> int:
+        return len(self.measurement_indices)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step for one robot: ``x`` shape ``(state_dim,)``, ``u`` ``(input_dim,)``."""
+        return np.asarray(self.f(x, u), dtype=float).reshape(self.state_dim)
+
+    def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step for ``n`` robots at once: ``x`` ``(n, state_dim)``, ``u`` ``(n, input_dim)``."""
+        n = x.shape[0]
+        out = _mapped(self.f, n)(x.T, u.T)
+        return np.asarray(out, dtype=float).T.reshape(n, self.state_dim)
+
+    def jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``A = df/dx`` ``(n, nx, nx)`` and ``B = df/du`` ``(n, nx, nu)`` at ``n`` points."""
+        n = x.shape[0]
+        a, b = _mapped(self._jacobian, n)(x.T, u.T)
+        nx, nu = self.state_dim, self.input_dim
+        # mapped outputs are horizontally concatenated column blocks: (nx, n*nx)
+        a = np.asarray(a, dtype=float).reshape(nx, n, nx).transpose(1, 0, 2)
+        b = np.asarray(b, dtype=float).reshape(nx, n, nu).transpose(1, 0, 2)
+        return a, b
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        """Positions ``x[..., :position_dim]`` in metres (world frame)."""
+        return np.asarray(x)[..., : self.position_dim]
+
+    def clip_input(self, u: np.ndarray) -> np.ndarray:
+        """Clip physical inputs to ``[u_low, u_high]``."""
+        return np.clip(u, self.u_low, self.u_high)
+
+
+@cache
+def _mapped(function: ca.Function, n: int) -> ca.Function:
+    return function.map(n)
+
+
+def _sinc(z: ca.SX) -> ca.SX:
+    """``sin(z)/z``, smooth through 0 (Taylor series for ``|z| < 1e-3``, error < 1e-21)."""
+    small = ca.fabs(z) < 1e-3
+    z_safe = ca.if_else(small, 1.0, z)
+    return ca.if_else(small, 1 - z**2 / 6 + z**4 / 120, ca.sin(z_safe) / z_safe)
+
+
+def _finish(name: str, x: ca.SX, u: ca.SX, x_next: ca.SX, **fields) -> RobotModel:
+    f = ca.Function(f"{name}_step", [x, u], [x_next], ["x", "u"], ["x_next"])
+    jac = ca.Function(
+        f"{name}_jacobians",
+        [x, u],
+        [ca.jacobian(x_next, x), ca.jacobian(x_next, u)],
+        ["x", "u"],
+        ["A", "B"],
+    )
+    return RobotModel(name=name, f=f, _jacobian=jac, **fields)
+
+
+def unicycle(
+    dt: float = 0.1,
+    v_min: float = 0.0,
+    v_max: float = 0.5,
+    omega_max: float = 1.5,
+) -> RobotModel:
+    """The paper's unicycle with exact arc integration (see the module docstring)."""
+    if not dt > 0:
+        raise ValueError(f"unicycle: dt must be > 0 s, got {dt}")
+    if not (v_min <= v_max and v_max > 0 and omega_max > 0):
+        raise ValueError(
+            f"unicycle: need v_min <= v_max, v_max > 0, omega_max > 0; "
+            f"got v_min={v_min}, v_max={v_max}, omega_max={omega_max}"
+        )
+    x = ca.SX.sym("x", 3)
+    u = ca.SX.sym("u", 2)
+    theta, v, omega = x[2], u[0], u[1]
+    half = omega * dt / 2
+    chord = v * dt * _sinc(half)
+    x_next = ca.vertcat(
+        x[0] + chord * ca.cos(theta + half),
+        x[1] + chord * ca.sin(theta + half),
+        theta + omega * dt,
+    )
+    return _finish(
+        "unicycle",
+        x,
+        u,
+        x_next,
+        dt=float(dt),
+        state_names=("x", "y", "theta"),
+        input_names=("v", "omega"),
+        position_dim=2,
+        u_low=np.array([v_min, -omega_max]),
+        u_high=np.array([v_max, omega_max]),
+        measurement_indices=(0, 1, 2),
+        angle_indices=(2,),
+        fallback_input=np.zeros(2),
+    )
+
+
+def _quat_multiply(q: ca.SX, r: ca.SX) -> ca.SX:
+    """Hamilton product of quaternions stored (w, x, y, z)."""
+    w1, x1, y1, z1 = q[0], q[1], q[2], q[3]
+    w2, x2, y2, z2 = r[0], r[1], r[2], r[3]
+    return ca.vertcat(
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    )
+
+
+def _body_z_axis(q: ca.SX) -> ca.SX:
+    """Third column of the rotation matrix R(q) (body z axis in the world frame)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ca.vertcat(2 * (w * y + x * z), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def quadrotor(
+    dt: float = 0.1,
+    substeps: int = 2,
+    thrust_min: float = 2.0,
+    thrust_max: float = 20.0,
+    rate_xy_max: float = 3.0,
+    rate_z_max: float = 1.0,
+) -> RobotModel:
+    """The RPG-MPC quadrotor, RK4 with ``substeps`` sub-intervals per ``dt``."""
+    if not dt > 0:
+        raise ValueError(f"quadrotor: dt must be > 0 s, got {dt}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"quadrotor: substeps must be a positive integer, got {substeps}")
+    if not (0 <= thrust_min < GRAVITY < thrust_max):
+        raise ValueError(
+            f"quadrotor: need 0 <= thrust_min < g < thrust_max (hover must be feasible); "
+            f"got [{thrust_min}, {thrust_max}]"
+        )
+    if not (rate_xy_max > 0 and rate_z_max > 0):
+        raise ValueError("quadrotor: body-rate bounds must be > 0")
+    x = ca.SX.sym("x", 10)
+    u = ca.SX.sym("u", 4)
+
+    def derivative(s: ca.SX) -> ca.SX:
+        q, vel = s[3:7], s[7:10]
+        q_dot = 0.5 * _quat_multiply(q, ca.vertcat(0, u[1], u[2], u[3]))
+        v_dot = _body_z_axis(q) * u[0] - ca.vertcat(0, 0, GRAVITY)
+        return ca.vertcat(vel, q_dot, v_dot)
+
+    h = dt / substeps
+    s = x
+    for _ in range(int(substeps)):
+        k1 = derivative(s)
+        k2 = derivative(s + h / 2 * k1)
+        k3 = derivative(s + h / 2 * k2)
+        k4 = derivative(s + h * k3)
+        s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    q_next = s[3:7] / ca.norm_2(s[3:7])
+    x_next = ca.vertcat(s[0:3], q_next, s[7:10])
+    return _finish(
+        "quadrotor",
+        x,
+        u,
+        x_next,
+        dt=float(dt),
+        state_names=("px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz"),
+        input_names=("thrust", "wx", "wy", "wz"),
+        position_dim=3,
+        u_low=np.array([thrust_min, -rate_xy_max, -rate_xy_max, -rate_z_max]),
+        u_high=np.array([thrust_max, rate_xy_max, rate_xy_max, rate_z_max]),
+        measurement_indices=(0, 1, 2, 3, 4, 5, 6),
+        angle_indices=(),
+        fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
+    )
+
+
+def make_model(name: str, **options) -> RobotModel:
+    """Build a model by name (``"unicycle"`` or ``"quadrotor"``) with keyword options."""
+    builders = {"unicycle": unicycle, "quadrotor": quadrotor}
+    if name not in builders:
+        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    return builders[name](**options)

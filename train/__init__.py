@@ -1,0 +1,1 @@
+"""Training (stable-baselines3) and experiment scripts behind the ``pcc`` CLI."""

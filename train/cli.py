@@ -1,0 +1,40 @@
+"""The ``pcc`` command line.
+
+Each module in :mod:`train.commands` contributes sub-commands through a function
+``register(subparsers, bench_subparsers)``; this file only discovers and dispatches them, so
+commands of different issues live in their own modules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from train import commands
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pcc",
+        description="Probabilistic collision constraints: probability methods, environments, "
+        "the chance-constrained MPC safety filter, experiments and training.",
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    bench = subparsers.add_parser("bench", help="speed benchmarks (medians/p95, ratios)")
+    bench_subparsers = bench.add_subparsers(dest="bench_command", required=True, metavar="TARGET")
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        module.register(subparsers, bench_subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    result = args.func(args)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
