@@ -1,0 +1,89 @@
+"""PPO that trains only on real agent transitions, not on the padding of dead agent slots.
+
+:class:`train.vec_env.ParallelVecEnv` pads the slot of an agent that has finished until its
+whole env copy is done (see there). :class:`MaskedPPO` records, for every stored transition,
+whether it came from a live agent (``ParallelVecEnv.acting_mask``) and samples minibatches from
+those only, so padding never enters the policy, value or entropy losses nor the per-minibatch
+advantage normalisation. Advantages of real transitions never bootstrap from padded steps:
+the agent's last real step has ``done=True``.
+
+The saved zip is a plain SB3 PPO file (the buffer class is not stored), loadable with
+``stable_baselines3.PPO.load``; ``MaskedPPO.load`` restores the masking for further training.
+With a VecEnv that has no ``acting_mask`` every transition counts, as in PPO.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Generator
+
+import numpy as np
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import RolloutBufferSamples
+from stable_baselines3.common.vec_env import VecEnv
+
+_SAMPLED_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
+
+
+class MaskedRolloutBuffer(RolloutBuffer):
+    """A ``RolloutBuffer`` with a validity flag per transition; ``get`` yields valid ones only.
+
+    Attributes:
+        valid: bool ``(buffer_size, n_envs)`` (flattened like the other arrays once sampled).
+        mask_source: called at each ``add`` for the validity of that transition per env, or
+            ``None`` (everything valid); set by :class:`MaskedPPO` during a rollout.
+    """
+
+    valid: np.ndarray
+    mask_source: Callable[[], np.ndarray | None] | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self.valid = np.ones((self.buffer_size, self.n_envs), dtype=bool)
+
+    def add(self, *args, **kwargs) -> None:
+        mask = self.mask_source() if self.mask_source is not None else None
+        if mask is not None:
+            self.valid[self.pos] = mask
+        super().add(*args, **kwargs)
+
+    @property
+    def valid_fraction(self) -> float:
+        """Fraction of the stored transitions that are real."""
+        return float(self.valid.mean())
+
+    def get(self, batch_size: int | None = None) -> Generator[RolloutBufferSamples, None, None]:
+        assert self.full, "the rollout buffer must be full before sampling"
+        if not self.generator_ready:
+            for name in (*_SAMPLED_ARRAYS, "valid"):
+                setattr(self, name, self.swap_and_flatten(getattr(self, name)))
+            self.generator_ready = True
+        # the global RNG on purpose: it is the one SB3's ``seed`` sets, as in RolloutBuffer.get
+        indices = np.random.permutation(np.flatnonzero(self.valid))  # noqa: NPY002
+        batch_size = batch_size or len(indices)
+        for start in range(0, len(indices), batch_size):
+            yield self._get_samples(indices[start:start + batch_size])
+
+
+class MaskedPPO(PPO):
+    """:class:`stable_baselines3.PPO` whose updates ignore padded transitions (see module)."""
+
+    def _setup_model(self) -> None:
+        self.rollout_buffer_class = MaskedRolloutBuffer
+        super()._setup_model()
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "rollout_buffer_class"]
+
+    def collect_rollouts(self, env: VecEnv, callback: BaseCallback,
+                         rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+        if not isinstance(rollout_buffer, MaskedRolloutBuffer):
+            return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        rollout_buffer.mask_source = lambda: getattr(env, "acting_mask", None)
+        try:
+            collected = super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        finally:
+            rollout_buffer.mask_source = None
+        self.logger.record("rollout/valid_fraction", rollout_buffer.valid_fraction)
+        return collected

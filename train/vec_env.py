@@ -1,0 +1,365 @@
+"""A stable-baselines3 ``VecEnv`` over copies of a PettingZoo ``ParallelEnv`` (parameter sharing).
+
+Every agent of every env copy is one VecEnv index ("slot"): copy ``k``'s agent ``i`` (in
+``possible_agents`` order) is index ``k * n_agents + i``, so one shared policy acts for all
+robots. All agents must share one observation and one action space.
+
+Dead slots
+    PettingZoo removes an agent from ``env.agents`` once it terminates or truncates, while the
+    others keep going. The slot of such an agent is *padded* until every agent of its copy is
+    done: it returns a zero observation, zero reward, ``done=False`` and ``info["padded"] =
+    True``, and the action SB3 sends for it is ignored. When the copy's last agent is done the
+    copy is reset automatically (unseeded: its RNG continues) and every slot of the copy reports
+    ``done=True`` on that step — a padded slot too, so that SB3 sees an episode start for the
+    next observation.
+    Padded transitions are not experience. :class:`train.masked_ppo.MaskedPPO` drops them from
+    training using :attr:`ParallelVecEnv.acting_mask`; plain SB3 algorithms would train on them
+    as an absorbing zero-reward state (SuperSuit's "black death" convention).
+
+Episode ends
+    An agent's last real step reports ``done=True`` with ``info["terminal_observation"]`` (its
+    final observation), ``info["TimeLimit.truncated"]`` (True when the episode was truncated
+    and not terminated, so SB3 bootstraps the value), and ``info["episode"] = {"r", "l", "t"}``
+    (return, length, wall time — the keys of SB3's ``Monitor``). With ``success_key`` set, the
+    agent's info entry of that name is also copied to ``info["is_success"]`` (SB3 logs it as
+    ``rollout/success_rate``).
+
+Seeding
+    ``seed(s)`` (SB3's semantics: slot ``j`` gets ``s + j``) makes the next ``reset()`` reset
+    copy ``k`` with the seed of its first slot, ``s + k * n_agents``; later automatic resets
+    are unseeded, so one seed fixes the whole stream of episodes.
+
+Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
+    address the ParallelEnv of a slot's copy; a call for several slots of one copy is made once
+    and its result repeated for each of those slots.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import (
+    CloudpickleWrapper,
+    VecEnvIndices,
+    VecEnvStepReturn,
+)
+
+EnvFactory = Callable[[], ParallelEnv]
+CopyStep = tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], np.ndarray]
+
+
+class AgentSlots:
+    """One ParallelEnv copy seen as a fixed array of agent slots (padding and auto-reset).
+
+    This is the per-copy logic of :class:`ParallelVecEnv`; it runs in-process or in a worker.
+    """
+
+    def __init__(self, env: ParallelEnv, success_key: str | None = None) -> None:
+        self.env = env
+        self.success_key = success_key
+        self.agents: list[str] = list(env.possible_agents)
+        self.observation_space = env.observation_space(self.agents[0])
+        self.action_space = env.action_space(self.agents[0])
+        for agent in self.agents[1:]:
+            if (env.observation_space(agent) != self.observation_space
+                    or env.action_space(agent) != self.action_space):
+                raise ValueError(f"agent {agent!r} has different spaces from {self.agents[0]!r}; "
+                                 "parameter sharing needs identical spaces")
+        n = len(self.agents)
+        self.alive = np.zeros(n, dtype=bool)
+        self._returns = np.zeros(n)
+        self._lengths = np.zeros(n, dtype=np.int64)
+        self._start_time = time.perf_counter()
+
+    def spaces(self) -> tuple[int, spaces.Space, spaces.Space]:
+        """``(n_agents, observation_space, action_space)``."""
+        return len(self.agents), self.observation_space, self.action_space
+
+    def reset(self, seed: int | None, options: dict[str, Any]) -> tuple[np.ndarray, list[dict]]:
+        """Reset the copy; returns observations ``(n_agents, *obs_shape)`` and reset infos."""
+        observations, infos = self.env.reset(seed=seed, options=options or None)
+        self.alive[:] = [agent in self.env.agents for agent in self.agents]
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self._start_time = time.perf_counter()
+        return self._stack(observations), [dict(infos.get(a, {})) for a in self.agents]
+
+    def step(self, actions: np.ndarray) -> CopyStep:
+        """Step the live agents with their rows of ``actions`` ``(n_agents, *action_shape)``.
+
+        Returns ``(observations, rewards, dones, infos, acted)`` per slot; ``acted`` marks the
+        slots whose agent was alive, i.e. whose transition is real (not padding).
+        """
+        acted = self.alive.copy()
+        index = {agent: i for i, agent in enumerate(self.agents)}
+        observations, rewards, terminations, truncations, infos = self.env.step(
+            {agent: actions[index[agent]] for agent in self.env.agents}
+        )
+        n = len(self.agents)
+        obs = np.zeros((n, *self.observation_space.shape), dtype=self.observation_space.dtype)
+        reward = np.zeros(n, dtype=np.float32)
+        done = np.zeros(n, dtype=bool)
+        slot_infos: list[dict[str, Any]] = [{"padded": True} for _ in range(n)]
+        for i in np.flatnonzero(acted):
+            agent = self.agents[i]
+            info = dict(infos.get(agent, {}))
+            reward[i] = rewards[agent]
+            self._returns[i] += rewards[agent]
+            self._lengths[i] += 1
+            terminated = bool(terminations[agent])
+            ended = terminated or bool(truncations[agent]) or agent not in self.env.agents
+            if ended:
+                done[i] = True
+                self.alive[i] = False
+                info["terminal_observation"] = np.asarray(observations[agent])
+                info["TimeLimit.truncated"] = not terminated and bool(truncations[agent])
+                info["episode"] = {"r": float(self._returns[i]), "l": int(self._lengths[i]),
+                                   "t": round(time.perf_counter() - self._start_time, 6)}
+                if self.success_key is not None and self.success_key in info:
+                    info["is_success"] = bool(info[self.success_key])
+            else:
+                obs[i] = observations[agent]
+            slot_infos[i] = info
+        if not self.env.agents:
+            obs, reset_infos = self.reset(seed=None, options={})
+            done[:] = True
+            for info, reset_info in zip(slot_infos, reset_infos, strict=True):
+                info["reset_info"] = reset_info
+        return obs, reward, done, slot_infos, acted
+
+    def get_attr(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def set_attr(self, name: str, value: Any) -> None:
+        setattr(self.env, name, value)
+
+    def env_method(self, name: str, args: tuple, kwargs: dict[str, Any]) -> Any:
+        return getattr(self.env, name)(*args, **kwargs)
+
+    def is_wrapped(self, wrapper_class: type) -> bool:
+        """Whether ``wrapper_class`` occurs in the copy's chain of ``.env`` wrappers."""
+        env = self.env
+        while env is not None:
+            if isinstance(env, wrapper_class):
+                return True
+            env = getattr(env, "env", None)
+        return False
+
+    def render(self) -> Any:
+        return self.env.render()
+
+    def close(self) -> None:
+        self.env.close()
+
+    def _stack(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        obs = np.zeros((len(self.agents), *self.observation_space.shape),
+                       dtype=self.observation_space.dtype)
+        for i, agent in enumerate(self.agents):
+            if agent in observations:
+                obs[i] = observations[agent]
+        return obs
+
+
+class _LocalCopy:
+    """An in-process :class:`AgentSlots` behind the request/result interface of a worker."""
+
+    def __init__(self, factory: EnvFactory, success_key: str | None) -> None:
+        self._slots = AgentSlots(factory(), success_key)
+        self._result: Any = None
+        self._error: Exception | None = None
+
+    def request(self, method: str, *args: Any) -> None:
+        try:
+            self._result, self._error = getattr(self._slots, method)(*args), None
+        except Exception as error:  # raised by result(), like a worker's
+            self._result, self._error = None, error
+
+    def result(self) -> Any:
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def close(self) -> None:
+        self._slots.close()
+
+
+def _worker(remote: Any, parent_remote: Any, factory: CloudpickleWrapper,
+            success_key: str | None) -> None:
+    """Serve ``(method, args)`` requests on one :class:`AgentSlots` until ``close``."""
+    parent_remote.close()
+    slots = AgentSlots(factory.var(), success_key)
+    while True:
+        method, args = remote.recv()
+        try:
+            value = getattr(slots, method)(*args)
+        except Exception as error:  # forwarded to the parent, which re-raises it
+            error.add_note(f"in ParallelVecEnv worker:\n{traceback.format_exc()}")
+            remote.send(("error", error))
+        else:
+            remote.send(("ok", value))
+        if method == "close":
+            remote.close()
+            return
+
+
+class _RemoteCopy:
+    """An :class:`AgentSlots` in a worker process (requests are sent, results awaited)."""
+
+    def __init__(self, factory: EnvFactory, success_key: str | None,
+                 context: multiprocessing.context.BaseContext) -> None:
+        self._remote, work_remote = context.Pipe()
+        self._process = context.Process(
+            target=_worker, args=(work_remote, self._remote, CloudpickleWrapper(factory),
+                                  success_key), daemon=True)
+        self._process.start()
+        work_remote.close()
+
+    def request(self, method: str, *args: Any) -> None:
+        self._remote.send((method, args))
+
+    def result(self) -> Any:
+        status, value = self._remote.recv()
+        if status == "error":
+            raise value
+        return value
+
+    def close(self) -> None:
+        self.request("close")
+        self.result()
+        self._process.join()
+
+
+class ParallelVecEnv(VecEnv):
+    """SB3 ``VecEnv`` with one index per agent of ``len(env_fns)`` ParallelEnv copies.
+
+    Args:
+        env_fns: one factory per env copy, each returning a fresh ``ParallelEnv``.
+        subprocess: run each copy in its own worker process (worth it when stepping is
+            expensive, e.g. with the safety filter; the policy runs in the main process).
+        start_method: ``multiprocessing`` start method for the workers (default: ``forkserver``
+            where available, else ``spawn``; ``fork`` is unsafe with torch threads).
+        success_key: per-agent info entry copied to ``info["is_success"]`` at episode end.
+
+    Attributes:
+        acting_mask: bool ``(num_envs,)``, True for the slots whose last transition came from a
+            live agent (False for padding); :class:`train.masked_ppo.MaskedPPO` trains on these.
+        env_steps: ``ParallelEnv.step`` calls so far, summed over copies.
+        agent_steps: real (non-padded) agent transitions so far.
+        n_agents: agents (slots) per copy.
+    """
+
+    def __init__(self, env_fns: Sequence[EnvFactory], subprocess: bool = False,
+                 start_method: str | None = None, success_key: str | None = None) -> None:
+        if not env_fns:
+            raise ValueError("env_fns: need at least one env factory")
+        if subprocess:
+            if start_method is None:
+                methods = multiprocessing.get_all_start_methods()
+                start_method = "forkserver" if "forkserver" in methods else "spawn"
+            context = multiprocessing.get_context(start_method)
+            self._copies: list[_LocalCopy | _RemoteCopy] = [
+                _RemoteCopy(fn, success_key, context) for fn in env_fns]
+        else:
+            self._copies = [_LocalCopy(fn, success_key) for fn in env_fns]
+        shapes = self._call_all("spaces")
+        n_agents, observation_space, action_space = shapes[0]
+        if any(shape != shapes[0] for shape in shapes[1:]):
+            self.close()
+            raise ValueError("env_fns: all env copies must have the same agents and spaces")
+        self.n_agents: int = n_agents
+        self.acting_mask = np.ones(len(env_fns) * n_agents, dtype=bool)
+        self.env_steps = 0
+        self.agent_steps = 0
+        self._actions: np.ndarray | None = None
+        self._closed = False
+        super().__init__(len(env_fns) * n_agents, observation_space, action_space)
+
+    def reset(self) -> np.ndarray:
+        """Reset every copy (with the seeds/options set by ``seed``/``set_options``)."""
+        n = self.n_agents
+        results = self._call_all(
+            "reset", per_copy=[(self._seeds[k * n], self._options[k * n])
+                               for k in range(len(self._copies))])
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = [info for _, infos in results for info in infos]
+        self.acting_mask[:] = True
+        return np.concatenate([obs for obs, _ in results])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.num_envs, *self.action_space.shape)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        assert self._actions is not None, "step_async must be called before step_wait"
+        n = self.n_agents
+        results: list[CopyStep] = self._call_all(
+            "step", per_copy=[(self._actions[k * n:(k + 1) * n],)
+                              for k in range(len(self._copies))])
+        self._actions = None
+        obs, rewards, dones, infos, acted = zip(*results, strict=True)
+        self.acting_mask = np.concatenate(acted)
+        self.env_steps += len(self._copies)
+        self.agent_steps += int(self.acting_mask.sum())
+        return (np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones),
+                [info for copy_infos in infos for info in copy_infos])
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        for copy in self._copies:
+            copy.close()
+        self._closed = True
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return self._per_slot(indices, "get_attr", attr_name)
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        self._per_slot(indices, "set_attr", attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        return self._per_slot(indices, "env_method", method_name, method_args, method_kwargs)
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return self._per_slot(indices, "is_wrapped", wrapper_class)
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One rendered frame per env copy (not per slot)."""
+        return self._call_all("render")
+
+    def _call_all(self, method: str, per_copy: Sequence[tuple] | None = None) -> list[Any]:
+        """Call ``method`` on every copy (concurrently for workers) and collect the results."""
+        for k, copy in enumerate(self._copies):
+            copy.request(method, *(per_copy[k] if per_copy is not None else ()))
+        return _collect(self._copies)
+
+    def _per_slot(self, indices: VecEnvIndices, method: str, *args: Any) -> list[Any]:
+        slots: Iterable[int] = self._get_indices(indices)
+        slot_copies = [slot // self.n_agents for slot in slots]
+        distinct = sorted(set(slot_copies))
+        for k in distinct:
+            self._copies[k].request(method, *args)
+        values = dict(zip(distinct, _collect([self._copies[k] for k in distinct]), strict=True))
+        return [values[k] for k in slot_copies]
+
+
+def _collect(copies: Sequence[_LocalCopy | _RemoteCopy]) -> list[Any]:
+    """Every copy's pending result; the first error is raised after all are read (the pipes
+    stay in step)."""
+    results, first_error = [], None
+    for copy in copies:
+        try:
+            results.append(copy.result())
+        except Exception as error:
+            first_error = first_error or error
+    if first_error is not None:
+        raise first_error
+    return results
