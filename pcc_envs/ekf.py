@@ -70,7 +70,7 @@ class ExtendedKalmanFilter:
         cov_next = i_kh @ cov @ np.swapaxes(
             i_kh, -1, -2
         ) + gain @ self.measurement_cov @ np.swapaxes(gain, -1, -2)
-        return self._normalise(mean_next), _symmetrise(cov_next)
+        return self.normalise(mean_next), _symmetrise(cov_next)
 
     def predict_along(
         self, mean: np.ndarray, cov: np.ndarray, inputs: np.ndarray
@@ -89,7 +89,8 @@ class ExtendedKalmanFilter:
             covs.append(c[0])
         return np.stack(means), np.stack(covs)
 
-    def _normalise(self, mean: np.ndarray) -> np.ndarray:
+    def normalise(self, mean: np.ndarray) -> np.ndarray:
+        """Wrap angle components and renormalise quaternions of means ``(n, nx)`` in place."""
         if self.model.angle_indices:
             idx = list(self.model.angle_indices)
             mean[:, idx] = wrap_angle(mean[:, idx])

@@ -1,0 +1,238 @@
+"""The validated environment configuration (one frozen dataclass) and its noise defaults.
+
+Every field is checked at construction; a bad value raises ``ValueError`` whose message starts
+with the field name. Units are SI: metres, seconds, radians; variances in m^2, rad^2, (m/s)^2.
+
+Noise defaults (per control period ``dt``):
+
+* unicycle measurement (pose ``x, y, theta``): the paper's ``diag(0.02 m^2, 0.02 m^2, 1.2 deg^2)``
+  with ``1.2 deg^2 = 1.2 (pi/180)^2 rad^2``.
+* quadrotor measurement (position ``p`` and quaternion ``q``, components added independently):
+  ``0.02 m^2`` per position axis, the 3D analogue of the unicycle; each of the four quaternion
+  components gets variance ``1.2 deg^2 / 4``, which is a rotation noise of ``1.2 deg^2`` per axis
+  (a small rotation ``delta`` changes the vector part of ``q`` by ``delta / 2``).
+* unicycle process noise ``diag(1e-4 m^2, 1e-4 m^2, 3e-4 rad^2)`` (1 cm and 1 deg per step).
+* quadrotor process noise ``1e-5 m^2`` per position axis, ``1e-5`` per quaternion component
+  (about 0.4 deg per step), ``1e-4 (m/s)^2`` per velocity axis.
+
+``measurement_noise_scale`` multiplies the measurement covariance (the paper's Table 2 uses 1, 4
+and 16). The initial belief covariance is the (scaled) measurement covariance on the measured
+states and ``initial_velocity_variance`` on the velocity (quadrotor).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from pcc_envs.models import MODEL_NAMES
+
+SCENARIO_NAMES = ("swap", "crossing", "random")
+START_CLEARANCE = 0.2  # m, least gap between robot spheres at the starts and at the goals
+
+_DEG2 = (math.pi / 180) ** 2
+_DEFAULT_MEASUREMENT = {
+    "unicycle": (0.02, 0.02, 1.2 * _DEG2),
+    "quadrotor": (0.02, 0.02, 0.02) + (1.2 * _DEG2 / 4,) * 4,
+}
+_DEFAULT_PROCESS = {
+    "unicycle": (1e-4, 1e-4, 3e-4),
+    "quadrotor": (1e-5,) * 3 + (1e-5,) * 4 + (1e-4,) * 3,
+}
+_DEFAULT_AGENTS = {"swap": 2, "crossing": 1, "random": 4}
+_STATE_DIM = {"unicycle": 3, "quadrotor": 10}
+_MEASUREMENT_DIM = {"unicycle": 3, "quadrotor": 7}
+_RENDER_MODES = (None, "human", "rgb_array")
+
+NoiseSpec = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | None
+
+
+@dataclass(frozen=True, eq=False)
+class EnvConfig:
+    """Configuration of :class:`pcc_envs.multi_robot.MultiRobotEnv` (all fields keyword-able).
+
+    Attributes:
+        model: ``"unicycle"`` or ``"quadrotor"``.
+        scenario: ``"swap"``, ``"crossing"`` or ``"random"`` (see :mod:`pcc_envs.scenarios`).
+        n_agents: number of robots; ``None`` picks the scenario default (swap 2, crossing 1,
+            random 4). ``crossing`` needs exactly 1.
+        dt: control period (s).
+        max_steps: episode length before truncation (steps).
+        robot_radius: radius of every robot sphere (m).
+        model_options: extra keyword options of :func:`pcc_envs.models.make_model` (e.g.
+            ``v_min``, ``v_max``, ``omega_max``; ``substeps``, ``thrust_max`` ...; not ``dt``).
+        measurement_noise: measurement covariance, diagonal variances ``(nz,)`` or a full
+            ``(nz, nz)`` matrix; ``None`` = the model default above.
+        measurement_noise_scale: factor on the measurement covariance (> 0).
+        process_noise: process-noise covariance per step, ``(nx,)`` variances or ``(nx, nx)``;
+            ``None`` = the model default above; zeros are allowed.
+        initial_velocity_variance: initial belief variance of unmeasured velocity ((m/s)^2).
+        obstacle_radius: radius of the static spheres (m).
+        obstacle_variance: isotropic variance of each obstacle centre per axis (m^2); the true
+            centre is drawn from ``N(mean, obstacle_variance I)`` at every reset.
+        n_obstacles: number of static obstacles of the ``random`` scenario.
+        swap_radius: circle radius of ``swap`` (m); ``None`` = ``max(2, spacing)`` so that
+            neighbours start at least ``2 robot_radius + 0.2`` m apart.
+        arena_size: half-width of the square (x-y) sampling area of ``random`` (m).
+        goal_tolerance: a robot has reached its goal when its true position is this close (m).
+        k_nearest: number of neighbour slots (robots and obstacles) in the observation.
+        reward_progress: weight of the decrease of the true distance to the goal (per m).
+        reward_goal: bonus on reaching the goal.
+        reward_collision: penalty on a ground-truth collision (subtracted).
+        reward_effort: weight of the squared norm of the normalised action (subtracted).
+        render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
+    """
+
+    model: str = "unicycle"
+    scenario: str = "swap"
+    n_agents: int | None = None
+    dt: float = 0.1
+    max_steps: int = 400
+    robot_radius: float = 0.2
+    model_options: Mapping[str, float] = field(default_factory=dict)
+    measurement_noise: NoiseSpec = None
+    measurement_noise_scale: float = 1.0
+    process_noise: NoiseSpec = None
+    initial_velocity_variance: float = 0.01
+    obstacle_radius: float = 0.2
+    obstacle_variance: float = 0.01
+    n_obstacles: int = 3
+    swap_radius: float | None = None
+    arena_size: float = 3.0
+    goal_tolerance: float = 0.1
+    k_nearest: int = 4
+    reward_progress: float = 1.0
+    reward_goal: float = 10.0
+    reward_collision: float = 10.0
+    reward_effort: float = 0.01
+    render_mode: str | None = None
+
+    def __post_init__(self) -> None:
+        _choice("model", self.model, MODEL_NAMES)
+        _choice("scenario", self.scenario, SCENARIO_NAMES)
+        _choice("render_mode", self.render_mode, _RENDER_MODES)
+        if self.n_agents is None:
+            object.__setattr__(self, "n_agents", _DEFAULT_AGENTS[self.scenario])
+        _integer("n_agents", self.n_agents, minimum=1)
+        if self.scenario == "crossing" and self.n_agents != 1:
+            raise ValueError(f"n_agents: the crossing scenario has 1 robot, got {self.n_agents}")
+        _integer("max_steps", self.max_steps, minimum=1)
+        _integer("n_obstacles", self.n_obstacles, minimum=0)
+        _integer("k_nearest", self.k_nearest, minimum=0)
+        for name in (
+            "dt",
+            "robot_radius",
+            "measurement_noise_scale",
+            "obstacle_radius",
+            "arena_size",
+            "goal_tolerance",
+        ):
+            _real(name, getattr(self, name), positive=True)
+        for name in (
+            "initial_velocity_variance",
+            "obstacle_variance",
+            "reward_progress",
+            "reward_goal",
+            "reward_collision",
+            "reward_effort",
+        ):
+            _real(name, getattr(self, name), positive=False)
+        if self.swap_radius is not None:
+            _real("swap_radius", self.swap_radius, positive=True)
+            if self.scenario == "swap" and self.swap_radius < self.swap_spacing():
+                raise ValueError(
+                    f"swap_radius: {self.swap_radius} m puts neighbours closer than 2 robot_radius"
+                    f" + {START_CLEARANCE} m; need >= {self.swap_spacing():.3f} m"
+                )
+        if not isinstance(self.model_options, Mapping):
+            raise ValueError("model_options: must be a mapping of make_model keyword options")
+        if "dt" in self.model_options:
+            raise ValueError("model_options: set dt through the dt field, not model_options")
+        object.__setattr__(self, "model_options", dict(self.model_options))
+        self.measurement_cov()  # validates measurement_noise
+        self.process_cov()  # validates process_noise
+
+    @property
+    def state_dim(self) -> int:
+        return _STATE_DIM[self.model]
+
+    def swap_spacing(self) -> float:
+        """Smallest swap circle radius (m) keeping neighbours ``2 r + START_CLEARANCE`` apart."""
+        n = self.n_agents
+        return (
+            (2 * self.robot_radius + START_CLEARANCE) / (2 * math.sin(math.pi / n))
+            if n > 1
+            else 0.0
+        )
+
+    def measurement_cov(self) -> np.ndarray:
+        """The measurement covariance ``(nz, nz)`` including ``measurement_noise_scale``."""
+        spec = (
+            _DEFAULT_MEASUREMENT[self.model]
+            if self.measurement_noise is None
+            else (self.measurement_noise)
+        )
+        cov = _covariance("measurement_noise", spec, _MEASUREMENT_DIM[self.model], definite=True)
+        return self.measurement_noise_scale * cov
+
+    def process_cov(self) -> np.ndarray:
+        """The process-noise covariance ``(nx, nx)`` per control period."""
+        spec = _DEFAULT_PROCESS[self.model] if self.process_noise is None else self.process_noise
+        return _covariance("process_noise", spec, self.state_dim, definite=False)
+
+    def replace(self, **changes) -> EnvConfig:
+        """A copy with some fields changed (validated again)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        values.update(changes)
+        return EnvConfig(**values)
+
+
+def make_config(**config) -> EnvConfig:
+    """Build an :class:`EnvConfig`, rejecting unknown keywords with a ``ValueError``."""
+    known = {f.name for f in fields(EnvConfig)}
+    unknown = sorted(set(config) - known)
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown configuration field; valid: {sorted(known)}")
+    return EnvConfig(**config)
+
+
+def _choice(name: str, value: object, valid: tuple) -> None:
+    if value not in valid:
+        raise ValueError(f"{name}: unknown value {value!r}; valid: {valid}")
+
+
+def _integer(name: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
+
+
+def _real(name: str, value: object, positive: bool) -> None:
+    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+    ok = ok and math.isfinite(value) and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ValueError(
+            f"{name}: must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}"
+        )
+
+
+def _covariance(name: str, spec: NoiseSpec, dim: int, definite: bool) -> np.ndarray:
+    try:
+        array = np.asarray(spec, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: not a numeric array ({error})") from None
+    if array.shape == (dim,):
+        array = np.diag(array)
+    if array.shape != (dim, dim):
+        raise ValueError(
+            f"{name}: needs {dim} variances or a ({dim}, {dim}) matrix, got shape {array.shape}"
+        )
+    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T, atol=1e-12):
+        raise ValueError(f"{name}: must be finite and symmetric")
+    smallest = np.linalg.eigvalsh(array).min()
+    if smallest < -1e-12 or (definite and smallest <= 0):
+        kind = "positive definite" if definite else "positive semi-definite (no negative noise)"
+        raise ValueError(f"{name}: must be {kind}; smallest eigenvalue {smallest:.3g}")
+    return array

@@ -1,0 +1,438 @@
+"""The PettingZoo ``ParallelEnv``: uncertain robots with EKF beliefs among uncertain obstacles.
+
+Each step, for every live robot (all at once, vectorised):
+
+1. the action ``a in [-1, 1]^m`` is clipped (components outside are counted) and mapped to the
+   physical input ``u = u_low + (a + 1) / 2 (u_high - u_low)``;
+2. the ground truth moves: ``x+ = f(x, u) + n``, ``n ~ N(0, process_cov)`` (quadrotor quaternion
+   renormalised);
+3. the pose sensor measures ``z = x+[measurement_indices] + v``, ``v ~ N(0, measurement_cov)``;
+4. the EKF predicts with ``u`` and fuses ``z``.
+
+A robot is done when its true position is within ``goal_tolerance`` of its goal (terminated,
+reached) or its true sphere overlaps another robot or an obstacle (terminated, collided); all
+are truncated at ``max_steps``. A robot that is done leaves ``agents`` (PettingZoo parallel
+semantics) but stays in the world, frozen where it is, as an obstacle for the others.
+
+Reward per live robot and step: ``reward_progress * (previous - current true distance to goal)
++ reward_goal * reached - reward_collision * collided - reward_effort * |a|^2`` (``a`` clipped).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.logger import warn
+from pettingzoo import ParallelEnv
+
+from pcc_envs.config import EnvConfig
+from pcc_envs.ekf import ExtendedKalmanFilter
+from pcc_envs.frames import velocities
+from pcc_envs.history import EpisodeHistory
+from pcc_envs.models import RobotModel, make_model
+from pcc_envs.observations import build_observations, observation_size
+from pcc_envs.predictions import (
+    Belief,
+    Neighbour,
+    Plan,
+    constant_velocity,
+    position_velocity_map,
+    shifted_plan,
+)
+from pcc_envs.scenarios import Scenario, make_scenario, sample_obstacle_truth
+
+
+def _psd_sqrt(cov: np.ndarray) -> np.ndarray:
+    """A matrix ``S`` with ``S S^T = cov`` for a positive semi-definite ``cov``."""
+    values, vectors = np.linalg.eigh(cov)
+    return vectors * np.sqrt(np.maximum(values, 0.0))
+
+
+class MultiRobotEnv(ParallelEnv):
+    """Multi-robot navigation under motion and sensing uncertainty (see the module docstring).
+
+    Construct through :func:`pcc_envs.multi_robot_v0.parallel_env`. Agents are named
+    ``robot_0 ... robot_{n-1}``. The accessors ``model``, ``robot_radius``, ``dt``,
+    ``action_to_input``, ``input_to_action``, ``belief``, ``goal``, ``neighbour_predictions`` and
+    ``publish_plan`` are the contract the safety filter relies on (``docs/architecture.md``).
+    """
+
+    metadata = {
+        "name": "pcc_multi_robot_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+        self.render_mode = config.render_mode
+        self.model: RobotModel = make_model(config.model, dt=config.dt, **config.model_options)
+        self.robot_radius: float = config.robot_radius
+        self.dt: float = config.dt
+        n = config.n_agents
+        self.possible_agents = [f"robot_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        self._process_cov = config.process_cov()
+        self._ekf = ExtendedKalmanFilter(self.model, self._process_cov, config.measurement_cov())
+        self._process_sqrt = _psd_sqrt(self._process_cov)
+        self._measurement_sqrt = _psd_sqrt(self._ekf.measurement_cov)
+        self._initial_sqrt = _psd_sqrt(self._initial_cov())
+        size = observation_size(config.model, config.k_nearest)
+        m = self.model.input_dim
+        self.observation_spaces = {
+            a: spaces.Box(-np.inf, np.inf, (size,), np.float32) for a in self.possible_agents
+        }
+        self.action_spaces = {
+            a: spaces.Box(-1.0, 1.0, (m,), np.float32) for a in self.possible_agents
+        }
+        self._rng = np.random.default_rng()
+        self._renderer = None
+        self._scenario: Scenario | None = None
+
+    # ---------------------------------------------------------------- PettingZoo API
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self.action_spaces[agent]
+
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Start an episode; every random draw comes from ``numpy.random.default_rng(seed)``."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        rng, n, d = self._rng, self.config.n_agents, self.model.position_dim
+        scenario = make_scenario(self.config, rng)
+        self._scenario = scenario
+        self._obstacle_true = sample_obstacle_truth(scenario, self.robot_radius, rng)
+        self._true = scenario.starts.copy()
+        mean = self._true + rng.standard_normal(self._true.shape) @ self._initial_sqrt.T
+        self._mean = self._ekf.normalise(mean)
+        self._cov = np.broadcast_to(self._initial_cov(), (n,) + self._initial_cov().shape).copy()
+        self._goals = scenario.goals.copy()
+        self._active = np.ones(n, dtype=bool)
+        self._reached = np.zeros(n, dtype=bool)
+        self._collided = np.zeros(n, dtype=bool)
+        self._speeds = np.zeros(n)
+        self._clipped = np.zeros(n, dtype=int)
+        self._clipped_total = np.zeros(n, dtype=int)
+        self._distance = np.linalg.norm(self._true[:, :d] - self._goals, axis=1)
+        self._step_count = 0
+        self._plans: dict[str, Plan] = {}
+        self._record: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._record_step()
+        self.agents = self.possible_agents[:]
+        if self.render_mode == "human":
+            self.render()
+        return self._observations(self.agents), self._infos(self.agents)
+
+    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
+        """Advance all live robots by one control period ``dt`` (see the module docstring).
+
+        ``actions`` must hold one finite action of shape ``(m,)`` for every live agent; actions
+        of agents that are already done are ignored.
+        """
+        if self._scenario is None:
+            raise RuntimeError("call reset() before step()")
+        live_agents = list(self.agents)
+        live = np.array([self._index[a] for a in live_agents], dtype=int)
+        if live.size == 0:
+            return {}, {}, {}, {}, {}
+        action = self._stack_actions(actions, live_agents)
+        outside = (action < -1.0) | (action > 1.0)
+        self._clipped[:] = 0
+        self._clipped[live] = outside.sum(axis=1)
+        self._clipped_total[live] += self._clipped[live]
+        action = np.clip(action, -1.0, 1.0)
+        u = self.action_to_input(action)
+        self._advance(live, u)
+
+        d = self.model.position_dim
+        previous = self._distance[live]
+        self._distance = np.linalg.norm(self._true[:, :d] - self._goals, axis=1)
+        collided = self._collisions(live)
+        reached = (self._distance[live] < self.config.goal_tolerance) & ~collided
+        self._collided[live] |= collided
+        self._reached[live] |= reached
+        done = collided | reached
+        self._active[live[done]] = False
+        self._speeds[live[done]] = 0.0
+        self._plans = {a: p for a, p in self._plans.items() if self._active[self._index[a]]}
+        self._record_step()
+
+        c = self.config
+        reward = (
+            c.reward_progress * (previous - self._distance[live])
+            + c.reward_goal * reached
+            - c.reward_collision * collided
+            - c.reward_effort * np.sum(action**2, axis=1)
+        )
+        truncated = self._step_count >= c.max_steps
+        observations = self._observations(live_agents)
+        infos = self._infos(live_agents)
+        rewards = {a: float(r) for a, r in zip(live_agents, reward, strict=True)}
+        terminations = {a: bool(t) for a, t in zip(live_agents, done, strict=True)}
+        truncations = dict.fromkeys(live_agents, bool(truncated))
+        self.agents = (
+            [] if truncated else [a for a, t in zip(live_agents, done, strict=True) if not t]
+        )
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """Global ground truth: all true robot states, then true obstacle centres (float32)."""
+        return np.concatenate([self._true.ravel(), self._obstacle_true.ravel()]).astype(np.float32)
+
+    def render(self) -> np.ndarray | None:
+        """An ``(H, W, 3)`` uint8 frame (``rgb_array``), or draw in a window (``human``)."""
+        if self.render_mode is None:
+            warn("render() called without render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            from pcc_envs.rendering import Renderer
+
+            self._renderer = Renderer(self.config.model, self.render_mode, self.metadata)
+        return self._renderer.render(self.history())
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---------------------------------------------------------------- accessors
+    def action_to_input(self, action: np.ndarray) -> np.ndarray:
+        """Physical input ``u_low + (a + 1) / 2 (u_high - u_low)`` of actions ``(..., m)``."""
+        low, high = self.model.u_low, self.model.u_high
+        return low + (np.asarray(action, dtype=float) + 1.0) * (0.5 * (high - low))
+
+    def input_to_action(self, u: np.ndarray) -> np.ndarray:
+        """Normalised action ``2 (u - u_low) / (u_high - u_low) - 1`` of inputs ``(..., m)``."""
+        low, high = self.model.u_low, self.model.u_high
+        return 2.0 * (np.asarray(u, dtype=float) - low) / (high - low) - 1.0
+
+    def belief(self, agent: str) -> Belief:
+        """The EKF belief (copies) of ``agent``: mean ``(nx,)``, covariance ``(nx, nx)``."""
+        i = self._agent_index(agent)
+        return Belief(self._mean[i].copy(), self._cov[i].copy())
+
+    def goal(self, agent: str) -> np.ndarray:
+        """Goal position ``(d,)`` of ``agent`` (world frame, m)."""
+        return self._goals[self._agent_index(agent)].copy()
+
+    def publish_plan(self, agent: str, means: np.ndarray, covs: np.ndarray) -> None:
+        """Publish ``agent``'s predicted positions ``(N + 1, d)`` and covariances ``(N + 1, d, d)``.
+
+        Index 0 is the current step. Others then see this plan, shifted by the steps elapsed,
+        in :meth:`neighbour_predictions`. Plans are cleared on ``reset`` and when the robot is
+        done.
+        """
+        i = self._agent_index(agent)
+        d = self.model.position_dim
+        means = np.array(means, dtype=float)
+        covs = np.array(covs, dtype=float)
+        if means.ndim != 2 or means.shape[1] != d or covs.shape != means.shape + (d,):
+            raise ValueError(
+                f"publish_plan: need means (N+1, {d}) and covs (N+1, {d}, {d}); "
+                f"got {means.shape} and {covs.shape}"
+            )
+        if not (np.all(np.isfinite(means)) and np.all(np.isfinite(covs))):
+            raise ValueError("publish_plan: means and covs must be finite")
+        if self._active[i]:
+            self._plans[agent] = Plan(self._step_count, means, covs)
+
+    def neighbour_predictions(self, agent: str, horizon: int) -> list[Neighbour]:
+        """Every other robot and every static obstacle over ``horizon`` steps (index 0 = now).
+
+        Robots with a published plan follow it (shifted, padded with its last entry); others
+        are predicted at constant velocity with growing covariance
+        (:mod:`pcc_envs.predictions`); robots that are done and obstacles stay put with
+        constant covariance.
+        """
+        i = self._agent_index(agent)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
+            raise ValueError(f"horizon: must be an integer >= 0, got {horizon!r}")
+        others = [j for j in range(self.config.n_agents) if j != i]
+        unplanned = np.array(
+            [j for j in others if self.possible_agents[j] not in self._plans], dtype=int
+        )
+        cv_means, cv_covs = self._constant_velocity(unplanned, horizon)
+        cv_index = {j: k for k, j in enumerate(unplanned)}
+        result = []
+        for j in others:
+            name = self.possible_agents[j]
+            if name in self._plans:
+                means, covs = shifted_plan(self._plans[name], self._step_count, horizon)
+            else:
+                means, covs = cv_means[cv_index[j]], cv_covs[cv_index[j]]
+            result.append(Neighbour(name, "robot", self.robot_radius, means, covs))
+        s = self._scenario
+        for k in range(len(s.obstacle_radii)):
+            result.append(
+                Neighbour(
+                    f"obstacle_{k}",
+                    "obstacle",
+                    float(s.obstacle_radii[k]),
+                    np.repeat(s.obstacle_means[k][None], horizon + 1, axis=0),
+                    np.repeat(s.obstacle_covs[k][None], horizon + 1, axis=0),
+                )
+            )
+        return result
+
+    def history(self) -> EpisodeHistory:
+        """The episode so far (for :func:`pcc_envs.rendering.plot_trajectories`)."""
+        true, means, covs = (np.stack(x) for x in zip(*self._record, strict=True))
+        s = self._scenario
+        return EpisodeHistory(
+            model=self.config.model,
+            dt=self.dt,
+            robot_radius=self.robot_radius,
+            names=tuple(self.possible_agents),
+            true_positions=true,
+            belief_means=means,
+            belief_covs=covs,
+            goals=self._goals.copy(),
+            obstacle_means=s.obstacle_means.copy(),
+            obstacle_covs=s.obstacle_covs.copy(),
+            obstacle_radii=s.obstacle_radii.copy(),
+            obstacle_true=self._obstacle_true.copy(),
+            collided=self._collided.copy(),
+            reached=self._reached.copy(),
+        )
+
+    # ---------------------------------------------------------------- internals
+    def _agent_index(self, agent: str) -> int:
+        try:
+            return self._index[agent]
+        except KeyError:
+            raise ValueError(
+                f"unknown agent {agent!r}; agents are {self.possible_agents}"
+            ) from None
+
+    def _initial_cov(self) -> np.ndarray:
+        nx = self.model.state_dim
+        cov = np.diag(np.full(nx, self.config.initial_velocity_variance))
+        index = list(self.model.measurement_indices)
+        cov[np.ix_(index, index)] = self.config.measurement_cov()
+        return cov
+
+    def _stack_actions(self, actions: dict[str, np.ndarray], live_agents: list[str]) -> np.ndarray:
+        unknown = set(actions) - set(self._index)
+        if unknown:
+            raise ValueError(f"actions for unknown agents {sorted(unknown)}")
+        missing = [a for a in live_agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing actions for live agents {missing}")
+        m = self.model.input_dim
+        try:
+            stacked = np.array([actions[a] for a in live_agents], dtype=float)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"actions must be numeric arrays of shape ({m},): {error}") from None
+        if stacked.shape != (len(live_agents), m):
+            raise ValueError(f"each action must have shape ({m},); got {stacked.shape[1:]}")
+        bad = ~np.all(np.isfinite(stacked), axis=1)
+        if np.any(bad):
+            agent = live_agents[int(np.argmax(bad))]
+            raise ValueError(f"action of {agent} is not finite (NaN/inf): {actions[agent]}")
+        return stacked
+
+    def _advance(self, live: np.ndarray, u: np.ndarray) -> None:
+        rng, model = self._rng, self.model
+        k, nx, nz = len(live), model.state_dim, model.measurement_dim
+        noise = rng.standard_normal((k, nx)) @ self._process_sqrt.T
+        true = model.step_batch(self._true[live], u) + noise
+        if model.name == "quadrotor":
+            true[:, 3:7] /= np.linalg.norm(true[:, 3:7], axis=1, keepdims=True)
+        self._true[live] = true
+        z = true[:, list(model.measurement_indices)]
+        z = z + rng.standard_normal((k, nz)) @ self._measurement_sqrt.T
+        mean, cov = self._ekf.predict(self._mean[live], self._cov[live], u)
+        self._mean[live], self._cov[live] = self._ekf.update(mean, cov, z)
+        self._speeds[live] = u[:, 0]
+        self._step_count += 1
+
+    def _collisions(self, live: np.ndarray) -> np.ndarray:
+        """Ground-truth collision flags of the live robots ``(k,)`` (robots and obstacles)."""
+        d = self.model.position_dim
+        positions = self._true[:, :d]
+        gap = self._robot_gaps(positions[live], positions, live)
+        hit = np.any(gap < 0.0, axis=1) if gap.size else np.zeros(len(live), dtype=bool)
+        return hit
+
+    def _robot_gaps(
+        self, points: np.ndarray, positions: np.ndarray, rows: np.ndarray
+    ) -> np.ndarray:
+        """Surface gaps (m) from robots at ``points`` to every other robot and obstacle."""
+        r = self.robot_radius
+        robots = np.linalg.norm(points[:, None] - positions[None], axis=2) - 2 * r
+        robots[np.arange(len(rows)), rows] = np.inf
+        obstacles = (
+            np.linalg.norm(points[:, None] - self._obstacle_true[None], axis=2)
+            - r
+            - self._scenario.obstacle_radii[None]
+        )
+        return np.concatenate([robots, obstacles], axis=1)
+
+    def _constant_velocity(self, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        d = self.model.position_dim
+        means = self._mean[rows]
+        moving = self._active[rows]
+        jac = position_velocity_map(self.config.model, means, self._speeds[rows], moving)
+        jac_t = np.swapaxes(jac, 1, 2)
+        joint_cov = jac @ self._cov[rows] @ jac_t
+        joint_process = jac @ self._process_cov @ jac_t
+        joint_process[~moving] = 0.0
+        vel = velocities(self.config.model, means, self._speeds[rows]) * moving[:, None]
+        return constant_velocity(means[:, :d], vel, joint_cov, joint_process, self.dt, horizon)
+
+    def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
+        s, model = self._scenario, self.config.model
+        obs = build_observations(
+            model,
+            self._mean,
+            self._cov,
+            self._goals,
+            velocities(model, self._mean, self._speeds),
+            self.robot_radius,
+            s.obstacle_means,
+            s.obstacle_covs,
+            s.obstacle_radii,
+            self.config.k_nearest,
+        )
+        return {a: obs[self._index[a]] for a in agents}
+
+    def _infos(self, agents: list[str]) -> dict[str, dict]:
+        d = self.model.position_dim
+        rows = np.array([self._index[a] for a in agents], dtype=int)
+        positions = self._true[:, :d]
+        gaps = self._robot_gaps(positions[rows], positions, rows)
+        n = self.config.n_agents
+        robot_gap = gaps[:, :n]
+        min_distance = (
+            robot_gap.min(axis=1) + 2 * self.robot_radius if n > 1 else (np.full(len(rows), np.inf))
+        )
+        min_clearance = gaps.min(axis=1) if gaps.shape[1] else np.full(len(rows), np.inf)
+        infos = {}
+        for k, (agent, i) in enumerate(zip(agents, rows, strict=True)):
+            infos[agent] = {
+                "state": self._true[i].copy(),
+                "belief_mean": self._mean[i].copy(),
+                "belief_cov": self._cov[i].copy(),
+                "distance_to_goal": float(self._distance[i]),
+                "min_distance": float(min_distance[k]),
+                "min_clearance": float(min_clearance[k]),
+                "collided": bool(self._collided[i]),
+                "goal_reached": bool(self._reached[i]),
+                "action_clipped": int(self._clipped[i]),
+                "action_clipped_total": int(self._clipped_total[i]),
+            }
+        return infos
+
+    def _record_step(self) -> None:
+        d = self.model.position_dim
+        self._record.append(
+            (self._true[:, :d].copy(), self._mean[:, :d].copy(), self._cov[:, :d, :d].copy())
+        )

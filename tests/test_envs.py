@@ -1,0 +1,222 @@
+"""The PettingZoo ParallelEnv: API, seeding, determinism, accessors, configs and actions."""
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import pcc_envs
+from pcc_envs.observations import observation_layout
+
+MODELS = ("unicycle", "quadrotor")
+SCENARIOS = ("swap", "crossing", "random")
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_parallel_api(model):
+    parallel_api_test(pcc_envs.parallel_env(model=model, n_agents=3, max_steps=60), num_cycles=80)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_parallel_seed(model):
+    parallel_seed_test(lambda: pcc_envs.parallel_env(model=model, scenario="random"))
+
+
+def _rollout(env, seed, steps):
+    rng = np.random.default_rng(seed)
+    obs, infos = env.reset(seed=seed)
+    trace = [(obs, infos)]
+    for _ in range(steps):
+        if not env.agents:
+            break
+        actions = {a: rng.uniform(-1.2, 1.2, env.action_space(a).shape) for a in env.agents}
+        trace.append(env.step(actions))
+    return trace
+
+
+def _assert_same(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            _assert_same(a[key], b[key])
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _assert_same(x, y)
+    else:
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_two_envs_same_seed_are_identical_for_200_steps(model):
+    def make():
+        return pcc_envs.parallel_env(model=model, scenario="random", n_agents=4, max_steps=300)
+
+    first, second = _rollout(make(), 7, 200), _rollout(make(), 7, 200)
+    _assert_same(first, second)
+    other = _rollout(make(), 8, 5)
+    assert not np.array_equal(first[1][0]["robot_0"], other[1][0]["robot_0"])
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_every_model_and_scenario_resets_and_steps(model, scenario):
+    env = pcc_envs.parallel_env(model=model, scenario=scenario)
+    obs, infos = env.reset(seed=1)
+    assert set(obs) == set(env.possible_agents)
+    for agent, o in obs.items():
+        assert env.observation_space(agent).contains(o)
+        assert not infos[agent]["collided"]
+        assert infos[agent]["min_clearance"] > 0
+    neutral = {a: env.input_to_action(env.model.fallback_input) for a in env.agents}
+    obs, rewards, terms, truncs, infos = env.step(neutral)
+    assert set(rewards) == set(terms) == set(truncs) == set(infos) == set(env.possible_agents)
+
+
+def test_accessor_contract():
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="random", n_obstacles=2)
+    env.reset(seed=3)
+    model, d = env.model, env.model.position_dim
+    assert env.robot_radius == 0.2 and env.dt == 0.1
+    np.testing.assert_allclose(env.action_to_input([-1, -1]), model.u_low)
+    np.testing.assert_allclose(env.action_to_input([1, 1]), model.u_high)
+    u = np.array([0.3, -0.4])
+    np.testing.assert_allclose(env.action_to_input(env.input_to_action(u)), u)
+    belief = env.belief("robot_0")
+    mean, cov = belief
+    assert mean.shape == (3,) and cov.shape == (3, 3)
+    assert env.goal("robot_0").shape == (d,)
+
+    env.step({a: np.array([1.0, 0.0]) for a in env.agents})
+    horizon = 10
+    neighbours = env.neighbour_predictions("robot_0", horizon)
+    assert [nb.name for nb in neighbours] == ["robot_1", "robot_2", "obstacle_0", "obstacle_1"]
+    for nb in neighbours:
+        assert nb.means.shape == (horizon + 1, d) and nb.covs.shape == (horizon + 1, d, d)
+    robot, obstacle = neighbours[0], neighbours[2]
+    assert robot.kind == "robot" and obstacle.kind == "obstacle"
+    # constant velocity from the belief, covariance growing along the horizon
+    b1 = env.belief("robot_1")
+    np.testing.assert_allclose(robot.means[0], b1.mean[:2])
+    np.testing.assert_allclose(robot.covs[0], b1.cov[:2, :2])
+    heading = np.array([np.cos(b1.mean[2]), np.sin(b1.mean[2])])
+    np.testing.assert_allclose(robot.means[-1] - robot.means[0], horizon * 0.1 * 0.5 * heading)
+    assert np.all(np.diff(np.trace(robot.covs, axis1=1, axis2=2)) > 0)
+    np.testing.assert_allclose(obstacle.covs, obstacle.covs[:1].repeat(horizon + 1, 0))
+
+    # a published plan is shifted by the steps elapsed and padded with its last entry
+    plan_means = np.arange(6 * d, dtype=float).reshape(6, d)
+    plan_covs = np.broadcast_to(np.eye(d), (6, d, d)) * np.arange(1, 7)[:, None, None]
+    env.publish_plan("robot_1", plan_means, plan_covs)
+    now = {nb.name: nb for nb in env.neighbour_predictions("robot_0", 3)}["robot_1"]
+    np.testing.assert_allclose(now.means, plan_means[:4])
+    env.step({a: np.zeros(2) for a in env.agents})
+    later = {nb.name: nb for nb in env.neighbour_predictions("robot_0", 6)}["robot_1"]
+    np.testing.assert_allclose(later.means, plan_means[[1, 2, 3, 4, 5, 5, 5]])
+    np.testing.assert_allclose(later.covs, plan_covs[[1, 2, 3, 4, 5, 5, 5]])
+    env.reset(seed=3)
+    cleared = {nb.name: nb for nb in env.neighbour_predictions("robot_0", 3)}["robot_1"]
+    np.testing.assert_allclose(cleared.means[0], env.belief("robot_1").mean[:2])
+
+
+def test_observation_layout_goal_and_mask():
+    env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", k_nearest=3)
+    obs, _ = env.reset(seed=0)
+    layout = observation_layout("unicycle", 3)
+    o = obs["robot_0"]
+    mean = env.belief("robot_0").mean
+    np.testing.assert_allclose(o[layout["own_state"]][:2], mean[:2], rtol=1e-6)
+    c, s = np.cos(mean[2]), np.sin(mean[2])
+    rel = env.goal("robot_0") - mean[:2]
+    np.testing.assert_allclose(
+        o[layout["goal"]], [c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]], rtol=1e-5
+    )
+    slots = o[layout["neighbours"]].reshape(3, 8)
+    np.testing.assert_array_equal(slots[:, -1], [1, 0, 0])  # one obstacle, two empty slots
+    assert np.all(slots[1:] == 0)
+    assert slots[0, -2] == 0 and slots[0, -3] == pytest.approx(0.4)
+
+
+def test_collision_terminates_and_freezes():
+    env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", process_noise=[0, 0, 0])
+    env.reset(seed=0)
+    for _ in range(60):
+        obs, rewards, terms, truncs, infos = env.step({"robot_0": np.array([1.0, 0.0])})
+        if terms.get("robot_0"):
+            break
+    info = infos["robot_0"]
+    assert info["collided"] and not info["goal_reached"] and info["min_clearance"] < 0
+    assert rewards["robot_0"] < -5 and env.agents == []
+    assert env.step({}) == ({}, {}, {}, {}, {})
+
+
+def test_truncation_at_max_steps():
+    env = pcc_envs.parallel_env(model="quadrotor", n_agents=2, max_steps=5)
+    env.reset(seed=0)
+    hover = env.input_to_action(env.model.fallback_input)
+    for _ in range(5):
+        _, _, terms, truncs, _ = env.step({a: hover for a in env.agents})
+    assert all(truncs.values()) and not any(terms.values()) and env.agents == []
+
+
+@pytest.mark.parametrize(
+    ("config", "field"),
+    [
+        ({"model": "boat"}, "model"),
+        ({"scenario": "maze"}, "scenario"),
+        ({"n_agents": 0}, "n_agents"),
+        ({"scenario": "crossing", "n_agents": 2}, "n_agents"),
+        ({"dt": 0.0}, "dt"),
+        ({"dt": -0.1}, "dt"),
+        ({"measurement_noise_scale": -1.0}, "measurement_noise_scale"),
+        ({"measurement_noise": [0.02, -0.02, 0.1]}, "measurement_noise"),
+        ({"measurement_noise": [0.02, 0.02]}, "measurement_noise"),
+        ({"process_noise": [1e-4, -1e-4, 0.0]}, "process_noise"),
+        ({"obstacle_variance": -0.1}, "obstacle_variance"),
+        ({"robot_radius": 0.0}, "robot_radius"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"k_nearest": -1}, "k_nearest"),
+        ({"render_mode": "ascii"}, "render_mode"),
+        ({"swap_radius": 0.1, "n_agents": 4}, "swap_radius"),
+        ({"model_options": {"dt": 0.2}}, "model_options"),
+        ({"bogus": 1}, "bogus"),
+    ],
+)
+def test_bad_config_raises_naming_the_field(config, field):
+    with pytest.raises(ValueError, match=f"^{field}"):
+        pcc_envs.parallel_env(**config)
+
+
+def test_bad_model_option_raises():
+    with pytest.raises(ValueError, match="v_max"):
+        pcc_envs.parallel_env(model_options={"v_max": -1.0})
+
+
+def test_bad_actions_raise_and_out_of_range_is_clipped_and_counted():
+    env = pcc_envs.parallel_env(n_agents=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="not finite"):
+        env.step({"robot_0": np.array([np.nan, 0.0]), "robot_1": np.zeros(2)})
+    with pytest.raises(ValueError, match="not finite"):
+        env.step({"robot_0": np.zeros(2), "robot_1": np.array([0.0, np.inf])})
+    with pytest.raises(ValueError, match="shape"):
+        env.step({"robot_0": np.zeros(3), "robot_1": np.zeros(3)})
+    with pytest.raises(ValueError, match="missing"):
+        env.step({"robot_0": np.zeros(2)})
+    with pytest.raises(ValueError, match="unknown"):
+        env.step({"robot_0": np.zeros(2), "robot_1": np.zeros(2), "robot_9": np.zeros(2)})
+    _, _, _, _, infos = env.step({"robot_0": np.array([3.0, -2.0]), "robot_1": np.zeros(2)})
+    assert infos["robot_0"]["action_clipped"] == 2 and infos["robot_1"]["action_clipped"] == 0
+    _, _, _, _, infos = env.step({"robot_0": np.array([3.0, 0.0]), "robot_1": np.zeros(2)})
+    assert infos["robot_0"]["action_clipped_total"] == 3
+
+
+def test_infos_report_truth_and_belief():
+    env = pcc_envs.parallel_env(model="quadrotor", n_agents=4)
+    _, infos = env.reset(seed=0)
+    info = infos["robot_2"]
+    assert info["state"].shape == (10,) and info["belief_cov"].shape == (10, 10)
+    np.testing.assert_allclose(info["belief_mean"], env.belief("robot_2").mean)
+    np.testing.assert_allclose(
+        info["distance_to_goal"], np.linalg.norm(info["state"][:3] - env.goal("robot_2"))
+    )
+    assert info["min_distance"] > 0.4 and not info["collided"]
