@@ -195,7 +195,9 @@ class MultiRobotEnv(ParallelEnv):
         if self._renderer is None:
             from pcc_envs.rendering import Renderer
 
-            self._renderer = Renderer(self.config.model, self.render_mode, self.metadata)
+            self._renderer = Renderer(
+                self.config.model, self.render_mode, self.metadata["render_fps"]
+            )
         return self._renderer.render(self.history())
 
     def close(self) -> None:
