@@ -11,6 +11,7 @@ from pcc_envs.models import RobotModel, make_model
 from pcc_envs.multi_robot import MultiRobotEnv
 from pcc_envs.multi_robot_v0 import parallel_env
 from pcc_envs.predictions import Belief, Neighbour
+from pcc_envs.single_agent import SingleRobotNavEnv, register_envs
 
 __all__ = [
     "Belief",
@@ -19,6 +20,9 @@ __all__ = [
     "MultiRobotEnv",
     "Neighbour",
     "RobotModel",
+    "SingleRobotNavEnv",
     "make_model",
     "parallel_env",
 ]
+
+register_envs()
