@@ -1,0 +1,109 @@
+"""``pcc train``: smoke run, run-directory contents, checkpoint round trip, resume, config."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from train.cli import main
+from train.config import default_values, load_config
+from train.env_spec import EnvSpec
+from train.training import TrainOptions, find_checkpoint, train
+
+TINY = {"n_copies": 2, "n_steps": 64, "batch_size": 256, "n_epochs": 2, "net_arch": [32, 32],
+        "checkpoint_freq": 1024, "env": {"max_steps": 40}}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    """A 4096-step training run through the CLI (4 unicycles, random scenario)."""
+    out = tmp_path_factory.mktemp("run")
+    config = out / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    assert main(["train", "--timesteps", "4096", "--seed", "3", "--out", str(out),
+                 "--config", str(config), "--no-progress"]) == 0
+    return out
+
+
+def test_smoke_run_writes_the_run_directory(run_dir):
+    assert (run_dir / "model.zip").is_file() and (run_dir / "learning_curve.png").is_file()
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [
+        "ppo_1024_steps.zip", "ppo_2048_steps.zip", "ppo_3072_steps.zip", "ppo_4096_steps.zip"]
+    assert list((run_dir / "tb").rglob("events.out.tfevents.*"))
+    summary = json.loads((run_dir / "training.json").read_text())
+    assert summary["timesteps"] == 4096 and summary["env"]["filter"] is False
+    assert summary["env"]["options"] == {"max_steps": 40}
+    assert summary["env_steps_per_s"] > 0 and summary["agent_steps"] <= 4096
+    history = json.loads((run_dir / "history.json").read_text())
+    assert [row["timesteps"] for row in history] == [512 * k for k in range(1, 9)]
+    assert sum(row["agent_episodes"] for row in history) > 0  # max_steps 40 ends episodes
+    assert all(row["intervention_rate"] is None for row in history)
+
+
+def test_checkpoint_round_trip_keeps_parameters_and_masking(run_dir, tmp_path):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    from train.masked_ppo import MaskedPPO, MaskedRolloutBuffer
+
+    checkpoint = find_checkpoint(run_dir)
+    assert checkpoint.name == "ppo_4096_steps.zip"
+    model = MaskedPPO.load(checkpoint, device="cpu")
+    assert isinstance(model.rollout_buffer, MaskedRolloutBuffer) and model.num_timesteps == 4096
+    model.save(tmp_path / "again.zip")
+    plain = PPO.load(tmp_path / "again.zip", device="cpu")  # a plain SB3 PPO file
+    assert type(plain.rollout_buffer) is RolloutBuffer
+    for name, tensor in model.policy.state_dict().items():
+        np.testing.assert_array_equal(tensor.numpy(), plain.policy.state_dict()[name].numpy())
+
+
+def test_ppo_policy_acts_like_the_saved_model(run_dir):
+    from stable_baselines3 import PPO
+
+    from agents.ppo import PPOPolicy
+
+    env = EnvSpec().make()
+    observations, _ = env.reset(seed=0)
+    actions = PPOPolicy(run_dir).act(observations, env)
+    expected, _ = PPO.load(run_dir / "model.zip", device="cpu").predict(
+        np.stack(list(observations.values())), deterministic=True)
+    assert list(actions) == env.agents
+    np.testing.assert_array_equal(np.stack(list(actions.values())), expected)
+    with pytest.raises(FileNotFoundError, match="model.zip"):
+        PPOPolicy(run_dir / "checkpoints")
+
+
+def test_resume_continues_from_the_latest_checkpoint(run_dir, tmp_path):
+    out = tmp_path / "resumed"
+    out.mkdir()
+    (out / "history.json").write_text((run_dir / "history.json").read_text())
+    options = TrainOptions(env=EnvSpec(), timesteps=5120, seed=3, out=out,
+                           config=load_config(**TINY), resume=run_dir, progress=False)
+    summary = train(options)
+    assert summary["resumed_from"].endswith("ppo_4096_steps.zip")
+    assert summary["timesteps"] == 5120 and summary["session_timesteps"] == 1024
+    history = json.loads((out / "history.json").read_text())
+    assert [row["timesteps"] for row in history][-3:] == [4096, 4608, 5120]
+    assert history[-1]["wall_time_s"] > history[-3]["wall_time_s"]
+
+
+def test_find_checkpoint_rejects_a_directory_without_checkpoints(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        find_checkpoint(tmp_path)
+
+
+def test_default_config_round_trips_and_bad_values_name_the_field(tmp_path):
+    config = load_config()
+    assert config.to_dict() == {**default_values(), "net_arch": list(config.net_arch)}
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(config.to_dict()))
+    assert load_config(path) == config
+    with pytest.raises(ValueError, match="^n_stepz: unknown"):
+        load_config(n_stepz=3)
+    with pytest.raises(ValueError, match="^gamma:"):
+        load_config(gamma=1.5)
+    with pytest.raises(ValueError, match="^activation:"):
+        load_config(activation="sigmoid")

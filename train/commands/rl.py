@@ -1,0 +1,181 @@
+"""``pcc train``, ``pcc evaluate`` and ``pcc bench ppo`` (PPO with the safety filter in the loop).
+
+Heavy imports (torch, stable-baselines3, CasADi) happen inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+_MODELS = ("unicycle", "quadrotor")
+_SCENARIOS = ("random", "swap", "crossing")
+
+
+def register(subparsers: argparse._SubParsersAction,
+             bench_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train`` and ``evaluate`` to ``pcc`` and ``ppo`` to ``pcc bench``."""
+    train = subparsers.add_parser(
+        "train", help="train PPO (parameter sharing) with or without the safety filter in the loop",
+        description="Train a shared PPO policy for every robot. Writes OUT/model.zip, "
+        "checkpoints, TensorBoard logs, history.json, learning_curve.png and training.json.")
+    _add_env_arguments(train, defaults=True)
+    train.add_argument("--timesteps", type=int, default=2_000_000,
+                       help="total SB3 timesteps (agent slot-steps; default 2000000)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", type=Path, default=Path("runs/ppo"),
+                       help="run directory (default runs/ppo)")
+    train.add_argument("--config", type=Path, help="JSON file overriding train/configs/"
+                       "ppo_default.json keys")
+    train.add_argument("--resume", type=Path, help="checkpoint zip or run directory to continue")
+    train.add_argument("--copies", type=int, help="env copies (overrides the config n_copies)")
+    train.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
+                       help="step env copies in worker processes (overrides the config)")
+    _add_output_arguments(train)
+    train.set_defaults(func=_train)
+
+    evaluate = subparsers.add_parser(
+        "evaluate", help="goal, collision and intervention rates of a policy (seeded episodes)",
+        description="Evaluate a PPO model (zip or run directory) or a baseline. The env "
+        "defaults to the one in the run's training.json.")
+    evaluate.add_argument("--policy", required=True,
+                          help="PPO model zip, pcc train run directory, goal_seeking or mpc_only")
+    _add_env_arguments(evaluate, defaults=False)
+    evaluate.add_argument("--episodes", type=int, default=200)
+    evaluate.add_argument("--seed", type=int, default=1000,
+                          help="episode i uses seed + i (default 1000, unlike training's 0)")
+    evaluate.add_argument("--compare", action="store_true",
+                          help="also run PPO +/- filter, goal-seeking + filter and MPC-only")
+    evaluate.add_argument("--out", type=Path,
+                          help="write the JSON here (and, with --compare, a PNG beside it)")
+    _add_output_arguments(evaluate)
+    evaluate.set_defaults(func=_evaluate)
+
+    bench = bench_subparsers.add_parser(
+        "ppo", help="PPO training throughput with and without the safety filter")
+    _add_env_arguments(bench, defaults=True, with_filter=False)
+    bench.add_argument("--timesteps", type=int, default=8192,
+                       help="SB3 timesteps per measured run (default 8192)")
+    bench.add_argument("--config", type=Path)
+    _add_output_arguments(bench)
+    bench.set_defaults(func=_bench)
+
+
+def _add_env_arguments(parser: argparse.ArgumentParser, defaults: bool,
+                       with_filter: bool = True) -> None:
+    parser.add_argument("--model", choices=_MODELS, default="unicycle" if defaults else None)
+    parser.add_argument("--agents", type=int, default=4 if defaults else None)
+    parser.add_argument("--scenario", choices=_SCENARIOS, default="random" if defaults else None)
+    if with_filter:
+        parser.add_argument("--filter", action=argparse.BooleanOptionalAction,
+                            default=False if defaults else None,
+                            help="run the safety filter inside the env")
+    parser.add_argument("--epsilon", type=float, default=0.1 if defaults else None,
+                        help="filter collision-probability bound (default 0.1)")
+    parser.add_argument("--method", default="pcc_bound" if defaults else None,
+                        help="filter constraint method (default pcc_bound)")
+
+
+def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _env_spec(args: argparse.Namespace, base: Any) -> Any:
+    """``base`` (an EnvSpec) with every env option given on the command line."""
+    changes = {"model": args.model, "n_agents": args.agents, "scenario": args.scenario,
+               "filter": getattr(args, "filter", None), "epsilon": args.epsilon,
+               "method": args.method}
+    return base.replace(**{k: v for k, v in changes.items() if v is not None})
+
+
+def _train(args: argparse.Namespace) -> int:
+    from train.config import load_config
+    from train.env_spec import EnvSpec
+    from train.training import TrainOptions, train
+
+    overrides = {k: v for k, v in (("n_copies", args.copies), ("subprocess", args.subprocess))
+                 if v is not None}
+    options = TrainOptions(env=_env_spec(args, EnvSpec()), timesteps=args.timesteps,
+                           seed=args.seed, out=args.out,
+                           config=load_config(args.config, **overrides), resume=args.resume,
+                           progress=not args.no_progress)
+    summary = train(options)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        final = summary["final_rollout"]
+        print(f"{summary['timesteps']} timesteps in {summary['wall_time_s']:.0f} s "
+              f"(filter {'on' if options.env.filter else 'off'}): "
+              f"{summary['env_steps_per_s']:.0f} env-steps/s, "
+              f"{summary['agent_steps_per_s']:.0f} agent-steps/s")
+        if final:
+            print(f"last rollout: goal rate {final['goal_rate']:.2f}, collision rate "
+                  f"{final['collision_rate']:.2f} over {final['agent_episodes']} agent episodes")
+        print(f"wrote {Path(args.out) / 'model.zip'}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from train.env_spec import EnvSpec
+    from train.evaluation import BASELINES, evaluate, plot_comparison
+
+    base = EnvSpec()
+    if args.policy not in BASELINES:
+        from agents.ppo import resolve_model_path
+
+        record = resolve_model_path(args.policy).parent / "training.json"
+        if record.exists():
+            base = EnvSpec.from_dict(json.loads(record.read_text())["env"]).replace(filter=False)
+    spec = _env_spec(args, base)
+    result = evaluate(args.policy, spec, args.episodes, seed=args.seed, compare=args.compare,
+                      progress=not args.no_progress)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2))
+        if args.compare:
+            plot_comparison(result["comparison"], args.out.with_suffix(".png"))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        _print_table(result.get("comparison", [{"label": args.policy, **result}]))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from train.config import load_config
+    from train.env_spec import EnvSpec
+    from train.training import TrainOptions, train
+
+    config = load_config(args.config)
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for filtered in (False, True):
+            spec = _env_spec(args, EnvSpec()).replace(filter=filtered)
+            summary = train(TrainOptions(env=spec, timesteps=args.timesteps, seed=0,
+                                         out=Path(tmp) / str(filtered), config=config,
+                                         progress=not args.no_progress))
+            rows["filter" if filtered else "no_filter"] = {
+                k: summary[k] for k in ("timesteps", "wall_time_s", "env_steps_per_s",
+                                        "agent_steps_per_s")}
+    rows["slowdown"] = rows["no_filter"]["agent_steps_per_s"] / rows["filter"]["agent_steps_per_s"]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for name in ("no_filter", "filter"):
+            row = rows[name]
+            print(f"{name:>9}: {row['env_steps_per_s']:8.0f} env-steps/s "
+                  f"{row['agent_steps_per_s']:8.0f} agent-steps/s ({row['wall_time_s']:.1f} s)")
+        print(f"the filter slows training {rows['slowdown']:.1f}x")
+    return 0
+
+
+def _print_table(rows: list[dict[str, Any]]) -> None:
+    columns = ("goal_rate", "collision_rate", "mean_episode_length", "intervention_rate",
+               "mean_correction_norm")
+    print(f"{'configuration':<22}" + "".join(f"{c:>22}" for c in columns))
+    for row in rows:
+        print(f"{row['label']:<22}" + "".join(f"{row[c]:>22.3f}" for c in columns))

@@ -1,0 +1,161 @@
+"""Hyper-parameters of ``pcc train``: one validated dataclass, defaults in a JSON file.
+
+The defaults live in ``train/configs/ppo_default.json`` (the single source of truth); a user file
+passed with ``--config`` overrides any subset of its keys. A bad key or value raises
+``ValueError`` whose message starts with the field name.
+
+Sizes: a rollout holds ``n_steps * n_copies * n_agents`` transitions (one VecEnv slot per agent
+of every env copy), of which the padding of finished agents is dropped before the update
+(:mod:`train.masked_ppo`); ``batch_size`` is the minibatch size, ``checkpoint_freq`` is in SB3
+timesteps (slot-steps, padding included).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+ACTIVATIONS = ("tanh", "relu")
+_DEFAULTS = "configs/ppo_default.json"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """PPO, network and VecEnv settings of a training run (all SI-free counts and rates).
+
+    Attributes:
+        n_copies: ParallelEnv copies stepped together (VecEnv slots = ``n_copies * n_agents``).
+        subprocess: step every copy in its own worker process (pays off with the filter on).
+        n_steps: steps per slot per rollout.
+        batch_size: PPO minibatch size (transitions).
+        n_epochs: passes over each rollout.
+        learning_rate: Adam step size (constant).
+        gamma: discount factor per step (``dt`` = 0.1 s, so 0.99 is a ~10 s horizon).
+        gae_lambda: GAE(lambda) trade-off.
+        clip_range: PPO ratio clip.
+        ent_coef: entropy bonus weight.
+        vf_coef: value-loss weight.
+        max_grad_norm: gradient-norm clip.
+        target_kl: early-stop an update's epochs above this KL; ``None`` = never.
+        net_arch: hidden layer widths of the policy and (separately) the value network.
+        activation: ``"tanh"`` or ``"relu"``.
+        log_std_init: initial log standard deviation of the Gaussian actions (in ``[-1, 1]``
+            action units).
+        torch_threads: torch intra-op threads (1 is fastest for these small networks).
+        checkpoint_freq: SB3 timesteps between checkpoints.
+        env: extra :class:`pcc_envs.config.EnvConfig` fields for the training env (e.g.
+            ``{"max_steps": 300}``); ``model``, ``n_agents``, ``scenario`` come from the CLI.
+    """
+
+    n_copies: int
+    subprocess: bool
+    n_steps: int
+    batch_size: int
+    n_epochs: int
+    learning_rate: float
+    gamma: float
+    gae_lambda: float
+    clip_range: float
+    ent_coef: float
+    vf_coef: float
+    max_grad_norm: float
+    target_kl: float | None
+    net_arch: tuple[int, ...]
+    activation: str
+    log_std_init: float
+    torch_threads: int
+    checkpoint_freq: int
+    env: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("n_copies", "n_steps", "batch_size", "n_epochs", "torch_threads",
+                     "checkpoint_freq"):
+            _positive_int(name, getattr(self, name))
+        if not isinstance(self.subprocess, bool):
+            raise ValueError(f"subprocess: must be true or false, got {self.subprocess!r}")
+        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+            _real(name, getattr(self, name), low=0.0, low_open=True)
+        for name in ("ent_coef", "vf_coef"):
+            _real(name, getattr(self, name), low=0.0)
+        for name in ("gamma", "gae_lambda"):
+            _real(name, getattr(self, name), low=0.0, high=1.0)
+        if self.target_kl is not None:
+            _real("target_kl", self.target_kl, low=0.0, low_open=True)
+        _real("log_std_init", self.log_std_init)
+        if not isinstance(self.net_arch, (list, tuple)) or not self.net_arch:
+            raise ValueError(f"net_arch: must be a non-empty list of widths, got {self.net_arch!r}")
+        for width in self.net_arch:
+            _positive_int("net_arch", width)
+        object.__setattr__(self, "net_arch", tuple(self.net_arch))
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation: unknown {self.activation!r}; valid: {ACTIVATIONS}")
+        if not isinstance(self.env, dict):
+            raise ValueError(f"env: must be a mapping of EnvConfig fields, got {self.env!r}")
+
+    def ppo_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``stable_baselines3.PPO`` (without env, seed and logging)."""
+        import torch
+
+        activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[self.activation]
+        arch = list(self.net_arch)
+        return {
+            "n_steps": self.n_steps,
+            "batch_size": self.batch_size,
+            "n_epochs": self.n_epochs,
+            "learning_rate": self.learning_rate,
+            "gamma": self.gamma,
+            "gae_lambda": self.gae_lambda,
+            "clip_range": self.clip_range,
+            "ent_coef": self.ent_coef,
+            "vf_coef": self.vf_coef,
+            "max_grad_norm": self.max_grad_norm,
+            "target_kl": self.target_kl,
+            "policy_kwargs": {"net_arch": {"pi": arch, "vf": arch}, "activation_fn": activation,
+                              "log_std_init": self.log_std_init},
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready values (``load_config`` of a file holding them gives this config)."""
+        values = asdict(self)
+        values["net_arch"] = list(self.net_arch)
+        return values
+
+
+def default_values() -> dict[str, Any]:
+    """The documented defaults, read from the packaged ``ppo_default.json``."""
+    return json.loads(resources.files("train").joinpath(_DEFAULTS).read_text())
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> TrainConfig:
+    """The defaults, updated by the JSON file ``path`` (any subset of keys), then ``overrides``.
+
+    Raises:
+        ValueError: naming the key, for an unknown key or an invalid value.
+    """
+    values = default_values()
+    updates = dict(json.loads(Path(path).read_text())) if path is not None else {}
+    updates.update(overrides)
+    known = {f.name for f in fields(TrainConfig)}
+    for key in updates:
+        if key not in known:
+            raise ValueError(f"{key}: unknown training configuration key; valid: {sorted(known)}")
+    values.update(updates)
+    return TrainConfig(**values)
+
+
+def _positive_int(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+def _real(name: str, value: object, low: float = -math.inf, high: float = math.inf,
+          low_open: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bound = f"in {'(' if low_open else '['}{low}, {high}]"
+        raise ValueError(f"{name}: must be a finite number {bound}, got {value!r}")

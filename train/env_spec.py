@@ -1,0 +1,59 @@
+"""Which environment a run trains or evaluates in: model, agents, scenario, env options, filter.
+
+An :class:`EnvSpec` is small, JSON-round-trippable (it is stored in ``training.json`` so that
+``pcc evaluate`` defaults to the training set-up) and picklable, so ``spec.make`` serves as the
+env factory of worker processes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from pettingzoo import ParallelEnv
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A ``pcc_envs`` ParallelEnv, optionally inside the safety filter.
+
+    Attributes:
+        model: ``"unicycle"`` or ``"quadrotor"``.
+        n_agents: robots per env.
+        scenario: ``"random"``, ``"swap"`` or ``"crossing"``.
+        options: further :class:`pcc_envs.config.EnvConfig` fields (e.g. ``max_steps``).
+        filter: wrap the env in :class:`safety_filter.wrappers.SafetyFilterWrapper`, which
+            replaces every agent's action by the certified one inside ``step``.
+        epsilon: the filter's collision-probability bound per neighbour.
+        method: the filter's constraint method (``safety_filter.constraints``).
+    """
+
+    model: str = "unicycle"
+    n_agents: int = 4
+    scenario: str = "random"
+    options: dict[str, Any] = field(default_factory=dict)
+    filter: bool = False
+    epsilon: float = 0.1
+    method: str = "pcc_bound"
+
+    def make(self) -> ParallelEnv:
+        """A fresh env (raises ``ValueError`` naming the field on a bad configuration)."""
+        import pcc_envs
+
+        env = pcc_envs.parallel_env(model=self.model, n_agents=self.n_agents,
+                                    scenario=self.scenario, **self.options)
+        if self.filter:
+            from safety_filter.wrappers import SafetyFilterWrapper
+
+            env = SafetyFilterWrapper(env, epsilon=self.epsilon, method=self.method)
+        return env
+
+    def replace(self, **changes: Any) -> EnvSpec:
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> EnvSpec:
+        return cls(**values)

@@ -1,0 +1,170 @@
+"""``pcc train``: PPO with parameter sharing over the multi-robot env, optionally filtered.
+
+One shared policy acts for every robot of ``n_copies`` env copies through
+:class:`train.vec_env.ParallelVecEnv`; :class:`train.masked_ppo.MaskedPPO` ignores the padding
+of robots that are already done. With ``filter=True`` the safety filter sits *inside* the
+training env, so PPO's action is the nominal command and the robot executes the certified one:
+the policy learns through the filter.
+
+A run directory ``out`` receives:
+
+* ``model.zip`` — the final model (a plain SB3 PPO zip; what ``pcc evaluate --policy`` reads);
+* ``checkpoints/ppo_<timesteps>_steps.zip`` — every ``checkpoint_freq`` timesteps and on Ctrl-C;
+* ``tb/`` — TensorBoard logs (SB3's ``train/``, ``rollout/`` and our ``pcc/`` scalars);
+* ``history.json`` and ``learning_curve.png`` — one row per rollout (:class:`RolloutStats`);
+* ``training.json`` — the env spec, configuration, seed, timing and throughput of the run.
+
+Throughput is reported as ``env_steps_per_s`` (``ParallelEnv.step`` calls per wall-clock
+second, all copies summed) and ``agent_steps_per_s`` (robot transitions per second), both over
+the whole session including PPO updates.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from train.config import TrainConfig
+from train.env_spec import EnvSpec
+
+_CHECKPOINT = re.compile(r"ppo_(\d+)_steps\.zip$")
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """One ``pcc train`` invocation.
+
+    Attributes:
+        env: the training environment (filter included or not).
+        timesteps: total SB3 timesteps to reach (slot-steps, padding of finished robots
+            included; a resumed run continues up to this total).
+        seed: seeds the env copies (copy ``k``: ``seed + k * n_agents``), torch and numpy.
+        out: the run directory.
+        config: hyper-parameters.
+        resume: a checkpoint zip, or a run directory (its latest checkpoint), to continue from.
+        progress: show the progress bar.
+    """
+
+    env: EnvSpec
+    timesteps: int
+    seed: int
+    out: Path
+    config: TrainConfig
+    resume: Path | None = None
+    progress: bool = True
+
+
+def train(options: TrainOptions) -> dict[str, Any]:
+    """Train, write the run directory (see the module docstring) and return ``training.json``."""
+    import stable_baselines3
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from train.callbacks import ProgressBar, RolloutStats
+    from train.masked_ppo import MaskedPPO
+    from train.vec_env import ParallelVecEnv
+
+    config, out = options.config, Path(options.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.torch_threads)
+    spec = options.env.replace(options={**config.env, **options.env.options})
+    venv = ParallelVecEnv([spec.make] * config.n_copies, subprocess=config.subprocess,
+                          success_key="goal_reached")
+    checkpoint = find_checkpoint(options.resume) if options.resume is not None else None
+    try:
+        if checkpoint is None:
+            model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
+                              tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
+            history: list[dict[str, Any]] = []
+        else:
+            model = MaskedPPO.load(checkpoint, env=venv, device="cpu",
+                                   tensorboard_log=str(out / "tb"))
+            venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
+            history = [row for row in _read_history(out / "history.json")
+                       if row["timesteps"] <= model.num_timesteps]
+        start_timesteps = model.num_timesteps
+        stats = RolloutStats(out / "history.json", history)
+        callbacks = CallbackList([
+            CheckpointCallback(max(config.checkpoint_freq // venv.num_envs, 1),
+                               str(out / "checkpoints"), name_prefix="ppo"),
+            stats,
+            ProgressBar(options.timesteps, disable=not options.progress),
+        ])
+        start = time.perf_counter()
+        try:
+            model.learn(max(options.timesteps - start_timesteps, 0), callback=callbacks,
+                        tb_log_name="ppo", reset_num_timesteps=checkpoint is None)
+        except KeyboardInterrupt:
+            model.save(out / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip")
+            raise
+        wall = time.perf_counter() - start
+        model.save(out / "model.zip")
+    finally:
+        venv.close()
+    plot_learning_curve(stats.history, out / "learning_curve.png", spec)
+    last = next((row for row in reversed(stats.history) if row["goal_rate"] is not None), {})
+    summary = {
+        "env": spec.to_dict(),
+        "config": config.to_dict(),
+        "seed": options.seed,
+        "timesteps": model.num_timesteps,
+        "session_timesteps": model.num_timesteps - start_timesteps,
+        "resumed_from": str(checkpoint) if checkpoint else None,
+        "wall_time_s": wall,
+        "env_steps": venv.env_steps,
+        "agent_steps": venv.agent_steps,
+        "env_steps_per_s": venv.env_steps / wall,
+        "agent_steps_per_s": venv.agent_steps / wall,
+        "final_rollout": last,
+        "versions": {"stable_baselines3": stable_baselines3.__version__,
+                     "torch": torch.__version__},
+    }
+    (out / "training.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def find_checkpoint(path: Path) -> Path:
+    """``path`` if it is a zip, else the checkpoint with most timesteps in a run directory."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    found = sorted(((int(m.group(1)), p) for p in (path / "checkpoints").glob("ppo_*_steps.zip")
+                    if (m := _CHECKPOINT.search(p.name))), key=lambda item: item[0])
+    if not found:
+        raise FileNotFoundError(f"no checkpoint (checkpoints/ppo_<n>_steps.zip) under {path}")
+    return found[-1][1]
+
+
+def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec) -> None:
+    """Mean return and goal/collision (and intervention) rates against SB3 timesteps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_return, ax_rate) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    for ax, keys in ((ax_return, ("mean_return",)),
+                     (ax_rate, ("goal_rate", "collision_rate", "intervention_rate"))):
+        for key in keys:
+            points = [(row["timesteps"], row[key]) for row in history if row[key] is not None]
+            if points:
+                x, y = zip(*points, strict=True)
+                ax.plot(x, y, label=key.replace("_", " "))
+        ax.set_xlabel("timesteps (agent slots)")
+        ax.grid(alpha=0.3)
+    ax_return.set_ylabel("mean agent-episode return")
+    ax_rate.set_ylabel("fraction of agent episodes / steps")
+    ax_rate.set_ylim(-0.02, 1.02)
+    ax_rate.legend(loc="best")
+    title = f"PPO, {spec.n_agents} {spec.model}s, {spec.scenario}"
+    fig.suptitle(title + (f", filter eps={spec.epsilon} ({spec.method})" if spec.filter else ""))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _read_history(path: Path) -> list[dict[str, Any]]:
+    return json.loads(path.read_text()) if path.exists() else []
