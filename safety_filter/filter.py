@@ -1,0 +1,434 @@
+"""The safety filter: project a nominal command onto the chance-constrained safe set.
+
+``SafetyFilter.certify_action(belief, u_nominal, neighbours)`` solves, for one robot and one
+control step, the MPC of :mod:`safety_filter.mpc` with the filter cost
+``||u_0 - u_nominal||^2_W + (small) plan terms`` and, for every neighbour ``j`` and planned step
+``k = 1..N``, the constraint of the selected method, which guarantees
+
+    P(robot sphere and neighbour sphere overlap at step k) <= epsilon
+
+for the Gaussian beliefs used in the solve (robot: EKF covariance propagated along the previous
+plan; neighbour: its communicated plan or prediction). ``epsilon`` is a per-step, per-neighbour
+bound, not a bound over the whole horizon.
+
+Beliefs over the horizon ("last loop", as in the paper): the robot's covariance is propagated by
+the EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` with the Jacobians ``A_k`` of the previous
+solve's linearisation (the previous plan, shifted by one step), so covariances are numbers
+during a solve. The constraint coefficients of each (step, neighbour) pair come from
+:func:`safety_filter.constraints.constraint_coefficients` at the warm-start relative mean; each
+row is scaled by the inverse norm of its gradient there, so constraint values and slacks are
+approximately distances to the constraint boundary in metres.
+
+Fallback (never raised, never NaN): when the solver fails or the plan needs a slack above
+``slack_tolerance``, the filter applies, in this order,
+
+1. ``"shifted_plan"`` -- the previous plan shifted by one step (its last input repeated), if its
+   rollout from the current belief mean satisfies every chance constraint of this step;
+2. ``"brake"`` (unicycle, ``v = omega = 0``) or ``"hover"`` (quadrotor, thrust ``g``, zero body
+   rates) -- ``model.fallback_input``.
+
+Every call reports a :class:`SolveInfo`; the plan it reports (and that the wrappers publish to
+the other robots) is the one the robot follows.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pcc_envs.ekf import wrap_angle
+from pcc_envs.models import RobotModel
+from safety_filter.constraints import CONSTRAINT_METHODS, constraint_coefficients
+from safety_filter.mpc import (
+    SOLVERS,
+    ChanceConstrainedMPC,
+    CollisionParameters,
+    CostParameters,
+    MPCProblem,
+    filter_cost,
+    goal_cost,
+)
+
+DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
+FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "hover"}
+_ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
+_MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
+
+
+@dataclass(frozen=True)
+class SolveInfo:
+    """What one :meth:`SafetyFilter.certify_action` call did.
+
+    Attributes:
+        status: ``"ok"`` (the MPC plan is applied) or ``"fallback"``.
+        solver_status: the solver's own return status (HPIPM: ``0`` = success).
+        solve_time: wall time of the MPC solve, QP data and QP (s).
+        total_time: wall time of the whole call, covariances and coefficients included (s).
+        iterations: solver iterations (QP iterations for RTI; -1 if the solver does not say).
+        max_slack: largest slack or constraint violation of the MPC plan (m, see the module
+            docstring); 0 means every chance constraint holds at every planned step.
+        active_constraints: ``(neighbour name, step)`` of the collision rows at their boundary.
+        correction_norm: ``||a_safe - a_nominal||_2`` in action units (the env's ``[-1, 1]`` box).
+        plan_states: the plan the robot follows ``(N + 1, nx)``.
+        plan_means: its positions ``(N + 1, d)`` (m), for publication.
+        plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
+        fallback: whether a fallback action was applied.
+        fallback_reason: why (``"solver failed: ..."`` or ``"slack ..."``), else ``None``.
+        fallback_action: ``"shifted_plan"``, ``"brake"`` or ``"hover"``, else ``None``.
+    """
+
+    status: str
+    solver_status: str
+    solve_time: float
+    total_time: float
+    iterations: int
+    max_slack: float
+    active_constraints: tuple[tuple[str, int], ...]
+    correction_norm: float
+    plan_states: np.ndarray
+    plan_means: np.ndarray
+    plan_covs: np.ndarray
+    fallback: bool
+    fallback_reason: str | None
+    fallback_action: str | None
+
+
+class SafetyFilter:
+    """Chance-constrained MPC safety filter for one robot (keeps its previous plan).
+
+    Args:
+        model: the robot model (``pcc_envs.models``).
+        epsilon: maximum allowed probability, in ``(0, 1)``, that the robot and one neighbour
+            overlap at one planned step.
+        method: constraint method, one of ``safety_filter.constraints.CONSTRAINT_METHODS``.
+        horizon: planning steps ``N`` (default: unicycle 10, quadrotor 20, i.e. 1 s and 2 s at
+            ``dt = 0.1`` s).
+        solver: one of :data:`safety_filter.mpc.SOLVERS` (default ``"hpipm"``, RTI).
+        robot_radius: radius of the robot sphere (m).
+        process_cov: per-step process-noise covariance ``(nx, nx)`` of the EKF prediction over
+            the horizon (default: zero, i.e. the covariance is only transported).
+        max_neighbours: neighbour slots of the MPC (default: the number seen at the first call;
+            more neighbours later rebuild it once, cached).
+        margin: robustness margin (m): the MPC plans every collision row with this extra
+            clearance (softly), so that the next belief update, which moves the mean by a few
+            centimetres, rarely makes the problem infeasible. Only a violation of the chance
+            constraint itself (not of the margin) counts as slack.
+        slack_tolerance: largest slack (m) still counted as zero.
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        epsilon: float = 0.1,
+        method: str = "pcc_bound",
+        horizon: int | None = None,
+        solver: str = "hpipm",
+        robot_radius: float = 0.2,
+        process_cov: np.ndarray | None = None,
+        max_neighbours: int | None = None,
+        margin: float = 0.03,
+        slack_tolerance: float = 1e-5,
+    ):
+        if not (isinstance(epsilon, (int, float, np.floating)) and 0.0 < epsilon < 1.0):
+            raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
+        if method not in CONSTRAINT_METHODS:
+            raise ValueError(
+                f"unknown method {method!r}; valid methods: {', '.join(CONSTRAINT_METHODS)}"
+            )
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
+        if not robot_radius > 0:
+            raise ValueError(f"robot_radius must be > 0 m, got {robot_radius}")
+        if not (margin >= 0 and slack_tolerance >= 0):
+            raise ValueError(
+                f"margin and slack_tolerance must be >= 0 m, got {margin}, {slack_tolerance}"
+            )
+        nx = model.state_dim
+        if process_cov is None:
+            process_cov = np.zeros((nx, nx))
+        process_cov = np.asarray(process_cov, dtype=float)
+        if process_cov.shape != (nx, nx) or not np.all(np.isfinite(process_cov)):
+            raise ValueError(f"process_cov must be a finite ({nx}, {nx}) matrix")
+        self.model = model
+        self.epsilon = float(epsilon)
+        self.method = method
+        self.horizon = DEFAULT_HORIZONS[model.name] if horizon is None else int(horizon)
+        self.solver = solver
+        self.robot_radius = float(robot_radius)
+        self.process_cov = process_cov
+        self.margin = float(margin)
+        self.slack_tolerance = float(slack_tolerance)
+        self._mpc: ChanceConstrainedMPC | None = None
+        if max_neighbours is not None:
+            self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, solver)
+        self.last_problem: MPCProblem | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous plan (call at every episode start)."""
+        self._plan_states: np.ndarray | None = None
+        self._plan_inputs: np.ndarray | None = None
+        self._jacobians: np.ndarray | None = None
+        self.last_problem = None
+
+    def certify_action(
+        self, belief: Any, u_nominal: np.ndarray, neighbours: Sequence[Any]
+    ) -> tuple[np.ndarray, SolveInfo]:
+        """The safe input closest to ``u_nominal`` and what the filter did.
+
+        Args:
+            belief: the robot's belief, with ``mean (nx,)`` and ``cov (nx, nx)``.
+            u_nominal: nominal physical input ``(nu,)`` (inside or outside the bounds).
+            neighbours: ``pcc_envs`` ``Neighbour`` predictions (``name``, ``radius``,
+                ``means (>= N+1, d)``, ``covs (>= N+1, d, d)``), e.g. from
+                ``env.neighbour_predictions(agent, horizon)``.
+
+        Returns:
+            ``u_safe`` ``(nu,)`` within the input bounds, and a :class:`SolveInfo`.
+
+        Raises:
+            ValueError: on malformed inputs (shapes, NaN), never because of the solver.
+        """
+        u_nominal = np.asarray(u_nominal, dtype=float)
+        if u_nominal.shape != (self.model.input_dim,) or not np.all(np.isfinite(u_nominal)):
+            raise ValueError(
+                f"u_nominal must be a finite array of shape ({self.model.input_dim},), "
+                f"got {u_nominal!r}"
+            )
+        cost = filter_cost(self.model, self.horizon, u_nominal)
+        return self._step(belief, neighbours, cost, u_nominal, u_nominal)
+
+    def plan_to_goal(
+        self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any]
+    ) -> tuple[np.ndarray, SolveInfo]:
+        """MPC-only mode (the paper's set-up): the same MPC tracking ``goal (d,)`` (m) itself.
+
+        Same arguments, constraints, fallback and report as :meth:`certify_action`
+        (``correction_norm`` is 0: there is no nominal command).
+        """
+        goal = np.asarray(goal, dtype=float)
+        if goal.shape != (self.model.position_dim,) or not np.all(np.isfinite(goal)):
+            raise ValueError(
+                f"goal must be a finite array of shape ({self.model.position_dim},), got {goal!r}"
+            )
+        cost = goal_cost(self.model, self.horizon, goal)
+        return self._step(belief, neighbours, cost, self.model.fallback_input, None)
+
+    # ------------------------------------------------------------------ internals
+    def _step(
+        self,
+        belief: Any,
+        neighbours: Sequence[Any],
+        cost: CostParameters,
+        cold_input: np.ndarray,
+        u_nominal: np.ndarray | None,
+    ) -> tuple[np.ndarray, SolveInfo]:
+        start = time.perf_counter()
+        mean, cov = self._checked_belief(belief)
+        names, radii, means, covs = self._checked_neighbours(neighbours)
+        mpc = self._mpc_for(len(names))
+        guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
+        robot_covs = self._propagate(cov, jacobians)
+        collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc)
+        problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
+        self.last_problem = problem
+        solution = mpc.solve(problem)
+
+        d = self.model.position_dim
+        values = collision.values(solution.states[1:, :d]) + self.margin  # (N, M), g itself
+        max_slack = float(max(solution.slacks.max() - self.margin, -values.min(), 0.0))
+        reason = None
+        if not solution.success:
+            reason = f"solver failed: {solution.status}"
+        elif max_slack > self.slack_tolerance:
+            reason = f"slack {max_slack:.3g} m"
+        if reason is None:
+            states, inputs, action = solution.states, solution.inputs, None
+            self._jacobians = solution.jacobians
+        else:
+            states, inputs, action = self._fallback(mean, collision)
+            self._jacobians = None
+        self._plan_states, self._plan_inputs = states, inputs
+
+        n_active = len(names)
+        active = (values[:, :n_active] <= _ACTIVE_TOLERANCE) | (
+            solution.multipliers[:, :n_active] > 1e-6
+        )
+        steps, slots = np.nonzero(active)
+        u_safe = inputs[0].copy()
+        correction = 0.0
+        if u_nominal is not None:
+            span = self.model.u_high - self.model.u_low
+            correction = float(np.linalg.norm(2.0 * (u_safe - u_nominal) / span))
+        info = SolveInfo(
+            status="ok" if reason is None else "fallback",
+            solver_status=solution.status,
+            solve_time=solution.solve_time,
+            total_time=time.perf_counter() - start,
+            iterations=solution.iterations,
+            max_slack=max_slack,
+            active_constraints=tuple(
+                (names[j], int(k) + 1) for k, j in zip(steps, slots, strict=True)
+            ),
+            correction_norm=correction,
+            plan_states=states,
+            plan_means=states[:, :d].copy(),
+            plan_covs=robot_covs[:, :d, :d].copy(),
+            fallback=reason is not None,
+            fallback_reason=reason,
+            fallback_action=action,
+        )
+        return u_safe, info
+
+    def _mpc_for(self, n_neighbours: int) -> ChanceConstrainedMPC:
+        if self._mpc is None or self._mpc.max_neighbours < n_neighbours:
+            self._mpc = ChanceConstrainedMPC(
+                self.model, self.horizon, max(n_neighbours, 1), self.solver
+            )
+        return self._mpc
+
+    def _warm_start(
+        self, mean: np.ndarray, cold_input: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Shifted previous plan (``x_0`` = belief mean) and the Jacobians along it.
+
+        Without a previous plan: the rollout of ``cold_input`` from the mean.
+        """
+        model = self.model
+        if self._plan_states is None:
+            inputs = np.tile(model.clip_input(cold_input), (self.horizon, 1))
+            states = self._rollout(mean, inputs)
+            return states, inputs, model.jacobians_batch(states[:-1], inputs)[0]
+        prev_states, prev_inputs = self._plan_states, self._plan_inputs
+        last = model.step(prev_states[-1], prev_inputs[-1])
+        states = np.vstack([prev_states[1:], last[None]])
+        inputs = np.vstack([prev_inputs[1:], prev_inputs[-1:]])
+        if model.angle_indices:  # keep the plan's angles continuous with the wrapped belief
+            idx = list(model.angle_indices)
+            delta = mean[idx] - states[0, idx]
+            states[:, idx] += delta - wrap_angle(delta)
+        states[0] = mean
+        if self._jacobians is None:
+            jacobians = model.jacobians_batch(states[:-1], inputs)[0]
+        else:
+            jacobians = np.concatenate([self._jacobians[1:], self._jacobians[-1:]])
+        return states, inputs, jacobians
+
+    def _rollout(self, mean: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        states = [mean]
+        for u in inputs:
+            states.append(self.model.step(states[-1], u))
+        return np.array(states)
+
+    def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
+        """EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` over the horizon: ``(N + 1, nx, nx)``."""
+        covs = np.empty((self.horizon + 1,) + cov.shape)
+        covs[0] = cov
+        for k, a in enumerate(jacobians):
+            nxt = a @ covs[k] @ a.T + self.process_cov
+            covs[k + 1] = 0.5 * (nxt + nxt.T)
+        return covs
+
+    def _collision(
+        self,
+        guess_states: np.ndarray,
+        robot_covs: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+        mpc: ChanceConstrainedMPC,
+    ) -> CollisionParameters:
+        """Scaled coefficients ``(N, M_slots, ...)`` of ``g - margin``; unused slots give 1."""
+        n, d, m = self.horizon, self.model.position_dim, mpc.max_neighbours
+        k = len(radii)
+        centres = np.zeros((n, m, d))
+        quadratic = np.zeros((n, m, d, d))
+        linear = np.zeros((n, m, d))
+        offset = np.full((n, m), -1.0)
+        if k:
+            centres[:, :k] = np.swapaxes(means[:, 1 : n + 1], 0, 1)  # (N, k, d)
+            d_ref = guess_states[1:, None, :d] - centres[:, :k]
+            cov_robot = np.broadcast_to(robot_covs[1:, None, :d, :d], (n, k, d, d))
+            cov_obstacle = np.swapaxes(covs[:, 1 : n + 1], 0, 1)
+            coefficients = constraint_coefficients(
+                self.method,
+                d_ref,
+                cov_robot,
+                cov_obstacle,
+                self.robot_radius,
+                np.broadcast_to(radii, (n, k)),
+                self.epsilon,
+            )
+            q, c, b = coefficients.quadratic, coefficients.linear, coefficients.offset
+            gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
+            scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
+            quadratic[:, :k] = q * scale[..., None, None]
+            linear[:, :k] = c * scale[..., None]
+            offset[:, :k] = b * scale + self.margin
+        return CollisionParameters(centres, quadratic, linear, offset)
+
+    def _fallback(
+        self, mean: np.ndarray, collision: CollisionParameters
+    ) -> tuple[np.ndarray, np.ndarray, str]:
+        """The shifted previous plan if its rollout is safe, else brake / hover."""
+        d = self.model.position_dim
+        if self._plan_inputs is not None:
+            inputs = np.vstack([self._plan_inputs[1:], self._plan_inputs[-1:]])
+            states = self._rollout(mean, inputs)
+            if collision.values(states[1:, :d]).min() + self.margin >= 0.0:
+                return states, inputs, "shifted_plan"
+        inputs = np.tile(self.model.fallback_input, (self.horizon, 1))
+        return self._rollout(mean, inputs), inputs, FALLBACK_ACTIONS[self.model.name]
+
+    def _checked_belief(self, belief: Any) -> tuple[np.ndarray, np.ndarray]:
+        nx = self.model.state_dim
+        try:
+            mean = np.asarray(belief.mean, dtype=float)
+            cov = np.asarray(belief.cov, dtype=float)
+        except (AttributeError, TypeError, ValueError) as error:
+            raise ValueError(f"belief must have numeric .mean and .cov: {error}") from None
+        if mean.shape != (nx,) or cov.shape != (nx, nx):
+            raise ValueError(
+                f"belief must have mean ({nx},) and cov ({nx}, {nx}); "
+                f"got {mean.shape} and {cov.shape}"
+            )
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+            raise ValueError("belief mean and cov must be finite (no NaN/inf)")
+        return mean, cov
+
+    def _checked_neighbours(
+        self, neighbours: Sequence[Any]
+    ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """Names, radii ``(k,)``, means ``(k, N+1, d)`` and covariances ``(k, N+1, d, d)``."""
+        n, d = self.horizon, self.model.position_dim
+        names, radii, means, covs = [], [], [], []
+        for i, neighbour in enumerate(neighbours):
+            try:
+                name, radius = str(neighbour.name), float(neighbour.radius)
+                mu = np.asarray(neighbour.means, dtype=float)
+                sigma = np.asarray(neighbour.covs, dtype=float)
+            except (AttributeError, TypeError, ValueError) as error:
+                raise ValueError(
+                    f"neighbour {i} must have name, radius, means and covs: {error}"
+                ) from None
+            if mu.ndim != 2 or mu.shape[0] < n + 1 or mu.shape[1] != d:
+                raise ValueError(
+                    f"neighbour {name}: means must be (>= {n + 1}, {d}), got {mu.shape}"
+                )
+            if sigma.shape != (mu.shape[0], d, d):
+                raise ValueError(
+                    f"neighbour {name}: covs must be ({mu.shape[0]}, {d}, {d}), got {sigma.shape}"
+                )
+            if not (radius > 0 and np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma))):
+                raise ValueError(f"neighbour {name}: radius must be > 0 and means/covs finite")
+            names.append(name)
+            radii.append(radius)
+            means.append(mu[: n + 1])
+            covs.append(sigma[: n + 1])
+        if not names:
+            return names, np.zeros(0), np.zeros((0, n + 1, d)), np.zeros((0, n + 1, d, d))
+        return names, np.array(radii), np.stack(means), np.stack(covs)

@@ -1,0 +1,473 @@
+"""The chance-constrained MPC: one CasADi problem per (model, horizon, neighbour slots, solver).
+
+Optimisation (one robot, one control step; ``N`` steps of ``dt`` seconds, multiple shooting)::
+
+    min   sum_{k<N}  (u_k - ur_k)^T diag(wu_k) (u_k - ur_k)
+        + sum_{k=1..N} (x_k - xr_k)^T diag(wx_k) (x_k - xr_k)
+        + sum_{k=1..N} rho_1 s_k + rho_2 s_k^2
+    s.t.  x_0 = x_init,   x_{k+1} = f(x_k, u_k),   u_low <= u_k <= u_high,   s_k >= 0,
+          g_kj(p_k - m_kj) + s_k >= 0          for every neighbour slot j and step k = 1..N,
+
+with ``p_k = x_k[:d]`` the robot position, ``m_kj`` the neighbour's predicted mean and
+``g(d) = d^T Q d + c^T d - b`` the chance constraint of :mod:`safety_filter.constraints`, whose
+coefficients ``Q, c, b`` are numbers during a solve (covariances from the last loop). Every
+quantity that changes between solves is a parameter, so the problem is built once; the two
+uses differ only in parameter values (:func:`filter_cost`: ``ur_0 = u_nominal``;
+:func:`goal_cost`: ``xr_k = goal``). Unused neighbour slots get ``Q = 0, c = 0, b = -1``
+(``g = 1``). The collision rows of one step share one slack ``s_k`` (exact L1 penalty
+``rho_1`` plus a small ``rho_2`` for strict convexity); the slacks are extra stage controls so
+the problem keeps its optimal-control stage structure, ``w = [x_0, u_0, x_1, (u_1, s_1), ...,
+x_N, s_N]``. The cost has no cross-stage terms for the same reason (HPIPM needs a
+stage-wise cost): the plan is regularised towards the reference input instead of by
+input differences.
+
+Solvers (``solver=``):
+
+* ``"hpipm"`` (default) and ``"piqp"`` -- real-time iteration (RTI): one Gauss-Newton SQP step
+  per control step from the warm start (the previous plan shifted by one step). The cost is
+  quadratic, so its Hessian is exact; dynamics and collision rows are linearised at the warm
+  start. ``g`` is convex in ``d`` for every method (``Q`` positive semi-definite), so the
+  linearised collision row under-estimates ``g``: a QP solution with zero slack satisfies the
+  true chance constraint at every planned position.
+* ``"ipopt"`` -- the same nonlinear program solved to convergence by IPOPT (exact Hessian,
+  warm-started, default options otherwise); the baseline of ``pcc bench mpc``.
+
+Measured choice (``pcc bench mpc``, see ``docs/safety_filter.md`` for the figures): RTI with
+HPIPM is the default.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cache
+
+import casadi as ca
+import numpy as np
+
+from pcc_envs.models import RobotModel
+from safety_filter.constraints import casadi_constraint
+
+SOLVERS = ("hpipm", "piqp", "ipopt")
+RTI_SOLVERS = ("hpipm", "piqp")
+
+_QP_OPTIONS = {
+    # HPIPM replaces infinite bounds by `inf`; its default 1e8 makes every QP run to iter_max.
+    "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50}},
+    "piqp": {"piqp": {}},
+}
+_IPOPT_OPTIONS = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False}
+
+
+@dataclass(frozen=True)
+class CostParameters:
+    """Quadratic tracking cost of one solve (arrays per stage, physical units).
+
+    Attributes:
+        u_ref: reference inputs ``(N, nu)``; u_weight: their diagonal weights ``(N, nu)``.
+        x_ref: reference states of steps ``1..N``, ``(N, nx)``; x_weight: weights ``(N, nx)``.
+    """
+
+    u_ref: np.ndarray
+    u_weight: np.ndarray
+    x_ref: np.ndarray
+    x_weight: np.ndarray
+
+
+@dataclass(frozen=True)
+class CollisionParameters:
+    """Chance-constraint coefficients of every (step ``1..N``, neighbour slot) pair.
+
+    ``g_kj(d) = d^T quadratic[k, j] d + linear[k, j]^T d - offset[k, j] >= 0`` on
+    ``d = p_k - centres[k, j]``. Shapes ``(N, M, d)``, ``(N, M, d, d)``, ``(N, M, d)``, ``(N, M)``.
+    """
+
+    centres: np.ndarray
+    quadratic: np.ndarray
+    linear: np.ndarray
+    offset: np.ndarray
+
+    def values(self, positions: np.ndarray) -> np.ndarray:
+        """``g`` at robot positions ``(N, d)`` of steps ``1..N``: ``(N, M)``."""
+        rel = positions[:, None, :] - self.centres
+        return (
+            np.einsum("kja,kjab,kjb->kj", rel, self.quadratic, rel)
+            + np.einsum("kja,kja->kj", self.linear, rel)
+            - self.offset
+        )
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """Everything one solve needs: initial state ``(nx,)``, warm start ``guess_states (N+1, nx)``
+    and ``guess_inputs (N, nu)``, cost and collision parameters."""
+
+    x_init: np.ndarray
+    guess_states: np.ndarray
+    guess_inputs: np.ndarray
+    cost: CostParameters
+    collision: CollisionParameters
+
+
+@dataclass(frozen=True)
+class MPCSolution:
+    """Result of one solve.
+
+    Attributes:
+        states: planned states ``(N + 1, nx)`` (``states[0] = x_init``).
+        inputs: planned inputs ``(N, nu)``.
+        slacks: collision slack of steps ``1..N`` ``(N,)`` (constraint units, >= 0).
+        multipliers: multipliers of the collision rows ``(N, M)`` (>= 0; > 0 = active).
+        success: the solver reported success and returned finite numbers.
+        status: the solver's return status.
+        iterations: solver iterations (QP iterations for RTI, IPOPT iterations otherwise).
+        solve_time: wall time of :meth:`ChanceConstrainedMPC.solve` (s).
+        jacobians: ``A_k = df/dx (x_k, u_k)`` ``(N, nx, nx)`` at the linearisation point (RTI:
+            the warm start; IPOPT: the solution), for the next solve's covariance propagation.
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    slacks: np.ndarray
+    multipliers: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    jacobians: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Index arrays of the decision vector ``w`` and the constraint vector."""
+
+    states: np.ndarray  # (N + 1, nx) indices into w
+    inputs: np.ndarray  # (N, nu)
+    slacks: np.ndarray  # (N,)
+    collision_rows: np.ndarray  # (N, M) indices into the constraint vector
+    n_w: int
+    n_g: int
+
+
+def filter_cost(
+    model: RobotModel,
+    horizon: int,
+    u_nominal: np.ndarray,
+    plan_weight: float = 0.05,
+) -> CostParameters:
+    """Safety-filter cost: ``||u_0 - u_nominal||^2_W + plan_weight sum_k ||u_k - u_nominal||^2_W``.
+
+    ``W = diag(4 / (u_high - u_low)^2)`` measures inputs in action units (the env's ``[-1, 1]``
+    box), so the first input is projected onto the safe set in that metric while the rest of
+    the plan stays near the nominal command.
+    """
+    weight = _input_weight(model)
+    u_weight = np.tile(plan_weight * weight, (horizon, 1))
+    u_weight[0] = weight
+    return CostParameters(
+        u_ref=np.tile(np.asarray(u_nominal, dtype=float), (horizon, 1)),
+        u_weight=u_weight,
+        x_ref=np.zeros((horizon, model.state_dim)),
+        x_weight=np.zeros((horizon, model.state_dim)),
+    )
+
+
+def goal_cost(
+    model: RobotModel,
+    horizon: int,
+    goal: np.ndarray,
+    position_weight: float = 1.0,
+    terminal_factor: float = 5.0,
+    input_weight: float = 0.02,
+) -> CostParameters:
+    """Goal-tracking cost (the paper's MPC): positions towards ``goal`` (m), inputs towards
+    ``model.fallback_input`` (brake / hover), terminal stage ``terminal_factor`` times heavier.
+
+    The quadrotor also tracks a level attitude ``q = (1, 0, 0, 0)`` and zero velocity with small
+    weights so the plan settles at the goal instead of swinging through it.
+    """
+    d = model.position_dim
+    x_ref = np.zeros(model.state_dim)
+    x_ref[:d] = goal
+    x_weight = np.zeros(model.state_dim)
+    x_weight[:d] = position_weight
+    if model.name == "quadrotor":
+        x_ref[3] = 1.0
+        x_weight[3:7] = 0.5 * position_weight
+        x_weight[7:10] = 0.2 * position_weight
+    x_weights = np.tile(x_weight, (horizon, 1))
+    x_weights[-1] *= terminal_factor
+    return CostParameters(
+        u_ref=np.tile(model.fallback_input, (horizon, 1)),
+        u_weight=np.tile(input_weight * _input_weight(model), (horizon, 1)),
+        x_ref=np.tile(x_ref, (horizon, 1)),
+        x_weight=x_weights,
+    )
+
+
+def _input_weight(model: RobotModel) -> np.ndarray:
+    return 4.0 / (model.u_high - model.u_low) ** 2
+
+
+class ChanceConstrainedMPC:
+    """The chance-constrained MPC of the module docstring for one model and size.
+
+    Args:
+        model: robot model (the same CasADi ``f`` the simulator uses).
+        horizon: number of steps ``N``.
+        max_neighbours: neighbour slots ``M`` (unused slots are switched off by parameters).
+        solver: one of :data:`SOLVERS`.
+        slack_weights: ``(rho_1, rho_2)`` of the slack penalty ``rho_1 s + rho_2 s^2``.
+
+    The CasADi functions are built once per ``(model, horizon, max_neighbours, solver)`` and
+    shared by every instance.
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        horizon: int,
+        max_neighbours: int,
+        solver: str = "hpipm",
+        slack_weights: tuple[float, float] = (1e3, 1e1),
+    ):
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon}")
+        if int(max_neighbours) != max_neighbours or max_neighbours < 1:
+            raise ValueError(f"max_neighbours must be a positive integer, got {max_neighbours}")
+        if not (slack_weights[0] > 0 and slack_weights[1] > 0):
+            raise ValueError(f"slack_weights must be positive, got {slack_weights}")
+        self.model = model
+        self.horizon = int(horizon)
+        self.max_neighbours = int(max_neighbours)
+        self.solver = solver
+        self.slack_weights = (float(slack_weights[0]), float(slack_weights[1]))
+        self._problem = _build(model, self.horizon, self.max_neighbours, solver)
+        layout = self._problem.layout
+        self._lbx = np.full(layout.n_w, -np.inf)
+        self._ubx = np.full(layout.n_w, np.inf)
+        self._lbx[layout.inputs] = model.u_low
+        self._ubx[layout.inputs] = model.u_high
+        self._lbx[layout.slacks] = 0.0
+
+    def solve(self, problem: MPCProblem) -> MPCSolution:
+        """Solve ``problem`` once from its warm start.
+
+        RTI solvers linearise at the warm start and solve one QP; IPOPT iterates to
+        convergence. Solver exceptions and non-finite results are reported as
+        ``success=False`` (the warm start is returned), never raised.
+        """
+        start = time.perf_counter()
+        layout = self._problem.layout
+        x_init, cost, collision = problem.x_init, problem.cost, problem.collision
+        params = np.concatenate(
+            [
+                x_init,
+                cost.u_ref.ravel(),
+                cost.u_weight.ravel(),
+                cost.x_ref.ravel(),
+                cost.x_weight.ravel(),
+                self.slack_weights,
+                collision.centres.ravel(),
+                collision.quadratic.ravel(),
+                collision.linear.ravel(),
+                collision.offset.ravel(),
+            ]
+        )
+        w0 = np.zeros(layout.n_w)
+        w0[layout.states] = problem.guess_states
+        w0[layout.inputs] = problem.guess_inputs
+        guess_positions = problem.guess_states[1:, : self.model.position_dim]
+        w0[layout.slacks] = np.maximum(0.0, -collision.values(guess_positions).min(axis=1))
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx[layout.states[0]] = ubx[layout.states[0]] = x_init
+        try:
+            w, lam_g, jac, success, status, iterations = self._problem.run(w0, params, lbx, ubx)
+        except RuntimeError as error:  # a solver crash is reported, never raised
+            w, lam_g, jac = w0, np.zeros(layout.n_g), None
+            success, status, iterations = False, f"exception: {error}", 0
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(lam_g))):
+            w, lam_g, jac = w0, np.zeros(layout.n_g), None
+            success, status = False, f"non-finite solution ({status})"
+        if jac is None:
+            jac = self._problem.jacobians(w0)
+        return MPCSolution(
+            states=w[layout.states],
+            inputs=np.clip(w[layout.inputs], self.model.u_low, self.model.u_high),
+            slacks=np.maximum(w[layout.slacks], 0.0),
+            multipliers=np.maximum(-lam_g[layout.collision_rows], 0.0),
+            success=bool(success),
+            status=status,
+            iterations=int(iterations),
+            solve_time=time.perf_counter() - start,
+            jacobians=jac,
+        )
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Built CasADi functions of one problem size.
+
+    ``rti(w_bar, p, lbx, ubx) -> (w, lam_a, A)`` linearises at ``w_bar`` and solves the QP in
+    one CasADi call (no Python round trip of the QP matrices); ``nlp`` is the IPOPT solver;
+    ``dynamics_jacobian(w) -> A`` gives the blocks ``A_k`` stacked as ``(nx, N * nx)``.
+    """
+
+    layout: _Layout
+    rti: ca.Function | None
+    nlp: ca.Function | None
+    dynamics_jacobian: ca.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+    def run(
+        self, w0: np.ndarray, params: np.ndarray, lbx: np.ndarray, ubx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, bool, str, int]:
+        """Solve; returns ``w, lam_g, A (or None), success, status, iterations``."""
+        if self.rti is not None:
+            w, lam_g, jac = self.rti(w0, params, lbx, ubx)
+            stats = self.rti.stats()  # the embedded QP solver's statistics
+            jac = self._blocks(jac)
+        else:
+            sol = self.nlp(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+            w, lam_g, jac = sol["x"], sol["lam_g"], None
+            stats = self.nlp.stats()
+        status = str(stats.get("return_status", ""))
+        return (
+            np.asarray(w).ravel(),
+            np.asarray(lam_g).ravel(),
+            jac,
+            bool(stats.get("success", False)),
+            status,
+            int(stats.get("iter_count", -1)),
+        )
+
+    def jacobians(self, w: np.ndarray) -> np.ndarray:
+        """``A_k`` ``(N, nx, nx)`` at the states and inputs of ``w``."""
+        return self._blocks(self.dynamics_jacobian(w))
+
+    def _blocks(self, stacked: ca.DM) -> np.ndarray:
+        nx = self.layout.states.shape[1]
+        return np.asarray(stacked).reshape(nx, -1, nx).transpose(1, 0, 2)
+
+
+@cache
+def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) -> _Problem:
+    """Build the NLP of the module docstring (SX, stage-ordered) and its solver."""
+    nx, nu, d = model.state_dim, model.input_dim, model.position_dim
+    n, m = horizon, max_neighbours
+
+    # parameters, in the packing order of ChanceConstrainedMPC.solve (C order, row-major)
+    sizes = {
+        "x_init": nx,
+        "u_ref": n * nu,
+        "u_weight": n * nu,
+        "x_ref": n * nx,
+        "x_weight": n * nx,
+        "slack_weights": 2,
+        "centres": n * m * d,
+        "quadratic": n * m * d * d,
+        "linear": n * m * d,
+        "offset": n * m,
+    }
+    p = ca.SX.sym("p", sum(sizes.values()))
+    part, start = {}, 0
+    for name, size in sizes.items():
+        part[name] = p[start : start + size]
+        start += size
+
+    def column(name: str, rows: int, index: int) -> ca.SX:
+        # row `index` of a C-ordered (.., rows) block = column `index` of a column-major reshape
+        return ca.reshape(part[name], rows, -1)[:, index]
+
+    xs = [ca.SX.sym(f"x_{k}", nx) for k in range(n + 1)]
+    us = [ca.SX.sym(f"u_{k}", nu) for k in range(n)]
+    ss = [ca.SX.sym(f"s_{k + 1}") for k in range(n)]  # ss[k] is the slack of step k + 1
+
+    w_parts, g_parts = [], []
+    state_idx, input_idx, slack_idx, row_idx = [], [], [], []
+    n_w = n_g = 0
+    cost = 0
+    rho_1, rho_2 = part["slack_weights"][0], part["slack_weights"][1]
+    for k in range(n + 1):
+        state_idx.append(np.arange(n_w, n_w + nx))
+        w_parts.append(xs[k])
+        n_w += nx
+        if k > 0:
+            dx = xs[k] - column("x_ref", nx, k - 1)
+            cost += ca.dot(column("x_weight", nx, k - 1) * dx, dx)
+        if k == n:
+            break
+        # stage controls (u_k, s_{k+1}); rows of stage k in HPIPM order: the gap x_{k+1} =
+        # f(x_k, u_k), then the collision rows of step k + 1 written through f(x_k, u_k) so
+        # that they involve stage-k variables only
+        input_idx.append(np.arange(n_w, n_w + nu))
+        slack_idx.append(n_w + nu)
+        w_parts += [us[k], ss[k]]
+        n_w += nu + 1
+        du = us[k] - column("u_ref", nu, k)
+        cost += ca.dot(column("u_weight", nu, k) * du, du) + rho_1 * ss[k] + rho_2 * ss[k] ** 2
+        x_next = model.f(xs[k], us[k])
+        g_parts.append(x_next - xs[k + 1])
+        n_g += nx
+        rows = []
+        for j in range(m):
+            pair = k * m + j
+            rel = x_next[:d] - part["centres"][pair * d : (pair + 1) * d]
+            quad = ca.reshape(part["quadratic"][pair * d * d : (pair + 1) * d * d], d, d).T
+            lin = part["linear"][pair * d : (pair + 1) * d]
+            rows.append(casadi_constraint(rel, quad, lin, part["offset"][pair]) + ss[k])
+        row_idx.append(np.arange(n_g, n_g + m))
+        g_parts.append(ca.vertcat(*rows))
+        n_g += m
+
+    w = ca.vertcat(*w_parts)
+    g = ca.vertcat(*g_parts)
+    layout = _Layout(
+        states=np.array(state_idx),
+        inputs=np.array(input_idx),
+        slacks=np.array(slack_idx),
+        collision_rows=np.array(row_idx),
+        n_w=n_w,
+        n_g=n_g,
+    )
+    lbg = np.zeros(n_g)
+    ubg = np.zeros(n_g)
+    ubg[layout.collision_rows] = np.inf
+    jac = ca.jacobian(g, w)
+    gap_rows = np.concatenate([np.arange(r[0] - nx, r[0]) for r in layout.collision_rows])
+    # A_k = d gap_k / d x_k, stacked side by side: (nx, N * nx)
+    blocks = ca.horzcat(*[jac[gap_rows[k * nx : (k + 1) * nx], state_idx[k]] for k in range(n)])
+    dynamics_jacobian = ca.Function("pcc_mpc_dynamics_jacobian", [w], [blocks])
+
+    if solver == "ipopt":
+        nlp = ca.nlpsol(
+            "pcc_mpc_ipopt", "ipopt", {"x": w, "p": p, "f": cost, "g": g}, _IPOPT_OPTIONS
+        )
+        return _Problem(layout, None, nlp, dynamics_jacobian, lbg, ubg)
+
+    # RTI: a QP in w itself (not in a step), dynamics and collision rows linearised at w_bar
+    w_bar = ca.SX.sym("w_bar", n_w)
+    hess, grad = ca.hessian(cost, w)  # constant in w: the cost is quadratic
+    a = ca.substitute(jac, w, w_bar)
+    shift = ca.mtimes(a, w_bar) - ca.substitute(g, w, w_bar)
+    q = ca.substitute(grad - ca.mtimes(hess, w), w, ca.DM.zeros(n_w))
+    qp_data = ca.Function(
+        "pcc_mpc_qp_data",
+        [w_bar, p],
+        [hess, q, a, lbg + shift, ubg + shift, ca.substitute(blocks, w, w_bar)],
+    )
+    options = {**_QP_OPTIONS[solver], "error_on_fail": False}
+    if solver == "hpipm":
+        options.update(N=n, nx=[nx] * (n + 1), nu=[nu + 1] * n + [0], ng=[m] * n + [0])
+    qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
+    w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
+    lbx_in, ubx_in = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)
+    h_, q_, a_, lba_, uba_, blocks_ = qp_data(w_in, p_in)
+    sol = qp(h=h_, g=q_, a=a_, lba=lba_, uba=uba_, lbx=lbx_in, ubx=ubx_in, x0=w_in)
+    rti = ca.Function(
+        "pcc_mpc_rti", [w_in, p_in, lbx_in, ubx_in], [sol["x"], sol["lam_a"], blocks_]
+    )
+    return _Problem(layout, rti, None, dynamics_jacobian, lbg, ubg)
