@@ -44,32 +44,32 @@ class ExtendedKalmanFilter:
         )
         self._h = np.zeros((model.measurement_dim, model.state_dim))
         self._h[np.arange(model.measurement_dim), list(model.measurement_indices)] = 1.0
+        self._measured = np.array(model.measurement_indices)
+        self._eye = np.eye(model.state_dim)
         self._angle_rows = [model.measurement_indices.index(i) for i in model.angle_indices]
+        self._angles = list(model.angle_indices)
 
     def predict(
         self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Propagate beliefs one step: ``mean+ = f(mean, u)``, ``cov+ = A cov A^T + Q``."""
-        a, _ = self.model.jacobians_batch(mean, u)
-        mean_next = self.model.step_batch(mean, u)
-        cov_next = a @ cov @ np.swapaxes(a, -1, -2) + self.process_cov
+        mean_next, a, _ = self.model.linearise_batch(mean, u)
+        cov_next = a @ cov @ a.transpose(0, 2, 1) + self.process_cov
         return mean_next, _symmetrise(cov_next)
 
     def update(
         self, mean: np.ndarray, cov: np.ndarray, z: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Fuse pose measurements ``z`` ``(n, nz)`` (Joseph-form covariance update)."""
-        h = self._h
-        innovation = z - mean @ h.T
+        measured, noise = self._measured, self.measurement_cov
+        innovation = z - mean[:, measured]
         if self._angle_rows:
             innovation[:, self._angle_rows] = wrap_angle(innovation[:, self._angle_rows])
-        s = h @ cov @ h.T + self.measurement_cov
-        gain = np.swapaxes(np.linalg.solve(s, h @ np.swapaxes(cov, -1, -2)), -1, -2)
-        mean_next = mean + np.einsum("nij,nj->ni", gain, innovation)
-        i_kh = np.eye(self.model.state_dim) - gain @ h
-        cov_next = i_kh @ cov @ np.swapaxes(
-            i_kh, -1, -2
-        ) + gain @ self.measurement_cov @ np.swapaxes(gain, -1, -2)
+        cov_h = cov[:, :, measured]  # P H^T, H selects the measured components
+        gain = cov_h @ np.linalg.inv(cov_h[:, measured, :] + noise)  # P H^T (H P H^T + R)^-1
+        mean_next = mean + (gain @ innovation[:, :, None])[:, :, 0]
+        i_kh = self._eye - gain @ self._h
+        cov_next = i_kh @ cov @ i_kh.transpose(0, 2, 1) + gain @ noise @ gain.transpose(0, 2, 1)
         return self.normalise(mean_next), _symmetrise(cov_next)
 
     def predict_along(
@@ -91,9 +91,8 @@ class ExtendedKalmanFilter:
 
     def normalise(self, mean: np.ndarray) -> np.ndarray:
         """Wrap angle components and renormalise quaternions of means ``(n, nx)`` in place."""
-        if self.model.angle_indices:
-            idx = list(self.model.angle_indices)
-            mean[:, idx] = wrap_angle(mean[:, idx])
+        if self._angles:
+            mean[:, self._angles] = wrap_angle(mean[:, self._angles])
         if self.model.name == "quadrotor":
             mean[:, 3:7] /= np.linalg.norm(mean[:, 3:7], axis=1, keepdims=True)
         return mean

@@ -24,6 +24,20 @@ def body_rotations(model: str, states: np.ndarray) -> np.ndarray:
     return np.stack([np.stack(row, -1) for row in rows], -2)
 
 
+def world_to_body(model: str, states: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """World-frame vectors ``(n, ..., d)`` of robots with states ``(n, nx)`` in their body frames."""
+    if model == "unicycle":
+        c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
+        shape = (-1,) + (1,) * (vectors.ndim - 2)
+        c, s = c.reshape(shape), s.reshape(shape)
+        x, y = vectors[..., 0], vectors[..., 1]
+        body = np.empty_like(vectors)
+        body[..., 0] = c * x + s * y
+        body[..., 1] = c * y - s * x
+        return body
+    return np.einsum("nji,n...j->n...i", body_rotations(model, states), vectors)
+
+
 def velocities(model: str, states: np.ndarray, speeds: np.ndarray) -> np.ndarray:
     """World-frame velocities ``(n, d)`` (m/s).
 

@@ -3,9 +3,10 @@
 Every model is a :class:`RobotModel`: a discrete-time map ``x_next = f(x, u)`` over one control
 period ``dt`` (seconds), built from CasADi ``SX`` symbols, so the same definition gives
 
-* numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many, one compiled
-  CasADi call either way),
-* exact Jacobians ``A = df/dx``, ``B = df/du`` for the EKF (``model.jacobians_batch``),
+* numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many: one mapped
+  CasADi call through its zero-copy buffer interface, a few microseconds),
+* exact Jacobians ``A = df/dx``, ``B = df/du`` for the EKF (``model.jacobians_batch``, or
+  ``model.linearise_batch`` for ``f``, ``A`` and ``B`` in one call),
 * symbolic expressions for the MPC (call ``model.f`` on ``MX``/``SX`` arguments).
 
 Conventions: SI units (m, s, rad); the world frame is x-y(-z) with z up; the position of a robot
@@ -68,7 +69,7 @@ class RobotModel:
     measurement_indices: tuple[int, ...]
     angle_indices: tuple[int, ...]
     fallback_input: np.ndarray
-    _jacobian: ca.Function = field(repr=False)
+    _linearisation: ca.Function = field(repr=False)
 
     @property
     def state_dim(self) -> int:
@@ -84,23 +85,22 @@ class RobotModel:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step for one robot: ``x`` shape ``(state_dim,)``, ``u`` ``(input_dim,)``."""
-        return np.asarray(self.f(x, u), dtype=float).reshape(self.state_dim)
+        return self.step_batch(np.reshape(x, (1, -1)), np.reshape(u, (1, -1)))[0]
 
     def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step for ``n`` robots at once: ``x`` ``(n, state_dim)``, ``u`` ``(n, input_dim)``."""
-        n = x.shape[0]
-        out = _mapped(self.f, n)(x.T, u.T)
-        return np.asarray(out, dtype=float).T.reshape(n, self.state_dim)
+        return _evaluator(self.f, len(x))(x, u)[0]
 
     def jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``A = df/dx`` ``(n, nx, nx)`` and ``B = df/du`` ``(n, nx, nu)`` at ``n`` points."""
-        n = x.shape[0]
-        a, b = _mapped(self._jacobian, n)(x.T, u.T)
-        nx, nu = self.state_dim, self.input_dim
-        # mapped outputs are horizontally concatenated column blocks: (nx, n*nx)
-        a = np.asarray(a, dtype=float).reshape(nx, n, nx).transpose(1, 0, 2)
-        b = np.asarray(b, dtype=float).reshape(nx, n, nu).transpose(1, 0, 2)
+        _, a, b = self.linearise_batch(x, u)
         return a, b
+
+    def linearise_batch(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``f(x, u)`` ``(n, nx)``, ``A`` ``(n, nx, nx)`` and ``B`` ``(n, nx, nu)`` in one call."""
+        return _evaluator(self._linearisation, len(x))(x, u)
 
     def position(self, x: np.ndarray) -> np.ndarray:
         """Positions ``x[..., :position_dim]`` in metres (world frame)."""
@@ -111,9 +111,40 @@ class RobotModel:
         return np.clip(u, self.u_low, self.u_high)
 
 
+class _BatchEvaluator:
+    """Evaluate ``function`` mapped over ``n`` points through CasADi's zero-copy buffers.
+
+    CasADi stores matrices column-major, so the mapped input ``(k, n)`` is exactly the numpy
+    array ``(n, k)`` and the mapped output ``(r, n c)`` is ``(n, c, r)``; no ``DM`` conversion.
+    """
+
+    def __init__(self, function: ca.Function, n: int):
+        mapped = function.map(n)
+        self._buffer, self._evaluate = mapped.buffer()
+        self._inputs = [np.zeros((n, function.numel_in(i))) for i in range(function.n_in())]
+        self._outputs = [
+            np.zeros((n, function.size2_out(i), function.size1_out(i)))
+            for i in range(function.n_out())
+        ]
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+        self._squeeze = [function.size2_out(i) == 1 for i in range(function.n_out())]
+
+    def __call__(self, *args: np.ndarray) -> tuple[np.ndarray, ...]:
+        for array, value in zip(self._inputs, args, strict=True):
+            array[...] = value
+        self._evaluate()
+        return tuple(
+            out[:, 0, :].copy() if squeeze else out.transpose(0, 2, 1).copy()
+            for out, squeeze in zip(self._outputs, self._squeeze, strict=True)
+        )
+
+
 @cache
-def _mapped(function: ca.Function, n: int) -> ca.Function:
-    return function.map(n)
+def _evaluator(function: ca.Function, n: int) -> _BatchEvaluator:
+    return _BatchEvaluator(function, n)
 
 
 def _sinc(z: ca.SX) -> ca.SX:
@@ -126,13 +157,13 @@ def _sinc(z: ca.SX) -> ca.SX:
 def _finish(name: str, x: ca.SX, u: ca.SX, x_next: ca.SX, **fields) -> RobotModel:
     f = ca.Function(f"{name}_step", [x, u], [x_next], ["x", "u"], ["x_next"])
     jac = ca.Function(
-        f"{name}_jacobians",
+        f"{name}_linearisation",
         [x, u],
-        [ca.jacobian(x_next, x), ca.jacobian(x_next, u)],
+        [x_next, ca.densify(ca.jacobian(x_next, x)), ca.densify(ca.jacobian(x_next, u))],
         ["x", "u"],
-        ["A", "B"],
+        ["x_next", "A", "B"],
     )
-    return RobotModel(name=name, f=f, _jacobian=jac, **fields)
+    return RobotModel(name=name, f=f, _linearisation=jac, **fields)
 
 
 def unicycle(

@@ -30,7 +30,7 @@ from pcc_envs.ekf import ExtendedKalmanFilter
 from pcc_envs.frames import velocities
 from pcc_envs.history import EpisodeHistory
 from pcc_envs.models import RobotModel, make_model
-from pcc_envs.observations import build_observations, observation_size
+from pcc_envs.observations import ObservationBuilder, observation_size
 from pcc_envs.predictions import (
     Belief,
     Neighbour,
@@ -40,6 +40,20 @@ from pcc_envs.predictions import (
     shifted_plan,
 )
 from pcc_envs.scenarios import Scenario, make_scenario, sample_obstacle_truth
+
+
+INFO_KEYS = (
+    "state",  # true state (nx,)
+    "belief_mean",  # EKF mean (nx,)
+    "belief_cov",  # EKF covariance (nx, nx)
+    "distance_to_goal",  # true distance to the goal (m)
+    "min_distance",  # true centre distance to the nearest other robot (m; inf if alone)
+    "min_clearance",  # least true surface gap to any robot or obstacle (m; < 0 = collision)
+    "collided",  # ground-truth collision happened (bool)
+    "goal_reached",  # goal reached (bool)
+    "action_clipped",  # action components clipped to [-1, 1] this step
+    "action_clipped_total",  # ... since reset
+)
 
 
 def _psd_sqrt(cov: np.ndarray) -> np.ndarray:
@@ -79,6 +93,8 @@ class MultiRobotEnv(ParallelEnv):
         self._process_sqrt = _psd_sqrt(self._process_cov)
         self._measurement_sqrt = _psd_sqrt(self._ekf.measurement_cov)
         self._initial_sqrt = _psd_sqrt(self._initial_cov())
+        self._diagonal = (np.arange(n), np.arange(n))
+        self._measured = np.array(self.model.measurement_indices)
         size = observation_size(config.model, config.k_nearest)
         m = self.model.input_dim
         self.observation_spaces = {
@@ -108,6 +124,9 @@ class MultiRobotEnv(ParallelEnv):
         scenario = make_scenario(self.config, rng)
         self._scenario = scenario
         self._obstacle_true = sample_obstacle_truth(scenario, self.robot_radius, rng)
+        self._gap_radius = self.robot_radius + np.concatenate(
+            [np.full(n, self.robot_radius), scenario.obstacle_radii]
+        )
         self._true = scenario.starts.copy()
         mean = self._true + rng.standard_normal(self._true.shape) @ self._initial_sqrt.T
         self._mean = self._ekf.normalise(mean)
@@ -123,6 +142,16 @@ class MultiRobotEnv(ParallelEnv):
         self._step_count = 0
         self._plans: dict[str, Plan] = {}
         self._record: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._observe = ObservationBuilder(
+            self.config.model,
+            self.robot_radius,
+            self._goals,
+            scenario.obstacle_means,
+            scenario.obstacle_covs,
+            scenario.obstacle_radii,
+            self.config.k_nearest,
+        )
+        self._gaps = self._true_gaps()
         self._record_step()
         self.agents = self.possible_agents[:]
         if self.render_mode == "human":
@@ -138,9 +167,11 @@ class MultiRobotEnv(ParallelEnv):
         if self._scenario is None:
             raise RuntimeError("call reset() before step()")
         live_agents = list(self.agents)
-        live = np.array([self._index[a] for a in live_agents], dtype=int)
-        if live.size == 0:
+        if not live_agents:
             return {}, {}, {}, {}, {}
+        index = np.array([self._index[a] for a in live_agents], dtype=int)
+        # a slice (views, no copies) in the common case that every robot is live
+        live = slice(None) if len(index) == self.config.n_agents else index
         action = self._stack_actions(actions, live_agents)
         outside = (action < -1.0) | (action > 1.0)
         self._clipped[:] = 0
@@ -153,13 +184,14 @@ class MultiRobotEnv(ParallelEnv):
         d = self.model.position_dim
         previous = self._distance[live]
         self._distance = np.linalg.norm(self._true[:, :d] - self._goals, axis=1)
-        collided = self._collisions(live)
+        self._gaps = self._true_gaps()
+        collided = np.any(self._gaps[live] < 0.0, axis=1)
         reached = (self._distance[live] < self.config.goal_tolerance) & ~collided
         self._collided[live] |= collided
         self._reached[live] |= reached
         done = collided | reached
-        self._active[live[done]] = False
-        self._speeds[live[done]] = 0.0
+        self._active[index[done]] = False
+        self._speeds[index[done]] = 0.0
         self._plans = {a: p for a, p in self._plans.items() if self._active[self._index[a]]}
         self._record_step()
 
@@ -173,8 +205,8 @@ class MultiRobotEnv(ParallelEnv):
         truncated = self._step_count >= c.max_steps
         observations = self._observations(live_agents)
         infos = self._infos(live_agents)
-        rewards = {a: float(r) for a, r in zip(live_agents, reward, strict=True)}
-        terminations = {a: bool(t) for a, t in zip(live_agents, done, strict=True)}
+        rewards = dict(zip(live_agents, reward.tolist(), strict=True))
+        terminations = dict(zip(live_agents, done.tolist(), strict=True))
         truncations = dict.fromkeys(live_agents, bool(truncated))
         self.agents = (
             [] if truncated else [a for a, t in zip(live_agents, done, strict=True) if not t]
@@ -341,42 +373,30 @@ class MultiRobotEnv(ParallelEnv):
             raise ValueError(f"action of {agent} is not finite (NaN/inf): {actions[agent]}")
         return stacked
 
-    def _advance(self, live: np.ndarray, u: np.ndarray) -> None:
-        rng, model = self._rng, self.model
-        k, nx, nz = len(live), model.state_dim, model.measurement_dim
-        noise = rng.standard_normal((k, nx)) @ self._process_sqrt.T
-        true = model.step_batch(self._true[live], u) + noise
+    def _advance(self, live: np.ndarray | slice, u: np.ndarray) -> None:
+        """Truth, measurement and EKF for the robots selected by ``live`` (inputs ``u``)."""
+        model, nx = self.model, self.model.state_dim
+        white = self._rng.standard_normal((len(u), nx + model.measurement_dim))
+        true = model.step_batch(self._true[live], u) + white[:, :nx] @ self._process_sqrt.T
         if model.name == "quadrotor":
             true[:, 3:7] /= np.linalg.norm(true[:, 3:7], axis=1, keepdims=True)
         self._true[live] = true
-        z = true[:, list(model.measurement_indices)]
-        z = z + rng.standard_normal((k, nz)) @ self._measurement_sqrt.T
+        z = true[:, self._measured] + white[:, nx:] @ self._measurement_sqrt.T
         mean, cov = self._ekf.predict(self._mean[live], self._cov[live], u)
         self._mean[live], self._cov[live] = self._ekf.update(mean, cov, z)
         self._speeds[live] = u[:, 0]
         self._step_count += 1
 
-    def _collisions(self, live: np.ndarray) -> np.ndarray:
-        """Ground-truth collision flags of the live robots ``(k,)`` (robots and obstacles)."""
-        d = self.model.position_dim
+    def _true_gaps(self) -> np.ndarray:
+        """Ground-truth surface gaps (m) ``(n, n + m)`` from each robot to every other robot
+        (columns ``0..n-1``, ``inf`` on the diagonal) and every obstacle; ``< 0`` is a collision."""
+        r, d = self.robot_radius, self.model.position_dim
         positions = self._true[:, :d]
-        gap = self._robot_gaps(positions[live], positions, live)
-        hit = np.any(gap < 0.0, axis=1) if gap.size else np.zeros(len(live), dtype=bool)
-        return hit
-
-    def _robot_gaps(
-        self, points: np.ndarray, positions: np.ndarray, rows: np.ndarray
-    ) -> np.ndarray:
-        """Surface gaps (m) from robots at ``points`` to every other robot and obstacle."""
-        r = self.robot_radius
-        robots = np.linalg.norm(points[:, None] - positions[None], axis=2) - 2 * r
-        robots[np.arange(len(rows)), rows] = np.inf
-        obstacles = (
-            np.linalg.norm(points[:, None] - self._obstacle_true[None], axis=2)
-            - r
-            - self._scenario.obstacle_radii[None]
-        )
-        return np.concatenate([robots, obstacles], axis=1)
+        entities = np.concatenate([positions, self._obstacle_true])
+        relative = entities[None, :, :] - positions[:, None, :]
+        gaps = np.sqrt(np.einsum("ijk,ijk->ij", relative, relative)) - self._gap_radius
+        gaps[self._diagonal] = np.inf
+        return gaps
 
     def _constant_velocity(self, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         d = self.model.position_dim
@@ -391,46 +411,30 @@ class MultiRobotEnv(ParallelEnv):
         return constant_velocity(means[:, :d], vel, joint_cov, joint_process, self.dt, horizon)
 
     def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
-        s, model = self._scenario, self.config.model
-        obs = build_observations(
-            model,
-            self._mean,
-            self._cov,
-            self._goals,
-            velocities(model, self._mean, self._speeds),
-            self.robot_radius,
-            s.obstacle_means,
-            s.obstacle_covs,
-            s.obstacle_radii,
-            self.config.k_nearest,
+        obs = self._observe(
+            self._mean, self._cov, velocities(self.config.model, self._mean, self._speeds)
         )
         return {a: obs[self._index[a]] for a in agents}
 
     def _infos(self, agents: list[str]) -> dict[str, dict]:
-        d = self.model.position_dim
         rows = np.array([self._index[a] for a in agents], dtype=int)
-        positions = self._true[:, :d]
-        gaps = self._robot_gaps(positions[rows], positions, rows)
-        n = self.config.n_agents
-        robot_gap = gaps[:, :n]
-        min_distance = (
-            robot_gap.min(axis=1) + 2 * self.robot_radius if n > 1 else (np.full(len(rows), np.inf))
+        gaps = self._gaps[rows]
+        columns = zip(
+            self._true[rows],
+            self._mean[rows],
+            self._cov[rows],
+            self._distance[rows].tolist(),
+            (gaps[:, : self.config.n_agents].min(axis=1) + 2 * self.robot_radius).tolist(),
+            gaps.min(axis=1).tolist(),
+            self._collided[rows].tolist(),
+            self._reached[rows].tolist(),
+            self._clipped[rows].tolist(),
+            self._clipped_total[rows].tolist(),
+            strict=True,
         )
-        min_clearance = gaps.min(axis=1) if gaps.shape[1] else np.full(len(rows), np.inf)
         infos = {}
-        for k, (agent, i) in enumerate(zip(agents, rows, strict=True)):
-            infos[agent] = {
-                "state": self._true[i].copy(),
-                "belief_mean": self._mean[i].copy(),
-                "belief_cov": self._cov[i].copy(),
-                "distance_to_goal": float(self._distance[i]),
-                "min_distance": float(min_distance[k]),
-                "min_clearance": float(min_clearance[k]),
-                "collided": bool(self._collided[i]),
-                "goal_reached": bool(self._reached[i]),
-                "action_clipped": int(self._clipped[i]),
-                "action_clipped_total": int(self._clipped_total[i]),
-            }
+        for agent, values in zip(agents, columns, strict=True):
+            infos[agent] = dict(zip(INFO_KEYS, values, strict=True))
         return infos
 
     def _record_step(self) -> None:

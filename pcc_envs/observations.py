@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from pcc_envs.frames import body_rotations
+from pcc_envs.frames import world_to_body
 
 _OWN_STATE = {"unicycle": 4, "quadrotor": 10}
 _DIMS = {"unicycle": (2, 3), "quadrotor": (3, 10)}
-SLOT_SIZE_EXTRA = 4  # position std, combined radius, is_robot, mask
+SLOT_EXTRA = 4  # position std, combined radius, is_robot, mask
 
 
 def observation_layout(model: str, k_nearest: int) -> dict[str, slice]:
@@ -35,7 +35,7 @@ def observation_layout(model: str, k_nearest: int) -> dict[str, slice]:
         "own_std": nx,
         "own_corr": d * (d - 1) // 2,
         "goal": d,
-        "neighbours": k_nearest * (2 * d + SLOT_SIZE_EXTRA),
+        "neighbours": k_nearest * (2 * d + SLOT_EXTRA),
     }
     layout, start = {}, 0
     for name, size in sizes.items():
@@ -49,90 +49,94 @@ def observation_size(model: str, k_nearest: int) -> int:
     return observation_layout(model, k_nearest)["neighbours"].stop
 
 
-def build_observations(
-    model: str,
-    means: np.ndarray,
-    covs: np.ndarray,
-    goals: np.ndarray,
-    velocities: np.ndarray,
-    robot_radius: float,
-    obstacle_means: np.ndarray,
-    obstacle_covs: np.ndarray,
-    obstacle_radii: np.ndarray,
-    k_nearest: int,
-) -> np.ndarray:
-    """Observations ``(n, size)`` of all ``n`` robots (see the module docstring).
+class ObservationBuilder:
+    """Observations of the ``n`` robots of one episode (goals and obstacles fixed).
 
     Args:
-        means, covs: belief means ``(n, nx)`` and covariances ``(n, nx, nx)``.
-        goals: ``(n, d)``; velocities: world-frame robot velocities ``(n, d)``.
+        model: ``"unicycle"`` or ``"quadrotor"``.
+        robot_radius: robot sphere radius (m).
+        goals: ``(n, d)`` goal positions.
         obstacle_means, obstacle_covs, obstacle_radii: ``(m, d)``, ``(m, d, d)``, ``(m,)``.
+        k_nearest: number of neighbour slots ``K``.
     """
-    n = len(means)
-    d, _ = _DIMS[model]
-    positions = means[:, :d]
-    if model == "unicycle":
-        own_state = np.column_stack([positions, np.cos(means[:, 2]), np.sin(means[:, 2])])
-    else:
-        own_state = means
-    variances = np.diagonal(covs, axis1=1, axis2=2)
-    std = np.sqrt(np.maximum(variances, 0.0))
-    rows, cols = np.triu_indices(d, 1)
-    corr = covs[:, rows, cols] / np.maximum(std[:, rows] * std[:, cols], 1e-300)
-    rotation = body_rotations(model, means)  # body -> world; R^T maps world -> body
-    goal = np.einsum("nji,nj->ni", rotation, goals - positions)
-    blocks = [own_state, std, corr, goal]
-    if k_nearest:
-        blocks.append(
-            _neighbour_slots(
-                positions,
-                velocities,
-                covs[:, :d, :d],
-                robot_radius,
-                rotation,
-                obstacle_means,
-                obstacle_covs,
-                obstacle_radii,
-                k_nearest,
-            ).reshape(n, -1)
+
+    def __init__(
+        self,
+        model: str,
+        robot_radius: float,
+        goals: np.ndarray,
+        obstacle_means: np.ndarray,
+        obstacle_covs: np.ndarray,
+        obstacle_radii: np.ndarray,
+        k_nearest: int,
+    ):
+        n, m = len(goals), len(obstacle_means)
+        self._model = model
+        self._d, _ = _DIMS[model]
+        self._layout = observation_layout(model, k_nearest)
+        self._goals = goals
+        self._k = k_nearest
+        self._count = min(k_nearest, n - 1 + m)
+        self._obstacle_means = obstacle_means
+        self._obstacle_std = np.sqrt(np.trace(obstacle_covs, axis1=1, axis2=2) / self._d)
+        self._combined_radius = np.concatenate([np.full(n, robot_radius), obstacle_radii])
+        self._combined_radius += robot_radius
+        self._is_robot = np.concatenate([np.ones(n), np.zeros(m)])
+        self._zero_velocity = np.zeros((m, self._d))
+        self._corr_index = np.triu_indices(self._d, 1)
+        self._diagonal = (np.arange(n), np.arange(n))
+        self._rows = np.arange(n)[:, None]
+
+    def __call__(self, means: np.ndarray, covs: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+        """Observations ``(n, size)`` from belief means ``(n, nx)``, covariances ``(n, nx, nx)``
+        and world-frame robot velocities ``(n, d)`` (m/s)."""
+        d, layout, n = self._d, self._layout, len(means)
+        out = np.zeros((n, layout["neighbours"].stop))
+        positions = means[:, :d]
+        if self._model == "unicycle":
+            out[:, 0:2] = positions
+            out[:, 2] = np.cos(means[:, 2])
+            out[:, 3] = np.sin(means[:, 2])
+        else:
+            out[:, layout["own_state"]] = means
+        std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
+        out[:, layout["own_std"]] = std
+        rows, cols = self._corr_index
+        out[:, layout["own_corr"]] = covs[:, rows, cols] / np.maximum(
+            std[:, rows] * std[:, cols], 1e-300
         )
-    return np.concatenate(blocks, axis=1).astype(np.float32)
+        # rotate the goal and every neighbour vector into the body frame in one call
+        vectors = [(self._goals - positions)[:, None, :]]
+        if self._count:
+            nearest, world = self._nearest(positions, velocities)
+            vectors.append(world)
+        body = world_to_body(self._model, means, np.concatenate(vectors, axis=1))
+        out[:, layout["goal"]] = body[:, 0]
+        if self._count:
+            robot_std = np.sqrt(np.trace(covs[:, :d, :d], axis1=1, axis2=2) / d)
+            entity_std = np.concatenate([robot_std, self._obstacle_std])
+            slots = np.zeros((n, self._k, 2 * d + SLOT_EXTRA))
+            slots[:, : self._count, : 2 * d] = body[:, 1:].reshape(n, self._count, 2 * d)
+            slots[:, : self._count, 2 * d] = entity_std[nearest]
+            slots[:, : self._count, 2 * d + 1] = self._combined_radius[nearest]
+            slots[:, : self._count, 2 * d + 2] = self._is_robot[nearest]
+            slots[:, : self._count, 2 * d + 3] = 1.0
+            out[:, layout["neighbours"]] = slots.reshape(n, -1)
+        return out.astype(np.float32)
 
-
-def _neighbour_slots(
-    positions: np.ndarray,
-    velocities: np.ndarray,
-    position_covs: np.ndarray,
-    robot_radius: float,
-    rotation: np.ndarray,
-    obstacle_means: np.ndarray,
-    obstacle_covs: np.ndarray,
-    obstacle_radii: np.ndarray,
-    k_nearest: int,
-) -> np.ndarray:
-    n, d = positions.shape
-    m = len(obstacle_means)
-    entity_pos = np.concatenate([positions, obstacle_means])
-    entity_vel = np.concatenate([velocities, np.zeros((m, d))])
-    entity_cov = np.concatenate([position_covs, obstacle_covs])
-    entity_std = np.sqrt(np.trace(entity_cov, axis1=1, axis2=2) / d)
-    entity_radius = np.concatenate([np.full(n, robot_radius), obstacle_radii])
-    entity_robot = np.concatenate([np.ones(n), np.zeros(m)])
-
-    relative = entity_pos[None, :, :] - positions[:, None, :]  # (n, n + m, d)
-    gap = np.linalg.norm(relative, axis=2) - entity_radius[None, :] - robot_radius
-    gap[np.arange(n), np.arange(n)] = np.inf
-    count = min(k_nearest, n - 1 + m)
-    nearest = np.argsort(gap, axis=1, kind="stable")[:, :count]  # (n, count)
-
-    rows = np.arange(n)[:, None]
-    rel_pos = np.einsum("nji,nkj->nki", rotation, relative[rows, nearest])
-    rel_vel = np.einsum("nji,nkj->nki", rotation, entity_vel[nearest] - velocities[:, None, :])
-    slots = np.zeros((n, k_nearest, 2 * d + SLOT_SIZE_EXTRA))
-    slots[:, :count, :d] = rel_pos
-    slots[:, :count, d : 2 * d] = rel_vel
-    slots[:, :count, 2 * d] = entity_std[nearest]
-    slots[:, :count, 2 * d + 1] = entity_radius[nearest] + robot_radius
-    slots[:, :count, 2 * d + 2] = entity_robot[nearest]
-    slots[:, :count, 2 * d + 3] = 1.0
-    return slots
+    def _nearest(
+        self, positions: np.ndarray, velocities: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Indices ``(n, count)`` of the nearest entities and their relative position and
+        velocity, world frame, interleaved ``(n, 2 count, d)``."""
+        n, d = positions.shape
+        entity_pos = np.concatenate([positions, self._obstacle_means])
+        relative = entity_pos[None, :, :] - positions[:, None, :]  # (n, n + m, d)
+        gap = np.sqrt(np.einsum("ijk,ijk->ij", relative, relative)) - self._combined_radius
+        gap[self._diagonal] = np.inf
+        nearest = np.argsort(gap, axis=1, kind="stable")[:, : self._count]
+        entity_vel = np.concatenate([velocities, self._zero_velocity])
+        world = np.concatenate(
+            [relative[self._rows, nearest], entity_vel[nearest] - velocities[:, None, :]], axis=2
+        )
+        return nearest, world.reshape(n, 2 * self._count, d)

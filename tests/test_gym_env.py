@@ -62,8 +62,9 @@ def test_scripted_robots_reach_their_goals_when_alone():
     env = gym.make("pcc_envs/QuadrotorNav-v0", n_obstacles=0, arena_size=4.0).unwrapped
     env.reset(seed=2)
     hover = env.input_to_action(env.model.fallback_input)
-    for _ in range(150):
+    for _ in range(300):
         *_, terminated, truncated, _ = env.step(hover)
         if terminated or truncated or len(env.parallel_env.agents) == 1:
             break
     assert env.parallel_env.agents == ["robot_0"]
+    assert env.parallel_env.history().reached.tolist() == [False, True, True]
