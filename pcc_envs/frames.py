@@ -25,7 +25,7 @@ def body_rotations(model: str, states: np.ndarray) -> np.ndarray:
 
 
 def world_to_body(model: str, states: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """World-frame vectors ``(n, ..., d)`` of robots with states ``(n, nx)`` in their body frames."""
+    """World-frame vectors ``(n, ..., d)`` of robots with states ``(n, nx)`` in body frames."""
     if model == "unicycle":
         c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
         shape = (-1,) + (1,) * (vectors.ndim - 2)

@@ -41,7 +41,6 @@ from pcc_envs.predictions import (
 )
 from pcc_envs.scenarios import Scenario, make_scenario, sample_obstacle_truth
 
-
 INFO_KEYS = (
     "state",  # true state (nx,)
     "belief_mean",  # EKF mean (nx,)
@@ -390,8 +389,7 @@ class MultiRobotEnv(ParallelEnv):
     def _true_gaps(self) -> np.ndarray:
         """Ground-truth surface gaps (m) ``(n, n + m)`` from each robot to every other robot
         (columns ``0..n-1``, ``inf`` on the diagonal) and every obstacle; ``< 0`` is a collision."""
-        r, d = self.robot_radius, self.model.position_dim
-        positions = self._true[:, :d]
+        positions = self._true[:, : self.model.position_dim]
         entities = np.concatenate([positions, self._obstacle_true])
         relative = entities[None, :, :] - positions[:, None, :]
         gaps = np.sqrt(np.einsum("ijk,ijk->ij", relative, relative)) - self._gap_radius
