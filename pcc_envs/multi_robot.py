@@ -119,7 +119,7 @@ class MultiRobotEnv(ParallelEnv):
         """Start an episode; every random draw comes from ``numpy.random.default_rng(seed)``."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        rng, n, d = self._rng, self.config.n_agents, self.model.position_dim
+        rng, n = self._rng, self.config.n_agents
         scenario = make_scenario(self.config, rng)
         self._scenario = scenario
         self._obstacle_true = sample_obstacle_truth(scenario, self.robot_radius, rng)
@@ -137,7 +137,6 @@ class MultiRobotEnv(ParallelEnv):
         self._speeds = np.zeros(n)
         self._clipped = np.zeros(n, dtype=int)
         self._clipped_total = np.zeros(n, dtype=int)
-        self._distance = np.linalg.norm(self._true[:, :d] - self._goals, axis=1)
         self._step_count = 0
         self._plans: dict[str, Plan] = {}
         self._record: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -150,7 +149,7 @@ class MultiRobotEnv(ParallelEnv):
             scenario.obstacle_radii,
             self.config.k_nearest,
         )
-        self._gaps = self._true_gaps()
+        self._gaps, self._distance = self._true_gaps()
         self._record_step()
         self.agents = self.possible_agents[:]
         if self.render_mode == "human":
@@ -171,19 +170,16 @@ class MultiRobotEnv(ParallelEnv):
         index = np.array([self._index[a] for a in live_agents], dtype=int)
         # a slice (views, no copies) in the common case that every robot is live
         live = slice(None) if len(index) == self.config.n_agents else index
-        action = self._stack_actions(actions, live_agents)
-        outside = (action < -1.0) | (action > 1.0)
+        requested = self._stack_actions(actions, live_agents)
+        action = np.clip(requested, -1.0, 1.0)
         self._clipped[:] = 0
-        self._clipped[live] = outside.sum(axis=1)
+        self._clipped[live] = np.count_nonzero(action != requested, axis=1)
         self._clipped_total[live] += self._clipped[live]
-        action = np.clip(action, -1.0, 1.0)
         u = self.action_to_input(action)
         self._advance(live, u)
 
-        d = self.model.position_dim
         previous = self._distance[live]
-        self._distance = np.linalg.norm(self._true[:, :d] - self._goals, axis=1)
-        self._gaps = self._true_gaps()
+        self._gaps, self._distance = self._true_gaps()
         collided = np.any(self._gaps[live] < 0.0, axis=1)
         reached = (self._distance[live] < self.config.goal_tolerance) & ~collided
         self._collided[live] |= collided
@@ -386,15 +382,18 @@ class MultiRobotEnv(ParallelEnv):
         self._speeds[live] = u[:, 0]
         self._step_count += 1
 
-    def _true_gaps(self) -> np.ndarray:
+    def _true_gaps(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth surface gaps (m) ``(n, n + m)`` from each robot to every other robot
-        (columns ``0..n-1``, ``inf`` on the diagonal) and every obstacle; ``< 0`` is a collision."""
+        (columns ``0..n-1``, ``inf`` on the diagonal) and every obstacle (``< 0``: collision),
+        and the true distances to the goals ``(n,)`` (m)."""
         positions = self._true[:, : self.model.position_dim]
-        entities = np.concatenate([positions, self._obstacle_true])
-        relative = entities[None, :, :] - positions[:, None, :]
-        gaps = np.sqrt(np.einsum("ijk,ijk->ij", relative, relative)) - self._gap_radius
+        points = np.concatenate([positions, self._obstacle_true, self._goals])
+        relative = points[None, :, :] - positions[:, None, :]
+        distance = np.sqrt(np.einsum("ijk,ijk->ij", relative, relative))
+        n = len(positions)
+        gaps = distance[:, : n + len(self._obstacle_true)] - self._gap_radius
         gaps[self._diagonal] = np.inf
-        return gaps
+        return gaps, distance[self._diagonal[0], -n + self._diagonal[0]]
 
     def _constant_velocity(self, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         d = self.model.position_dim

@@ -91,7 +91,7 @@ class ObservationBuilder:
         """Observations ``(n, size)`` from belief means ``(n, nx)``, covariances ``(n, nx, nx)``
         and world-frame robot velocities ``(n, d)`` (m/s)."""
         d, layout, n = self._d, self._layout, len(means)
-        out = np.zeros((n, layout["neighbours"].stop))
+        out = np.zeros((n, layout["neighbours"].stop), dtype=np.float32)
         positions = means[:, :d]
         if self._model == "unicycle":
             out[:, 0:2] = positions
@@ -122,7 +122,7 @@ class ObservationBuilder:
             slots[:, : self._count, 2 * d + 2] = self._is_robot[nearest]
             slots[:, : self._count, 2 * d + 3] = 1.0
             out[:, layout["neighbours"]] = slots.reshape(n, -1)
-        return out.astype(np.float32)
+        return out
 
     def _nearest(
         self, positions: np.ndarray, velocities: np.ndarray
