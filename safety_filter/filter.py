@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -95,6 +95,10 @@ class SolveInfo:
     fallback: bool
     fallback_reason: str | None
     fallback_action: str | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (arrays not copied), as the wrappers put it in ``infos``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 class SafetyFilter:
@@ -167,6 +171,19 @@ class SafetyFilter:
             self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, solver)
         self.last_problem: MPCProblem | None = None
         self.reset()
+
+    @classmethod
+    def for_env(cls, env: Any, **options: Any) -> SafetyFilter:
+        """A filter for a robot of a ``pcc_envs`` env (or a wrapper of one).
+
+        Takes ``model`` and ``robot_radius`` from ``env.unwrapped`` and the per-step process
+        noise from its configuration (``config.process_cov()``, for the single-agent envs that
+        of ``parallel_env``) when it has one; ``options`` are the other constructor keywords.
+        """
+        base = env.unwrapped
+        config = getattr(getattr(base, "parallel_env", base), "config", None)
+        process_cov = config.process_cov() if config is not None else None
+        return cls(base.model, robot_radius=base.robot_radius, process_cov=process_cov, **options)
 
     def reset(self) -> None:
         """Forget the previous plan (call at every episode start)."""

@@ -53,7 +53,7 @@ RTI_SOLVERS = ("hpipm", "piqp")
 
 _QP_OPTIONS = {
     # HPIPM replaces infinite bounds by `inf`; its default 1e8 makes every QP run to iter_max.
-    "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50}},
+    "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 1}},
     "piqp": {"piqp": {}},
 }
 _IPOPT_OPTIONS = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False}

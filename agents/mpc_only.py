@@ -1,0 +1,68 @@
+"""``MPCOnly``: the chance-constrained MPC tracking the goal itself (the paper's set-up).
+
+Every robot plans with :meth:`safety_filter.filter.SafetyFilter.plan_to_goal` (goal tracking
+under the same chance constraints, fallback and report as the safety filter) against the
+others' communicated plans; after all robots have planned, each plan is published to the env
+(``env.unwrapped.publish_plan``), as in the paper. The per-agent reports of the last call are in
+``last_infos``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from safety_filter.filter import SafetyFilter, SolveInfo
+
+
+class MPCOnly:
+    """Goal-tracking chance-constrained MPC policy (the :class:`agents.policy.Policy` protocol).
+
+    Args:
+        epsilon, method, horizon, solver: as :class:`~safety_filter.filter.SafetyFilter`.
+        **filter_options: further :class:`~safety_filter.filter.SafetyFilter` keywords. The
+            robot radius and the process noise come from the env at the first ``act``.
+    """
+
+    def __init__(
+        self,
+        epsilon: float = 0.1,
+        method: str = "pcc_bound",
+        horizon: int | None = None,
+        solver: str = "hpipm",
+        **filter_options: Any,
+    ):
+        self.options = dict(
+            epsilon=epsilon, method=method, horizon=horizon, solver=solver, **filter_options
+        )
+        self.filters: dict[str, SafetyFilter] = {}
+        self.last_infos: dict[str, SolveInfo] = {}
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the previous plans (the MPC is deterministic: ``seed`` is unused)."""
+        for safety_filter in self.filters.values():
+            safety_filter.reset()
+        self.last_infos = {}
+
+    def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
+        """Plan every agent in ``observations`` to its goal; publish the plans."""
+        base = env.unwrapped
+        actions, infos = {}, {}
+        for agent in observations:
+            safety_filter = self._filter(agent, base)
+            u, infos[agent] = safety_filter.plan_to_goal(
+                base.belief(agent),
+                base.goal(agent),
+                base.neighbour_predictions(agent, safety_filter.horizon),
+            )
+            actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
+        for agent, info in infos.items():
+            base.publish_plan(agent, info.plan_means, info.plan_covs)
+        self.last_infos = infos
+        return actions
+
+    def _filter(self, agent: str, base: Any) -> SafetyFilter:
+        if agent not in self.filters:
+            self.filters[agent] = SafetyFilter.for_env(base, **self.options)
+        return self.filters[agent]
