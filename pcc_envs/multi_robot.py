@@ -4,8 +4,8 @@ Each step, for every live robot (all at once, vectorised):
 
 1. the action ``a in [-1, 1]^m`` is clipped (components outside are counted) and mapped to the
    physical input ``u = u_low + (a + 1) / 2 (u_high - u_low)``;
-2. the ground truth moves: ``x+ = f(x, u) + n``, ``n ~ N(0, process_cov)`` (quadrotor quaternion
-   renormalised);
+2. the ground truth moves: ``x+ = f(x, u) + n``, ``n ~ N(0, process_cov)`` (unicycle heading
+   wrapped to ``(-pi, pi]``, quadrotor quaternion renormalised);
 3. the pose sensor measures ``z = x+[measurement_indices] + v``, ``v ~ N(0, measurement_cov)``;
 4. the EKF predicts with ``u`` and fuses ``z``.
 
@@ -373,9 +373,7 @@ class MultiRobotEnv(ParallelEnv):
         model, nx = self.model, self.model.state_dim
         white = self._rng.standard_normal((len(u), nx + model.measurement_dim))
         true = model.step_batch(self._true[live], u) + white[:, :nx] @ self._process_sqrt.T
-        if model.name == "quadrotor":
-            true[:, 3:7] /= np.linalg.norm(true[:, 3:7], axis=1, keepdims=True)
-        self._true[live] = true
+        self._true[live] = true = self._ekf.normalise(true)  # wrap heading, unit quaternion
         z = true[:, self._measured] + white[:, nx:] @ self._measurement_sqrt.T
         mean, cov = self._ekf.predict(self._mean[live], self._cov[live], u)
         self._mean[live], self._cov[live] = self._ekf.update(mean, cov, z)

@@ -1,0 +1,117 @@
+"""The batched EKF: algebra, angle wrapping, and consistency (NEES) inside the environment."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import pcc_envs
+from pcc_envs.ekf import ExtendedKalmanFilter, wrap_angle
+from pcc_envs.models import GRAVITY, quadrotor, unicycle
+
+RUNS, STEPS = 100, 50
+
+
+def _unicycle_filter():
+    model = unicycle()
+    return model, ExtendedKalmanFilter(model, 1e-4 * np.eye(3), np.diag([0.02, 0.02, 4e-4]))
+
+
+def test_update_matches_the_textbook_kalman_update():
+    model, ekf = _unicycle_filter()
+    rng = np.random.default_rng(0)
+    root = rng.normal(size=(3, 3))
+    mean, cov = np.array([[0.1, 0.2, 0.3]]), (root @ root.T + np.eye(3))[None] * 0.01
+    z = np.array([[0.15, 0.1, 0.35]])
+    new_mean, new_cov = ekf.update(mean, cov, z)
+    gain = cov[0] @ np.linalg.inv(cov[0] + ekf.measurement_cov)
+    np.testing.assert_allclose(new_mean[0], mean[0] + gain @ (z[0] - mean[0]), atol=1e-12)
+    np.testing.assert_allclose(new_cov[0], (np.eye(3) - gain) @ cov[0], atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov[0] - new_cov[0]) > -1e-15)
+
+
+def test_heading_innovation_is_wrapped():
+    _, ekf = _unicycle_filter()
+    mean, cov = np.array([[0.0, 0.0, np.pi - 0.01]]), np.eye(3)[None] * 1e-2
+    new_mean, _ = ekf.update(mean, cov, np.array([[0.0, 0.0, -np.pi + 0.01]]))
+    # the measurement is 0.02 rad away across +-pi, not 2 pi - 0.02
+    assert abs(wrap_angle(new_mean[0, 2] - np.pi)) < 0.02
+
+
+def test_predict_along_repeats_predict_and_grows_covariance():
+    model, ekf = _unicycle_filter()
+    mean, cov = np.array([0.0, 0.0, 0.2]), 1e-3 * np.eye(3)
+    inputs = np.tile([0.4, 0.3], (10, 1))
+    means, covs = ekf.predict_along(mean, cov, inputs)
+    assert means.shape == (11, 3) and covs.shape == (11, 3, 3)
+    m, c = mean[None], cov[None]
+    for k in range(10):
+        m, c = ekf.predict(m, c, inputs[k][None])
+        np.testing.assert_allclose(means[k + 1], m[0])
+        np.testing.assert_allclose(covs[k + 1], c[0])
+    assert np.all(np.diff(np.trace(covs, axis1=1, axis2=2)) > 0)
+
+
+def test_quadrotor_update_keeps_a_unit_quaternion():
+    model = quadrotor()
+    ekf = ExtendedKalmanFilter(model, 1e-5 * np.eye(10), 1e-3 * np.eye(7))
+    mean = np.array([[0, 0, 1.0, 1, 0, 0, 0, 0, 0, 0]])
+    z = np.array([[0.1, 0, 1.0, 0.9, 0.1, 0.0, 0.05]])
+    new_mean, new_cov = ekf.update(mean, 0.01 * np.eye(10)[None], z)
+    assert abs(np.linalg.norm(new_mean[0, 3:7]) - 1) < 1e-12
+    np.testing.assert_allclose(new_cov, np.swapaxes(new_cov, 1, 2))
+
+
+def test_bad_covariances_raise():
+    model = unicycle()
+    with pytest.raises(ValueError, match="process_cov"):
+        ExtendedKalmanFilter(model, -np.eye(3), np.eye(3))
+    with pytest.raises(ValueError, match="measurement_cov"):
+        ExtendedKalmanFilter(model, np.eye(3), np.zeros((3, 3)))
+
+
+def _average_nees(model: str, u: np.ndarray, error_basis, **config) -> np.ndarray:
+    """NEES averaged over RUNS seeded episodes at every step ``(STEPS + 1,)``."""
+    env = pcc_envs.parallel_env(model=model, n_agents=1, max_steps=STEPS, **config)
+    action = env.input_to_action(u)
+    nees = np.zeros((RUNS, STEPS + 1))
+    for run in range(RUNS):
+        _, infos = env.reset(seed=run)
+        for k in range(STEPS + 1):
+            info = infos["robot_0"]
+            error = info["state"] - info["belief_mean"]
+            if model == "unicycle":
+                error[2] = wrap_angle(error[2])
+            basis = error_basis(info["belief_mean"])
+            e, cov = basis.T @ error, basis.T @ info["belief_cov"] @ basis
+            nees[run, k] = e @ np.linalg.solve(cov, e)
+            if k < STEPS:
+                _, _, terminations, _, infos = env.step({"robot_0": action})
+                assert not terminations["robot_0"]
+    return nees.mean(axis=0)
+
+
+def _unicycle_basis(mean):
+    return np.eye(3)
+
+
+def _quadrotor_tangent_basis(mean):
+    """The 9 directions orthogonal to the quaternion's radial direction (q has 3 DOF)."""
+    radial = np.zeros(10)
+    radial[3:7] = mean[3:7]
+    return np.linalg.svd(np.eye(10) - np.outer(radial, radial))[0][:, :9]
+
+
+@pytest.mark.parametrize(
+    ("model", "u", "basis", "dof", "config"),
+    [
+        ("unicycle", np.array([0.3, 0.5]), _unicycle_basis, 3, {}),
+        ("unicycle", np.array([0.3, 0.5]), _unicycle_basis, 3, {"measurement_noise_scale": 16}),
+        ("quadrotor", np.array([GRAVITY, 0.2, -0.1, 0.1]), _quadrotor_tangent_basis, 9, {}),
+    ],
+)
+def test_ekf_is_consistent_average_nees_in_the_95_percent_band(model, u, basis, dof, config):
+    average = _average_nees(model, u, basis, **config)
+    low, high = stats.chi2.ppf([0.025, 0.975], RUNS * dof) / RUNS
+    assert low < average.mean() < high
+    # per step, the run-average is inside its 95% band most of the time (steps are correlated)
+    assert np.mean((average > low) & (average < high)) >= 0.8
