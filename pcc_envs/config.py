@@ -170,11 +170,9 @@ class EnvConfig:
 
     def measurement_cov(self) -> np.ndarray:
         """The measurement covariance ``(nz, nz)`` including ``measurement_noise_scale``."""
-        spec = (
-            _DEFAULT_MEASUREMENT[self.model]
-            if self.measurement_noise is None
-            else (self.measurement_noise)
-        )
+        spec = self.measurement_noise
+        if spec is None:
+            spec = _DEFAULT_MEASUREMENT[self.model]
         cov = _covariance("measurement_noise", spec, _MEASUREMENT_DIM[self.model], definite=True)
         return self.measurement_noise_scale * cov
 

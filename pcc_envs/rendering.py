@@ -85,7 +85,7 @@ class Renderer:
 
             self._plt = plt
             plt.ion()
-            self._figure = plt.figure(figsize=_figure(model).get_size_inches())
+            self._figure = plt.figure(figsize=_figsize(model), dpi=_DPI, layout="constrained")
         else:
             self._figure = _figure(model)
             FigureCanvasAgg(self._figure)
@@ -106,9 +106,12 @@ class Renderer:
             self._plt.close(self._figure)
 
 
+def _figsize(model: str) -> tuple[float, float]:
+    return _PANEL_INCHES * len(_PANELS[model]), _PANEL_INCHES + 0.4
+
+
 def _figure(model: str, dpi: int = _DPI) -> Figure:
-    width = _PANEL_INCHES * len(_PANELS[model])
-    return Figure(figsize=(width, _PANEL_INCHES + 0.4), dpi=dpi, layout="constrained")
+    return Figure(figsize=_figsize(model), dpi=dpi, layout="constrained")
 
 
 def _draw_view(

@@ -55,11 +55,7 @@ def make_scenario(config: EnvConfig, rng: np.random.Generator) -> Scenario:
     if config.scenario == "swap":
         starts, goals, obstacles = *_swap(config, d), np.zeros((0, d))
     elif config.scenario == "crossing":
-        starts, goals, obstacles = (
-            _line(np.array([0.0, 0.0]), d),
-            _line(np.array([3.0, 0]), d),
-            (_line(np.array([1.5, 0.0]), d)),
-        )
+        starts, goals, obstacles = (_line(x, d) for x in ([0.0, 0.0], [3.0, 0.0], [1.5, 0.0]))
     else:
         starts, goals, obstacles = _random(config, d, rng)
     m = len(obstacles)
@@ -109,8 +105,9 @@ def sample_obstacle_truth(
     return truth
 
 
-def _line(point: np.ndarray, d: int) -> np.ndarray:
-    return (point if d == 2 else np.append(point, 1.0))[None]
+def _line(point: list[float], d: int) -> np.ndarray:
+    """One point ``(1, d)`` on the line ``y = 0`` (quadrotors at ``z = 1`` m)."""
+    return np.array([point + [1.0] * (d - 2)])
 
 
 def _swap(config: EnvConfig, d: int) -> tuple[np.ndarray, np.ndarray]:
