@@ -31,7 +31,6 @@ Models:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -41,74 +40,11 @@ GRAVITY = 9.8066  # m/s^2, the value used by RPG-MPC and the paper
 MODEL_NAMES = ("unicycle", "quadrotor")
 
 
-@dataclass(frozen=True, eq=False)
-class RobotModel:
-    """A discrete-time robot model ``x_next = f(x, u)`` with CasADi and numpy faces.
+class _EvaluatorCache(dict):
+    """Buffer evaluators of one model; pickled and copied empty (they hold raw pointers)."""
 
-    Attributes:
-        name: ``"unicycle"`` or ``"quadrotor"``.
-        dt: control period in seconds (one call of ``f``).
-        state_names / input_names: labels of the state and input components.
-        position_dim: 2 (planar) or 3; the position is ``x[:position_dim]``.
-        u_low / u_high: physical input bounds (same units as ``input_names``).
-        f: ``casadi.Function`` ``(x, u) -> x_next`` (SX-based, accepts SX/MX/DM arguments).
-        measurement_indices: state components measured by the pose sensor (mocap-like).
-        angle_indices: state components that are angles (wrapped to (-pi, pi] in innovations).
-        fallback_input: the documented safe input (unicycle: brake ``(0, 0)``; quadrotor: hover
-            ``(g, 0, 0, 0)``).
-    """
-
-    name: str
-    dt: float
-    state_names: tuple[str, ...]
-    input_names: tuple[str, ...]
-    position_dim: int
-    u_low: np.ndarray
-    u_high: np.ndarray
-    f: ca.Function
-    measurement_indices: tuple[int, ...]
-    angle_indices: tuple[int, ...]
-    fallback_input: np.ndarray
-    _linearisation: ca.Function = field(repr=False)
-
-    @property
-    def state_dim(self) -> int:
-        return len(self.state_names)
-
-    @property
-    def input_dim(self) -> int:
-        return len(self.input_names)
-
-    @property
-    def measurement_dim(self) -> int:
-        return len(self.measurement_indices)
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One step for one robot: ``x`` shape ``(state_dim,)``, ``u`` ``(input_dim,)``."""
-        return self.step_batch(np.reshape(x, (1, -1)), np.reshape(u, (1, -1)))[0]
-
-    def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One step for ``n`` robots at once: ``x`` ``(n, state_dim)``, ``u`` ``(n, input_dim)``."""
-        return _evaluator(self.f, len(x))(x, u)[0]
-
-    def jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``A = df/dx`` ``(n, nx, nx)`` and ``B = df/du`` ``(n, nx, nu)`` at ``n`` points."""
-        _, a, b = self.linearise_batch(x, u)
-        return a, b
-
-    def linearise_batch(
-        self, x: np.ndarray, u: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``f(x, u)`` ``(n, nx)``, ``A`` ``(n, nx, nx)`` and ``B`` ``(n, nx, nu)`` in one call."""
-        return _evaluator(self._linearisation, len(x))(x, u)
-
-    def position(self, x: np.ndarray) -> np.ndarray:
-        """Positions ``x[..., :position_dim]`` in metres (world frame)."""
-        return np.asarray(x)[..., : self.position_dim]
-
-    def clip_input(self, u: np.ndarray) -> np.ndarray:
-        """Clip physical inputs to ``[u_low, u_high]``."""
-        return np.clip(u, self.u_low, self.u_high)
+    def __reduce__(self):
+        return (_EvaluatorCache, ())
 
 
 class _BatchEvaluator:
@@ -142,9 +78,82 @@ class _BatchEvaluator:
         )
 
 
-@cache
-def _evaluator(function: ca.Function, n: int) -> _BatchEvaluator:
-    return _BatchEvaluator(function, n)
+@dataclass(frozen=True, eq=False)
+class RobotModel:
+    """A discrete-time robot model ``x_next = f(x, u)`` with CasADi and numpy faces.
+
+    Attributes:
+        name: ``"unicycle"`` or ``"quadrotor"``.
+        dt: control period in seconds (one call of ``f``).
+        state_names / input_names: labels of the state and input components.
+        position_dim: 2 (planar) or 3; the position is ``x[:position_dim]``.
+        u_low / u_high: physical input bounds (same units as ``input_names``).
+        f: ``casadi.Function`` ``(x, u) -> x_next`` (SX-based, accepts SX/MX/DM arguments).
+        measurement_indices: state components measured by the pose sensor (mocap-like).
+        angle_indices: state components that are angles (wrapped to (-pi, pi] in innovations).
+        fallback_input: the documented safe input (unicycle: brake ``(0, 0)``; quadrotor: hover
+            ``(g, 0, 0, 0)``).
+    """
+
+    name: str
+    dt: float
+    state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    position_dim: int
+    u_low: np.ndarray
+    u_high: np.ndarray
+    f: ca.Function
+    measurement_indices: tuple[int, ...]
+    angle_indices: tuple[int, ...]
+    fallback_input: np.ndarray
+    _linearisation: ca.Function = field(repr=False)
+    _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def measurement_dim(self) -> int:
+        return len(self.measurement_indices)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step for one robot: ``x`` shape ``(state_dim,)``, ``u`` ``(input_dim,)``."""
+        return self.step_batch(np.reshape(x, (1, -1)), np.reshape(u, (1, -1)))[0]
+
+    def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step for ``n`` robots at once: ``x`` ``(n, state_dim)``, ``u`` ``(n, input_dim)``."""
+        return self._evaluator(self.f, len(x))(x, u)[0]
+
+    def jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``A = df/dx`` ``(n, nx, nx)`` and ``B = df/du`` ``(n, nx, nu)`` at ``n`` points."""
+        _, a, b = self.linearise_batch(x, u)
+        return a, b
+
+    def linearise_batch(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``f(x, u)`` ``(n, nx)``, ``A`` ``(n, nx, nx)`` and ``B`` ``(n, nx, nu)`` in one call."""
+        return self._evaluator(self._linearisation, len(x))(x, u)
+
+    def _evaluator(self, function: ca.Function, n: int) -> _BatchEvaluator:
+        """The cached buffer evaluator of ``function`` over ``n`` points (not thread-safe)."""
+        key = (function.name(), n)
+        if key not in self._evaluators:
+            self._evaluators[key] = _BatchEvaluator(function, n)
+        return self._evaluators[key]
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        """Positions ``x[..., :position_dim]`` in metres (world frame)."""
+        return np.asarray(x)[..., : self.position_dim]
+
+    def clip_input(self, u: np.ndarray) -> np.ndarray:
+        """Clip physical inputs to ``[u_low, u_high]``."""
+        return np.clip(u, self.u_low, self.u_high)
 
 
 def _sinc(z: ca.SX) -> ca.SX:

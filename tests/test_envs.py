@@ -220,3 +220,14 @@ def test_infos_report_truth_and_belief():
         info["distance_to_goal"], np.linalg.norm(info["state"][:3] - env.goal("robot_2"))
     )
     assert info["min_distance"] > 0.4 and not info["collided"]
+
+
+def test_deepcopy_of_a_running_env_continues_identically():
+    import copy
+
+    env = pcc_envs.parallel_env(model="quadrotor", n_agents=2)
+    env.reset(seed=5)
+    hover = {a: env.input_to_action(env.model.fallback_input) for a in env.agents}
+    env.step(hover)
+    twin = copy.deepcopy(env)
+    _assert_same(env.step(hover), twin.step(hover))

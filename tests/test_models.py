@@ -98,3 +98,24 @@ def test_jacobians_match_finite_differences():
 def test_bad_model_options_raise(name, options, message):
     with pytest.raises(ValueError, match=message):
         make_model(name, **options)
+
+
+def test_models_pickle_after_use_and_linearise_matches_step():
+    import pickle
+
+    rng = np.random.default_rng(3)
+    for model in (unicycle(), quadrotor()):
+        x = np.tile(
+            model.step(
+                np.r_[np.zeros(3), 1.0, np.zeros(6)][: model.state_dim], model.fallback_input
+            ),
+            (3, 1),
+        )
+        u = rng.uniform(model.u_low, model.u_high, size=(3, model.input_dim))
+        x_next, a, b = model.linearise_batch(x, u)
+        np.testing.assert_array_equal(x_next, model.step_batch(x, u))
+        a2, b2 = model.jacobians_batch(x, u)
+        np.testing.assert_array_equal(a, a2)
+        np.testing.assert_array_equal(b, b2)
+        copy = pickle.loads(pickle.dumps(model))
+        np.testing.assert_array_equal(copy.step_batch(x, u), x_next)
