@@ -73,7 +73,7 @@ class SolveInfo:
             docstring); 0 means every chance constraint holds at every planned step.
         active_constraints: ``(neighbour name, step)`` of the collision rows at their boundary.
         correction_norm: ``||a_safe - a_nominal||_2`` in action units (the env's ``[-1, 1]`` box).
-        plan_states: the plan the robot follows ``(N + 1, nx)``.
+        plan_states: the plan the robot follows ``(N + 1, nx)``; plan_inputs: ``(N, nu)``.
         plan_means: its positions ``(N + 1, d)`` (m), for publication.
         plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
         fallback: whether a fallback action was applied.
@@ -90,6 +90,7 @@ class SolveInfo:
     active_constraints: tuple[tuple[str, int], ...]
     correction_norm: float
     plan_states: np.ndarray
+    plan_inputs: np.ndarray
     plan_means: np.ndarray
     plan_covs: np.ndarray
     fallback: bool
@@ -184,6 +185,11 @@ class SafetyFilter:
         config = getattr(getattr(base, "parallel_env", base), "config", None)
         process_cov = config.process_cov() if config is not None else None
         return cls(base.model, robot_radius=base.robot_radius, process_cov=process_cov, **options)
+
+    @property
+    def mpc(self) -> ChanceConstrainedMPC | None:
+        """The MPC in use (``None`` until the first call unless ``max_neighbours`` was given)."""
+        return self._mpc
 
     def reset(self) -> None:
         """Forget the previous plan (call at every episode start)."""
@@ -293,6 +299,7 @@ class SafetyFilter:
             ),
             correction_norm=correction,
             plan_states=states,
+            plan_inputs=inputs,
             plan_means=states[:, :d].copy(),
             plan_covs=robot_covs[:, :d, :d].copy(),
             fallback=reason is not None,

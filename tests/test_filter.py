@@ -1,0 +1,234 @@
+"""SafetyFilter: unconstrained pass-through, deflection, fallback, bad inputs, and validity."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import pcc_envs
+from agents.goal_seeking import GoalSeeking
+from pcc_envs.models import unicycle
+from pcc_envs.predictions import Belief, Neighbour
+from safety_filter.constraints import CONSTRAINT_METHODS
+from safety_filter.filter import SafetyFilter
+from safety_filter.mpc import ChanceConstrainedMPC
+from safety_filter.probability import collision_probability
+
+N = 10
+
+
+def _static(name: str, centre, variance: float = 0.01, radius: float = 0.2) -> Neighbour:
+    centre = np.asarray(centre, dtype=float)
+    d = len(centre)
+    return Neighbour(
+        name,
+        "obstacle",
+        radius,
+        np.tile(centre, (N + 1, 1)),
+        np.tile(variance * np.eye(d), (N + 1, 1, 1)),
+    )
+
+
+def _belief(x=0.0, y=0.0, theta=0.0, variance=0.002) -> Belief:
+    return Belief(np.array([x, y, theta]), np.diag([variance, variance, 1e-4]))
+
+
+@pytest.fixture
+def safety_filter() -> SafetyFilter:
+    return SafetyFilter(unicycle(), epsilon=0.1, process_cov=np.diag([1e-4, 1e-4, 3e-4]))
+
+
+def test_far_neighbours_leave_the_nominal_input_unchanged(safety_filter):
+    u_nominal = np.array([0.3, 0.4])
+    neighbours = [_static("obstacle_0", [5.0, 5.0]), _static("obstacle_1", [-4.0, 3.0])]
+    for _ in range(3):
+        u, info = safety_filter.certify_action(_belief(), u_nominal, neighbours)
+        assert info.status == "ok" and not info.fallback
+        np.testing.assert_allclose(u, u_nominal, atol=1e-4)
+        assert info.correction_norm < 1e-3 and info.max_slack == 0.0
+        assert info.active_constraints == ()
+    assert info.plan_means.shape == (N + 1, 2) and info.plan_covs.shape == (N + 1, 2, 2)
+    assert np.all(np.diff(info.plan_covs[:, 0, 0]) > 0)  # process noise grows the covariance
+
+
+def test_no_neighbours_at_all(safety_filter):
+    u, info = safety_filter.certify_action(_belief(), np.array([0.5, 0.0]), [])
+    assert info.status == "ok"
+    np.testing.assert_allclose(u, [0.5, 0.0], atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_robot_aimed_at_an_obstacle_is_deflected_and_never_collides(seed):
+    """Driving straight at an uncertain obstacle (centre 0.1 m off the path): the filter steers
+    round it; the true (sampled) obstacle is never touched."""
+    rng = np.random.default_rng(seed)
+    model = unicycle()
+    obstacle = _static("obstacle_0", [1.5, 0.1], variance=0.01)
+    true_centre = rng.multivariate_normal(obstacle.means[0], obstacle.covs[0])
+    safety_filter = SafetyFilter(model, process_cov=np.diag([1e-4, 1e-4, 3e-4]))
+    x, lateral = np.zeros(3), 0.0
+    for _ in range(80):
+        belief = _belief(*(x + rng.normal(0.0, [0.01, 0.01, 0.002])))
+        u, info = safety_filter.certify_action(belief, np.array([0.5, 0.0]), [obstacle])
+        assert info.status == "ok"
+        x = model.step(x, u) + rng.normal(0.0, [0.005, 0.005, 0.002])
+        assert np.linalg.norm(x[:2] - true_centre) > 0.4  # ground truth: no overlap
+        lateral = max(lateral, abs(x[1]))
+    assert lateral > 0.3  # deflected, not merely stopped
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_goal_seeking_through_the_crossing_obstacle_never_collides(seed):
+    """The paper's crossing (env, EKF beliefs): aimed dead at the obstacle, never colliding.
+
+    A minimum-intervention filter on a policy that keeps re-aiming at the obstacle may stop in
+    front of it rather than go round (see docs/safety_filter.md); it must not collide."""
+    env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", max_steps=150)
+    safety_filter = SafetyFilter.for_env(env)
+    policy = GoalSeeking()
+    observations, _ = env.reset(seed=seed)
+    base, agent = env.unwrapped, env.possible_agents[0]
+    corrected = False
+    while env.agents:
+        nominal = base.action_to_input(policy.act(observations, env)[agent])
+        u, info = safety_filter.certify_action(
+            base.belief(agent), nominal, base.neighbour_predictions(agent, N)
+        )
+        corrected |= info.correction_norm > 0.05
+        assert np.all(np.isfinite(u))
+        observations, _, _, _, infos = env.step({agent: base.input_to_action(u)})
+    assert corrected and not base.history().collided.any()
+
+
+def test_infeasible_problem_falls_back_to_brake(safety_filter):
+    # a neighbour right on top of the robot: no plan can satisfy the chance constraint
+    u, info = safety_filter.certify_action(
+        _belief(), np.array([0.5, 0.2]), [_static("r", [0.1, 0])]
+    )
+    assert info.fallback and info.status == "fallback"
+    assert info.fallback_action == "brake" and info.fallback_reason.startswith("slack")
+    assert info.max_slack > 0
+    np.testing.assert_array_equal(u, [0.0, 0.0])
+    assert np.all(np.isfinite(info.plan_means)) and np.all(np.isfinite(info.plan_covs))
+    np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)  # braking keeps it in place
+
+
+def test_solver_failure_uses_the_shifted_previous_plan_when_safe(safety_filter, monkeypatch):
+    neighbours = [_static("obstacle_0", [3.0, 0.0])]
+    u_first, first = safety_filter.certify_action(_belief(), np.array([0.4, 0.3]), neighbours)
+    assert first.status == "ok"
+    solve = ChanceConstrainedMPC.solve
+    monkeypatch.setattr(
+        ChanceConstrainedMPC,
+        "solve",
+        lambda self, problem: replace(solve(self, problem), success=False, status="forced"),
+    )
+    belief = Belief(first.plan_states[1], np.diag([0.002, 0.002, 1e-4]))
+    u, info = safety_filter.certify_action(belief, np.array([0.0, 0.0]), neighbours)
+    assert info.fallback and info.fallback_action == "shifted_plan"
+    assert info.fallback_reason == "solver failed: forced"
+    np.testing.assert_allclose(u, first.plan_inputs[1])
+    np.testing.assert_allclose(info.plan_inputs[:-1], first.plan_inputs[1:])
+
+
+def test_solver_exception_is_a_fallback_not_an_error(safety_filter, monkeypatch):
+    def crash(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    safety_filter.certify_action(_belief(), np.array([0.3, 0.0]), [_static("o", [3.0, 0.0])])
+    monkeypatch.setattr(type(safety_filter.mpc._problem), "run", crash)
+    u, info = safety_filter.certify_action(
+        _belief(0.03), np.array([0.3, 0.0]), [_static("o", [3.0, 0.0])]
+    )
+    assert info.fallback and "boom" in info.fallback_reason
+    assert np.all(np.isfinite(u))
+
+
+@pytest.mark.parametrize(
+    "belief, u_nominal, neighbours, message",
+    [
+        (_belief(), np.array([np.nan, 0.0]), [], "u_nominal"),
+        (_belief(), np.array([0.1, 0.0, 0.0]), [], "u_nominal"),
+        (Belief(np.zeros(2), np.eye(2)), np.zeros(2), [], "belief"),
+        (Belief(np.array([0.0, np.inf, 0.0]), np.eye(3)), np.zeros(2), [], "finite"),
+        (_belief(), np.zeros(2), [_static("o", [1.0, 0.0, 0.0])], "means"),
+        (_belief(), np.zeros(2), [_static("o", [np.nan, 0.0])], "finite"),
+        (_belief(), np.zeros(2), [_static("o", [1.0, 0.0])._replace(radius=-1)], "radius"),
+        (_belief(), np.zeros(2), [object()], "neighbour 0"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(safety_filter, belief, u_nominal, neighbours, message):
+    with pytest.raises(ValueError, match=message):
+        safety_filter.certify_action(belief, u_nominal, neighbours)
+
+
+@pytest.mark.parametrize("epsilon", [0.0, 1.0, -0.1, 1.5, float("nan")])
+def test_epsilon_must_be_a_probability(epsilon):
+    with pytest.raises(ValueError, match="epsilon"):
+        SafetyFilter(unicycle(), epsilon=epsilon)
+
+
+def test_unknown_method_lists_the_valid_ones():
+    with pytest.raises(ValueError, match=", ".join(CONSTRAINT_METHODS)):
+        SafetyFilter(unicycle(), method="paper")
+
+
+def _swap_probabilities(method: str, seeds, model="unicycle", n_agents=4) -> tuple[float, int]:
+    """Max over zero-slack solves, planned steps and neighbours of the exact collision
+    probability (beliefs used in the solve) along closed-loop swaps; and the solve count."""
+    worst, solves = 0.0, 0
+    for seed in seeds:
+        env = pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario="swap")
+        observations, _ = env.reset(seed=seed)
+        base = env.unwrapped
+        filters = {a: SafetyFilter.for_env(env, epsilon=0.1, method=method) for a in env.agents}
+        policy = GoalSeeking(keep_right=0.5)
+        while env.agents:
+            nominal = policy.act(observations, env)
+            actions, plans = {}, {}
+            for agent in env.agents:
+                horizon = filters[agent].horizon
+                neighbours = base.neighbour_predictions(agent, horizon)
+                u, info = filters[agent].certify_action(
+                    base.belief(agent), base.action_to_input(nominal[agent]), neighbours
+                )
+                actions[agent], plans[agent] = base.input_to_action(u), info
+                if info.status != "ok":
+                    continue
+                solves += 1
+                steps = slice(1, horizon + 1)
+                p = collision_probability(
+                    info.plan_means[None, steps],
+                    info.plan_covs[None, steps],
+                    np.array([n.means[steps] for n in neighbours]),
+                    np.array([n.covs[steps] for n in neighbours]),
+                    base.robot_radius,
+                    np.array([n.radius for n in neighbours])[:, None],
+                    method="exact",
+                )
+                worst = max(worst, float(np.max(p)))
+            for agent, info in plans.items():
+                base.publish_plan(agent, info.plan_means, info.plan_covs)
+            observations, *_ = env.step(actions)
+    return worst, solves
+
+
+@pytest.mark.slow
+def test_pcc_bound_keeps_its_promise_and_thomas2021_does_not():
+    """Validity: P_exact <= eps + 1e-3 at every planned step of every zero-slack solve."""
+    worst, solves = _swap_probabilities("pcc_bound", seeds=[0, 1])
+    assert solves > 500
+    assert worst <= 0.1 + 1e-3, worst
+    paper, _ = _swap_probabilities("thomas2021", seeds=[0, 1])
+    print(
+        f"\nmax exact P / eps over zero-slack plans: pcc_bound {worst / 0.1:.2f}, "
+        f"thomas2021 {paper / 0.1:.2f}"
+    )
+    assert paper > 1.5 * 0.1  # the paper's constraint plans far riskier than eps
+
+
+@pytest.mark.slow
+def test_pcc_bound_validity_quadrotor():
+    worst, solves = _swap_probabilities("pcc_bound", seeds=[0], model="quadrotor", n_agents=3)
+    assert solves > 100
+    assert worst <= 0.1 + 1e-3, worst
