@@ -231,3 +231,24 @@ def test_deepcopy_of_a_running_env_continues_identically():
     env.step(hover)
     twin = copy.deepcopy(env)
     _assert_same(env.step(hover), twin.step(hover))
+
+
+def test_aec_version_passes_the_pettingzoo_api_test():
+    from pettingzoo.test import api_test
+
+    from pcc_envs import multi_robot_v0
+
+    api_test(multi_robot_v0.env(n_agents=2, max_steps=30), num_cycles=40)
+
+
+def test_pcc_envs_imports_nothing_from_the_packages_above_it():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, pcc_envs, pcc_envs.rendering, pcc_envs.multi_robot_v0; "
+        "top = {m.split('.')[0] for m in sys.modules}; "
+        "print(sorted(top & {'safety_filter', 'agents', 'train'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
