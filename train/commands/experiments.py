@@ -1,0 +1,213 @@
+"""``pcc swap``, ``pcc table2``, ``pcc epsilon-sweep`` and ``pcc report``: the paper's
+experiments with its numbers beside ours (:mod:`train.experiments`).
+
+Every command takes ``--seed`` (run ``i`` uses ``seed + i``), ``--json`` (the result on stdout),
+``--plot FILE`` (the figure) and shows tqdm progress on stderr (``--no-progress`` hides it).
+``--horizon`` and ``--max-steps`` shorten runs (CI). Heavy imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from train.experiments import RISK_SAMPLES
+
+_MODELS = ("unicycle", "quadrotor")
+_MODES = ("filter", "mpc-only", "nominal")
+
+
+def register(subparsers: argparse._SubParsersAction,
+             bench_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``swap``, ``table2``, ``epsilon-sweep`` and ``report`` to ``pcc``."""
+    swap = subparsers.add_parser(
+        "swap", help="robots on a circle swap places through the safety filter (Fig. 2/3)",
+        description="N robots evenly spaced on a circle drive to the antipodal points; every "
+        "robot treats the others as moving obstacles through their communicated plans. Prints "
+        "success, collisions, minimum true separation, path length, duration and MPC solve "
+        "times beside the paper's numbers.")
+    swap.add_argument("--model", choices=_MODELS, default="unicycle")
+    swap.add_argument("--agents", type=int, default=4, help="robots (default 4)")
+    swap.add_argument("--runs", type=int, default=10, help="seeded runs (default 10, as the "
+                      "paper)")
+    _add_driver_arguments(swap, mode="filter", risk_samples=0)
+    _add_output_arguments(swap)
+    swap.set_defaults(func=_swap)
+
+    table2 = subparsers.add_parser(
+        "table2", help="the paper's Table 2: crossing an uncertain obstacle at 1/4/16 Sigma",
+        description="One robot from (0, 0) to (3, 0) past an obstacle at (1.5, 0): minimum "
+        "distance d, path length l and duration T per method and measurement noise, beside "
+        "the paper's numbers.")
+    table2.add_argument("--runs", type=int, default=10, help="runs per cell (default 10)")
+    table2.add_argument("--methods", nargs="+", default=None,
+                        help="constraint methods (default bounding_volume thomas2021 pcc_bound)")
+    table2.add_argument("--noise-scales", nargs="+", type=float, default=None,
+                        help="measurement noise factors (default 1 4 16)")
+    _add_driver_arguments(table2, mode="mpc-only", risk_samples=RISK_SAMPLES, model=True,
+                          method=False)
+    _add_output_arguments(table2)
+    table2.set_defaults(func=_table2)
+
+    sweep = subparsers.add_parser(
+        "epsilon-sweep", help="success and empirical per-step collision probability vs eps",
+        description="Seeded swaps at eps from 0.01 to 0.3 for thomas2021 and pcc_bound: "
+        "success rate and the per-step collision probability under the robots' beliefs "
+        "(Monte Carlo) against eps.")
+    sweep.add_argument("--model", choices=_MODELS, default="unicycle")
+    sweep.add_argument("--agents", type=int, default=4, help="robots (default 4)")
+    sweep.add_argument("--runs", type=int, default=5, help="runs per point (default 5)")
+    sweep.add_argument("--epsilons", nargs="+", type=float, default=None,
+                       help="thresholds (default 0.01 0.02 0.05 0.1 0.15 0.2 0.25 0.3)")
+    sweep.add_argument("--methods", nargs="+", default=None,
+                       help="constraint methods (default thomas2021 pcc_bound)")
+    _add_driver_arguments(sweep, mode="filter", risk_samples=RISK_SAMPLES, epsilon=False,
+                          method=False)
+    _add_output_arguments(sweep)
+    sweep.set_defaults(func=_sweep)
+
+    report = subparsers.add_parser(
+        "report", help="rerun every experiment with fixed seeds; write docs/results.md",
+        description="Runs the swaps (unicycle 2/4, quadrotor 4/6), the scaling swaps "
+        "(unicycle 8/16, quadrotor 10), Table 2 and the epsilon sweep with fixed seeds and "
+        "writes OUT/results.md, OUT/results.json and OUT/figures/*.png. Takes a while: run it "
+        "niced in the background.")
+    report.add_argument("--out", type=Path, default=Path("docs"), help="output directory "
+                        "(default docs)")
+    report.add_argument("--runs", type=int, default=20, help="runs per swap (default 20)")
+    report.add_argument("--scale-runs", type=int, default=5,
+                        help="runs per scaling swap (default 5)")
+    report.add_argument("--table2-runs", type=int, default=20,
+                        help="runs per Table 2 cell (default 20)")
+    report.add_argument("--sweep-runs", type=int, default=10,
+                        help="runs per epsilon-sweep point (default 10)")
+    report.add_argument("--horizon", type=int, default=None, help="MPC steps (default: the "
+                        "filter's, 10 unicycle / 20 quadrotor)")
+    report.add_argument("--max-steps", type=int, default=400,
+                        help="episode step limit (default 400 = 40 s)")
+    report.add_argument("--render-only", action="store_true",
+                        help="rewrite results.md and the figures' text from OUT/results.json "
+                        "without running anything")
+    report.add_argument("--seed", type=int, default=0)
+    report.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    report.set_defaults(func=_report)
+
+
+def _add_driver_arguments(parser: argparse.ArgumentParser, mode: str, risk_samples: int,
+                          model: bool = False, epsilon: bool = True,
+                          method: bool = True) -> None:
+    """Who drives the robots and how long runs are."""
+    if model:
+        parser.add_argument("--model", choices=_MODELS, default="unicycle")
+    parser.add_argument("--mode", choices=_MODES, default=mode,
+                        help="filter: goal-seeking nominal through the safety filter; "
+                        "mpc-only: the paper's goal-tracking MPC; nominal: no filter "
+                        f"(default {mode})")
+    if epsilon:
+        parser.add_argument("--epsilon", type=float, default=0.1,
+                            help="collision-probability bound per neighbour and step "
+                            "(default 0.1)")
+    if method:
+        parser.add_argument("--method", default="pcc_bound",
+                            help="constraint method (default pcc_bound)")
+    parser.add_argument("--horizon", type=int, default=None,
+                        help="MPC steps (default: 10 unicycle, 20 quadrotor)")
+    parser.add_argument("--max-steps", type=int, default=400,
+                        help="episode step limit (default 400 = 40 s)")
+    parser.add_argument("--keep-right", type=float, default=0.3,
+                        help="lateral aim offset of the goal-seeking nominal (m, default 0.3)")
+    parser.add_argument("--risk-samples", type=int, default=risk_samples,
+                        help="Monte Carlo draws per pair-step of the collision probability "
+                        f"under the beliefs (0 = off; default {risk_samples})")
+
+
+def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="run i uses seed + i (default 0)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--plot", type=Path, metavar="FILE", help="write the figure (PNG)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def _spec(args: argparse.Namespace, **fields: Any) -> Any:
+    from train.experiments.runner import ExperimentSpec
+
+    values = {"mode": args.mode, "horizon": args.horizon, "max_steps": args.max_steps,
+              "keep_right": args.keep_right, "risk_samples": args.risk_samples}
+    for name in ("model", "epsilon", "method"):
+        if hasattr(args, name):
+            values[name] = getattr(args, name)
+    if hasattr(args, "agents"):
+        values["n_agents"] = args.agents
+    return ExperimentSpec(**{**values, **fields})
+
+
+def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any) -> int:
+    """Print JSON or ``text``; write the plot with ``plot(path)`` if ``--plot`` was given."""
+    if args.plot is not None:
+        plot(args.plot)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(text)
+        if args.plot is not None:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def _swap(args: argparse.Namespace) -> int:
+    from train.experiments.swap import plot_swap, robot_table, run_swap, swap_table
+
+    result = run_swap(_spec(args, scenario="swap"), args.runs, args.seed, not args.no_progress)
+    summary = result.summary
+    text = f"{swap_table([summary])}\n\nper robot over {summary['runs']} run(s):\n" + \
+        robot_table(summary)
+    return _emit(args, summary, text, lambda path: plot_swap(result, path))
+
+
+def _table2(args: argparse.Namespace) -> int:
+    from train.experiments import paper
+    from train.experiments.table2 import METHODS, plot_table2, run_table2, table2_table
+
+    result = run_table2(_spec(args, scenario="crossing", n_agents=1), args.runs, args.seed,
+                        tuple(args.methods or METHODS),
+                        tuple(args.noise_scales or paper.TABLE2_NOISE_SCALES),
+                        not args.no_progress)
+    return _emit(args, result, table2_table(result), lambda path: plot_table2(result, path))
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from train.experiments.epsilon_sweep import (
+        EPSILONS,
+        METHODS,
+        plot_sweep,
+        run_epsilon_sweep,
+        sweep_table,
+    )
+
+    if not args.risk_samples:
+        print("pcc epsilon-sweep: --risk-samples must be > 0", file=sys.stderr)
+        return 2
+    result = run_epsilon_sweep(_spec(args, scenario="swap"), args.runs, args.seed,
+                               tuple(args.epsilons or EPSILONS), tuple(args.methods or METHODS),
+                               not args.no_progress)
+    text = sweep_table(result)
+    if result["paper"]:
+        text += f"\n\npaper: {result['paper']}"
+    return _emit(args, result, text, lambda path: plot_sweep(result, path))
+
+
+def _report(args: argparse.Namespace) -> int:
+    from train.experiments.report import ReportPlan, build_report, render_report
+
+    if args.render_only:
+        path = render_report(args.out)
+    else:
+        plan = ReportPlan(runs=args.runs, scale_runs=args.scale_runs,
+                          table2_runs=args.table2_runs, sweep_runs=args.sweep_runs,
+                          horizon=args.horizon, max_steps=args.max_steps, seed=args.seed)
+        path = build_report(args.out, plan, progress=not args.no_progress)
+    print(f"wrote {path}")
+    return 0

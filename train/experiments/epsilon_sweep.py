@@ -1,0 +1,116 @@
+"""``pcc epsilon-sweep``: success and the *empirical* per-step collision probability against eps.
+
+The paper reports success below 100% above eps = 0.2 (mobile robots) and blames eps. The sweep
+runs the same seeded swaps for ``thomas2021`` and ``pcc_bound`` at every eps and measures, per
+run, each pair's peak over time of the collision probability under the robots' beliefs (Monte
+Carlo, :func:`train.experiments.runner.belief_collision_probability`). A constraint that does
+what it says keeps that peak at or below eps; ``thomas2021``'s exceeds it by a factor, at every
+eps, so failures come from its constraint, not from eps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+from train.experiments import paper
+from train.experiments.runner import ExperimentSpec, run
+from train.experiments.tables import cell, markdown_table, percent
+
+EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
+METHODS = ("thomas2021", "pcc_bound")
+
+
+def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
+                      epsilons: tuple[float, ...] = EPSILONS,
+                      methods: tuple[str, ...] = METHODS,
+                      progress: bool = True) -> dict[str, Any]:
+    """Every (method, eps) of ``base`` with the same seeds; ``base.risk_samples`` must be > 0.
+
+    Returns ``{"spec", "runs", "seed", "rows", "paper"}``; each row has ``method``, ``epsilon``,
+    ``success_rate``, ``collisions``, ``collision_rate``, ``step_collision_probability_max``
+    (largest over runs, pairs and steps), ``peak_collision_probability_mean`` (mean over runs
+    and pairs of each pair's peak), ``pairs_above_epsilon_fraction``, ``peak_over_epsilon``
+    (the mean peak divided by eps) and ``mpc_ms_mean``.
+    """
+    if not base.risk_samples:
+        raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")
+    cells = [(m, float(e)) for m in methods for e in epsilons]
+    rows = []
+    for method, epsilon in tqdm(cells, desc="epsilon-sweep", unit="cell", disable=not progress,
+                                dynamic_ncols=True):
+        spec = replace(base, method=method, epsilon=epsilon)
+        s = run(spec, runs, seed, progress, label=f"{method} eps={epsilon:g}").summary
+        rows.append({
+            "method": method,
+            "epsilon": epsilon,
+            "success_rate": s["success_rate"],
+            "collisions": s["collisions"],
+            "collision_rate": s["collision_rate"],
+            "step_collision_probability_max": s["step_collision_probability_max"],
+            "peak_collision_probability_mean": s["peak_collision_probability_mean"],
+            "pairs_above_epsilon_fraction": s["pairs_above_epsilon_fraction"],
+            "peak_over_epsilon": s["peak_collision_probability_mean"] / epsilon,
+            "min_separation": s["min_separation"],
+            "mpc_ms_mean": s["mpc_ms_mean"],
+        })
+    return {"spec": base.describe(), "runs": runs, "seed": seed, "rows": rows,
+            "paper": paper.EPSILON_SWEEP.get(base.model)}
+
+
+def sweep_table(result: dict[str, Any]) -> str:
+    """One row per (method, eps)."""
+    rows = [[
+        r["method"],
+        f"{r['epsilon']:g}",
+        percent(r["success_rate"]),
+        str(r["collisions"]),
+        cell(r["peak_collision_probability_mean"], 3),
+        cell(r["peak_over_epsilon"], 2),
+        cell(r["step_collision_probability_max"], 3),
+        percent(r["pairs_above_epsilon_fraction"]),
+        cell(r["min_separation"]),
+    ] for r in result["rows"]]
+    headers = ["method", "eps", "success", "collisions", "mean peak P", "mean peak P / eps",
+               "max step P", "pairs with peak > eps", "min separation (m)"]
+    return markdown_table(headers, rows)
+
+
+def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
+    """Left: success rate against eps. Right: mean (and max) peak per-step collision
+    probability under the beliefs against eps, with the line ``P = eps`` a valid method stays
+    under."""
+    figure = Figure(figsize=(11.0, 4.2), layout="constrained")
+    success_ax, risk_ax = figure.subplots(1, 2)
+    methods = list(dict.fromkeys(r["method"] for r in result["rows"]))
+    for k, method in enumerate(methods):
+        rows = [r for r in result["rows"] if r["method"] == method]
+        eps = np.array([r["epsilon"] for r in rows])
+        success_ax.plot(eps, [r["success_rate"] for r in rows], "o-", color=f"C{k}",
+                        label=method)
+        risk_ax.plot(eps, [r["peak_collision_probability_mean"] for r in rows], "o-",
+                     color=f"C{k}", label=f"{method} mean peak")
+        risk_ax.plot(eps, [r["step_collision_probability_max"] for r in rows], "v:",
+                     color=f"C{k}", alpha=0.7, label=f"{method} max")
+    grid = np.array([0.0, max(r["epsilon"] for r in result["rows"])])
+    risk_ax.plot(grid, grid, "k--", lw=1, label="P = eps")
+    success_ax.set_ylim(-0.05, 1.05)
+    success_ax.set_xlabel("eps")
+    success_ax.set_ylabel("success rate")
+    risk_ax.set_xlabel("eps")
+    risk_ax.set_ylabel("per-step collision probability (beliefs, MC)")
+    for ax in (success_ax, risk_ax):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    spec = result["spec"]
+    figure.suptitle(f"{spec['model']} swap x{spec['n_agents']}, {spec['mode']}, "
+                    f"{result['runs']} run(s) per point")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    return path
