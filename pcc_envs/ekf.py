@@ -53,7 +53,7 @@ class ExtendedKalmanFilter:
         self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Propagate beliefs one step: ``mean+ = f(mean, u)``, ``cov+ = A cov A^T + Q``."""
-        mean_next, a, _ = self.model.linearise_batch(mean, u)
+        mean_next, a = self.model.step_with_jacobian_batch(mean, u)
         cov_next = a @ cov @ a.transpose(0, 2, 1) + self.process_cov
         return mean_next, _symmetrise(cov_next)
 

@@ -5,8 +5,8 @@ period ``dt`` (seconds), built from CasADi ``SX`` symbols, so the same definitio
 
 * numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many: one mapped
   CasADi call through its zero-copy buffer interface, a few microseconds),
-* exact Jacobians ``A = df/dx``, ``B = df/du`` for the EKF (``model.jacobians_batch``, or
-  ``model.linearise_batch`` for ``f``, ``A`` and ``B`` in one call),
+* exact Jacobians ``A = df/dx``, ``B = df/du`` (``model.jacobians_batch``; the EKF uses
+  ``model.step_with_jacobian_batch`` for ``f`` and ``A`` in one call),
 * symbolic expressions for the MPC (call ``model.f`` on ``MX``/``SX`` arguments).
 
 Conventions: SI units (m, s, rad); the world frame is x-y(-z) with z up; the position of a robot
@@ -106,7 +106,8 @@ class RobotModel:
     measurement_indices: tuple[int, ...]
     angle_indices: tuple[int, ...]
     fallback_input: np.ndarray
-    _linearisation: ca.Function = field(repr=False)
+    _jacobians: ca.Function = field(repr=False)
+    _transition: ca.Function = field(repr=False)
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
 
     @property
@@ -131,14 +132,14 @@ class RobotModel:
 
     def jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``A = df/dx`` ``(n, nx, nx)`` and ``B = df/du`` ``(n, nx, nu)`` at ``n`` points."""
-        _, a, b = self.linearise_batch(x, u)
-        return a, b
+        return self._evaluator(self._jacobians, len(x))(x, u)
 
-    def linearise_batch(
+    def step_with_jacobian_batch(
         self, x: np.ndarray, u: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``f(x, u)`` ``(n, nx)``, ``A`` ``(n, nx, nx)`` and ``B`` ``(n, nx, nu)`` in one call."""
-        return self._evaluator(self._linearisation, len(x))(x, u)
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``f(x, u)`` ``(n, nx)`` and ``A = df/dx`` ``(n, nx, nx)`` in one call (the EKF's
+        prediction; cheaper than :meth:`jacobians_batch` as it skips ``B``)."""
+        return self._evaluator(self._transition, len(x))(x, u)
 
     def _evaluator(self, function: ca.Function, n: int) -> _BatchEvaluator:
         """The cached buffer evaluator of ``function`` over ``n`` points (not thread-safe)."""
@@ -165,14 +166,12 @@ def _sinc(z: ca.SX) -> ca.SX:
 
 def _finish(name: str, x: ca.SX, u: ca.SX, x_next: ca.SX, **fields) -> RobotModel:
     f = ca.Function(f"{name}_step", [x, u], [x_next], ["x", "u"], ["x_next"])
-    jac = ca.Function(
-        f"{name}_linearisation",
-        [x, u],
-        [x_next, ca.densify(ca.jacobian(x_next, x)), ca.densify(ca.jacobian(x_next, u))],
-        ["x", "u"],
-        ["x_next", "A", "B"],
+    a = ca.densify(ca.jacobian(x_next, x))
+    jacobians = ca.Function(
+        f"{name}_jacobians", [x, u], [a, ca.densify(ca.jacobian(x_next, u))], ["x", "u"], ["A", "B"]
     )
-    return RobotModel(name=name, f=f, _linearisation=jac, **fields)
+    transition = ca.Function(f"{name}_transition", [x, u], [x_next, a], ["x", "u"], ["x_next", "A"])
+    return RobotModel(name=name, f=f, _jacobians=jacobians, _transition=transition, **fields)
 
 
 def unicycle(

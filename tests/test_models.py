@@ -100,7 +100,7 @@ def test_bad_model_options_raise(name, options, message):
         make_model(name, **options)
 
 
-def test_models_pickle_after_use_and_linearise_matches_step():
+def test_models_pickle_after_use_and_step_with_jacobian_matches():
     import pickle
 
     rng = np.random.default_rng(3)
@@ -112,10 +112,8 @@ def test_models_pickle_after_use_and_linearise_matches_step():
             (3, 1),
         )
         u = rng.uniform(model.u_low, model.u_high, size=(3, model.input_dim))
-        x_next, a, b = model.linearise_batch(x, u)
+        x_next, a = model.step_with_jacobian_batch(x, u)
         np.testing.assert_array_equal(x_next, model.step_batch(x, u))
-        a2, b2 = model.jacobians_batch(x, u)
-        np.testing.assert_array_equal(a, a2)
-        np.testing.assert_array_equal(b, b2)
+        np.testing.assert_allclose(a, model.jacobians_batch(x, u)[0], atol=1e-14)
         copy = pickle.loads(pickle.dumps(model))
         np.testing.assert_array_equal(copy.step_batch(x, u), x_next)
