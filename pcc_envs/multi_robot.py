@@ -91,7 +91,8 @@ class MultiRobotEnv(ParallelEnv):
         self._ekf = ExtendedKalmanFilter(self.model, self._process_cov, config.measurement_cov())
         self._process_sqrt = _psd_sqrt(self._process_cov)
         self._measurement_sqrt = _psd_sqrt(self._ekf.measurement_cov)
-        self._initial_sqrt = _psd_sqrt(self._initial_cov())
+        self._initial_cov = self._initial_belief_cov()
+        self._initial_sqrt = _psd_sqrt(self._initial_cov)
         self._diagonal = (np.arange(n), np.arange(n))
         self._measured = np.array(self.model.measurement_indices)
         size = observation_size(config.model, config.k_nearest)
@@ -129,7 +130,7 @@ class MultiRobotEnv(ParallelEnv):
         self._true = scenario.starts.copy()
         mean = self._true + rng.standard_normal(self._true.shape) @ self._initial_sqrt.T
         self._mean = self._ekf.normalise(mean)
-        self._cov = np.broadcast_to(self._initial_cov(), (n,) + self._initial_cov().shape).copy()
+        self._cov = np.broadcast_to(self._initial_cov, (n,) + self._initial_cov.shape).copy()
         self._goals = scenario.goals.copy()
         self._active = np.ones(n, dtype=bool)
         self._reached = np.zeros(n, dtype=bool)
@@ -341,7 +342,8 @@ class MultiRobotEnv(ParallelEnv):
                 f"unknown agent {agent!r}; agents are {self.possible_agents}"
             ) from None
 
-    def _initial_cov(self) -> np.ndarray:
+    def _initial_belief_cov(self) -> np.ndarray:
+        """``P0``: the measurement covariance on measured states, else the velocity variance."""
         nx = self.model.state_dim
         cov = np.diag(np.full(nx, self.config.initial_velocity_variance))
         index = list(self.model.measurement_indices)

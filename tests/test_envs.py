@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import pcc_envs
@@ -252,3 +254,33 @@ def test_pcc_envs_imports_nothing_from_the_packages_above_it():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    model=st.sampled_from(MODELS),
+    n_agents=st.integers(1, 8),
+    n_obstacles=st.integers(0, 5),
+    seed=st.integers(0, 2**31),
+)
+def test_random_scenarios_start_collision_free(model, n_agents, n_obstacles, seed):
+    env = pcc_envs.parallel_env(
+        model=model, scenario="random", n_agents=n_agents, n_obstacles=n_obstacles
+    )
+    obs, infos = env.reset(seed=seed)
+    assert all(info["min_clearance"] > 0 for info in infos.values())
+    assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+    starts = np.array([info["state"][: env.model.position_dim] for info in infos.values()])
+    goals = np.array([env.goal(a) for a in env.agents])
+    assert np.all(np.linalg.norm(goals - starts, axis=1) >= 1.0)
+
+
+QUADROTOR_ENV = pcc_envs.parallel_env(model="quadrotor")
+
+
+@given(action=st.lists(st.floats(-1, 1), min_size=4, max_size=4))
+def test_action_mapping_round_trips_within_bounds(action):
+    env = QUADROTOR_ENV
+    u = env.action_to_input(action)
+    assert np.all(u >= env.model.u_low - 1e-12) and np.all(u <= env.model.u_high + 1e-12)
+    np.testing.assert_allclose(env.input_to_action(u), action, atol=1e-12)
