@@ -44,6 +44,7 @@ def test_human_mode_runs_headless(monkeypatch):
         env.step({a: np.zeros(2) for a in env.agents})
         env.close()
     finally:
+        plt.ioff()
         plt.switch_backend(backend)
 
 
