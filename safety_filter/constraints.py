@@ -1,0 +1,239 @@
+"""Smooth MPC forms of the chance constraint ``P(collision) <= epsilon``.
+
+For the relative mean ``d = p_robot - p_obstacle`` (metres) and covariances held fixed during
+one MPC solve, every method of :data:`CONSTRAINT_METHODS` gives
+
+    g(d) = d^T quadratic d + linear^T d - offset >= 0,
+
+with ``quadratic`` positive semi-definite (so ``g`` is convex in ``d``). ``epsilon`` is the
+maximum allowed probability that the two spheres overlap. Scaling (the MPC's L1 slack
+penalty relies on ``g`` being O(1) near the boundary): the quadratic forms are normalised to
+``offset = 1`` (``g = d^T A d - 1``, dimensionless), the linear forms to a unit-norm
+``linear`` (``g`` = signed distance in metres to the half-space boundary). A constraint that
+holds everywhere is ``(0, 0, -1)`` (``g = 1``), one that cannot hold is ``(0, 0, 1)``.
+
+Forms (``S = cov_robot + cov_obstacle``, ``r = radius_robot + radius_obstacle``,
+``alpha = r^2``, ``z = Phi^-1(1 - epsilon)``):
+
+* ``ncx2_bound``: ``d^T S^-1 d >= kappa``, ``kappa`` the non-centrality at which
+  ``F_ncx2(alpha / lambda_min(S); n, kappa) = epsilon`` (``kappa = 0`` -- always satisfied --
+  if the central chi-square already gives ``<= epsilon``; cannot hold for singular ``S``).
+* ``halfspace_bound``: ``a^T d >= r + z sqrt(a^T S a)`` with ``a`` the optimal half-space
+  direction at ``d_ref``.
+* ``zhu2019``: the same with ``a = d_ref / ||d_ref||``.
+* ``pcc_bound``: per pair, the ``ncx2_bound`` or ``halfspace_bound`` form, whichever bound is
+  smaller (less conservative) at ``d_ref``.
+* ``thomas2021``: the paper's ``||d||^2 >= alpha - F_chi2^-1(epsilon) / lambda_max(S^-1)``.
+  NOT valid: it allows ``||d|| < r`` (inside the combined radius); at ``epsilon = 0.1``,
+  ``S = 0.04 I``, ``r = 0.4`` its boundary has a true collision probability of 0.42.
+* ``bounding_volume``: ``d^T E^-1 d >= 1``, ``E`` the k-sigma bounding ellipsoid
+  (:func:`safety_filter.probability.bounding_ellipsoid_matrix`); ignores ``epsilon``.
+  NOT valid (a geometric margin, not a probability bound).
+
+Every valid method's region ``g(d) >= 0`` implies ``P_exact(collision) <= epsilon``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi
+import numpy as np
+from scipy import special
+
+from safety_filter import probability
+from safety_filter.validation import (
+    broadcast_batch,
+    check_covariance,
+    check_epsilon,
+    check_method,
+    check_points,
+    check_radius,
+)
+
+CONSTRAINT_METHODS: tuple[str, ...] = (
+    "pcc_bound",
+    "thomas2021",
+    "zhu2019",
+    "bounding_volume",
+    "ncx2_bound",
+    "halfspace_bound",
+)
+
+
+@dataclass(frozen=True)
+class ConstraintCoefficients:
+    """``g(d) = d^T quadratic d + linear^T d - offset >= 0`` on ``d = p_robot - p_obstacle``.
+
+    Attributes: ``quadratic (..., d, d)`` (PSD), ``linear (..., d)``, ``offset (...)``.
+    """
+
+    quadratic: np.ndarray
+    linear: np.ndarray
+    offset: np.ndarray
+
+    def values(self, d: Any) -> np.ndarray:
+        """``g`` at relative means ``d (..., d)`` (broadcast against the batch)."""
+        d = np.asarray(d, dtype=float)
+        return (
+            np.einsum("...i,...ij,...j->...", d, self.quadratic, d)
+            + np.einsum("...i,...i->...", self.linear, d)
+            - self.offset
+        )
+
+
+def _always(dim: int, batch: int, sign: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(0, 0, -sign)`` coefficients: ``g = sign`` everywhere (``+1`` holds, ``-1`` cannot)."""
+    return np.zeros((batch, dim, dim)), np.zeros((batch, dim)), np.full(batch, -sign)
+
+
+def _select(mask: np.ndarray, first: tuple, second: tuple) -> tuple:
+    """Per pair, the coefficients ``first`` where ``mask`` else ``second``."""
+    return tuple(
+        np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(first, second)
+    )
+
+
+def _quadratic_form(matrix: np.ndarray, kappa: np.ndarray) -> tuple:
+    """``d^T matrix d >= kappa`` normalised to offset 1; ``kappa <= 0`` always holds."""
+    batch, dim = matrix.shape[0], matrix.shape[-1]
+    positive = kappa > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scaled = matrix / np.where(positive, kappa, 1.0)[:, None, None]
+    form = (scaled, np.zeros((batch, dim)), np.ones(batch))
+    return _select(positive, form, _always(dim, batch, 1.0))
+
+
+def _ncx2_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
+    threshold = probability.ncx2_threshold(pairs)
+    finite = np.isfinite(threshold)
+    threshold = np.where(finite, threshold, 1.0)
+    needed = special.chndtr(threshold, pairs.dim, 0.0) > epsilon
+    kappa = np.zeros_like(threshold)
+    kappa[needed] = special.chndtrinc(threshold[needed], pairs.dim, epsilon[needed])
+    with np.errstate(divide="ignore"):
+        inverse_eig = np.where(pairs.eigval > 0, 1.0 / pairs.eigval, 0.0)
+    inverse = np.einsum("bij,bj,bkj->bik", pairs.eigvec, inverse_eig, pairs.eigvec)
+    form = _quadratic_form(inverse, kappa)
+    return _select(finite, form, _always(pairs.dim, len(threshold), -1.0))
+
+
+def _linear_form(pairs: probability.Pairs, direction: np.ndarray, epsilon: np.ndarray) -> tuple:
+    """``a^T d >= r + Phi^-1(1 - eps) sqrt(a^T S a)`` for unit world ``direction``."""
+    std = np.sqrt(np.maximum(np.einsum("bi,bij,bj->b", direction, pairs.cov, direction), 0.0))
+    offset = pairs.radius + special.ndtri(1.0 - epsilon) * std
+    batch, dim = direction.shape
+    return np.zeros((batch, dim, dim)), direction, offset
+
+
+def _halfspace_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
+    return _linear_form(pairs, probability.optimal_halfspace(pairs)[0], epsilon)
+
+
+def _zhu_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
+    return _linear_form(pairs, pairs.to_world(probability.zhu_direction(pairs)), epsilon)
+
+
+def _pcc_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
+    ncx2 = probability.evaluate(pairs, "ncx2_bound")
+    direction, halfspace = probability.optimal_halfspace(pairs)
+    return _select(ncx2 < halfspace, _ncx2_form(pairs, epsilon),
+                   _linear_form(pairs, direction, epsilon))
+
+
+def _thomas_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
+    quantile = special.chdtri(pairs.dim, 1.0 - epsilon)  # F_chi2^-1(eps)
+    kappa = pairs.radius**2 - quantile * pairs.eigval[:, 0]
+    return _quadratic_form(np.broadcast_to(np.eye(pairs.dim), pairs.cov.shape), kappa)
+
+
+def _bounding_volume_form(pairs: probability.Pairs, k_sigma: float) -> tuple:
+    shape = probability.bounding_ellipsoid_matrix(pairs.cov_robot, pairs.cov_obstacle,
+                                                  pairs.radius, k_sigma)
+    inverse, singular = probability.ellipsoid_quadratic(shape)
+    return _quadratic_form(inverse, np.where(singular, 0.0, 1.0))
+
+
+_FORMS = {
+    "pcc_bound": _pcc_form,
+    "thomas2021": _thomas_form,
+    "zhu2019": _zhu_form,
+    "ncx2_bound": _ncx2_form,
+    "halfspace_bound": _halfspace_form,
+}
+
+
+def constraint_coefficients(
+    method: str,
+    d_ref: Any,
+    cov_robot: Any,
+    cov_obstacle: Any,
+    radius_robot: Any,
+    radius_obstacle: Any,
+    epsilon: Any,
+    *,
+    k_sigma: float = 3.0,
+) -> ConstraintCoefficients:
+    """Coefficients of the smooth chance constraint ``g(d) >= 0`` (see the module docstring).
+
+    Args:
+        method: one of :data:`CONSTRAINT_METHODS`.
+        d_ref: reference relative mean ``p_robot - p_obstacle`` ``(..., d)`` (metres), e.g.
+            from the last loop's plan; sets the half-space direction and ``pcc_bound``'s choice.
+        cov_robot, cov_obstacle: position covariances ``(..., d, d)`` (m^2), fixed for the
+            solve (``cov_obstacle=None``: deterministic obstacle).
+        radius_robot, radius_obstacle: radii ``(...)`` (metres).
+        epsilon: maximum allowed overlap probability, in (0, 1), scalar or ``(...)``.
+        k_sigma: the enlargement of ``bounding_volume`` (default 3).
+
+    Leading axes broadcast; returns arrays of shape ``batch + (d, d)``, ``batch + (d,)``,
+    ``batch``. Raises ``ValueError`` for invalid input.
+    """
+    check_method(method, CONSTRAINT_METHODS)
+    d_ref = check_points("d_ref", d_ref)
+    dim = d_ref.shape[-1]
+    cov_robot = check_covariance("cov_robot", cov_robot, dim)
+    cov_obstacle = check_covariance(
+        "cov_obstacle", np.zeros((dim, dim)) if cov_obstacle is None else cov_obstacle, dim
+    )
+    batch, arrays = broadcast_batch(
+        d_ref=(d_ref, 1),
+        cov_robot=(cov_robot, 2),
+        cov_obstacle=(cov_obstacle, 2),
+        radius_robot=(check_radius("radius_robot", radius_robot), 0),
+        radius_obstacle=(check_radius("radius_obstacle", radius_obstacle), 0),
+        epsilon=(np.asarray(check_epsilon(epsilon)), 0),
+    )
+    d_ref, covx, covs, rx, rs, eps = (a.reshape((-1,) + a.shape[len(batch):]) for a in arrays)
+    pairs = probability.relative_pairs(d_ref, covx + covs, rx + rs, batch, d_ref, covx,
+                                       np.zeros_like(d_ref), covs)
+    if method == "bounding_volume":
+        form = _bounding_volume_form(pairs, k_sigma)
+    else:
+        form = _FORMS[method](pairs, eps)
+    quadratic, linear, offset = (np.ascontiguousarray(a).reshape(batch + a.shape[1:])
+                                 for a in form)
+    return ConstraintCoefficients(quadratic, linear, offset)
+
+
+def _as_casadi(value: Any) -> Any:
+    """CasADi symbols pass through; numbers become ``casadi.DM`` (``numpy - MX`` would build
+    an object array)."""
+    if isinstance(value, (casadi.SX, casadi.MX, casadi.DM)):
+        return value
+    return casadi.DM(np.asarray(value, dtype=float))
+
+
+def casadi_constraint(d: Any, quadratic: Any, linear: Any, offset: Any) -> Any:
+    """CasADi expression of ``g(d) = d^T quadratic d + linear^T d - offset`` for one pair.
+
+    ``d`` is a CasADi ``SX``/``MX`` (or numeric) column of length ``dim``; the coefficients are
+    numpy arrays ``(dim, dim)``, ``(dim,)``, scalar, or CasADi expressions of those shapes
+    (e.g. MPC parameters). Returns a 1x1 expression of the same kind as ``d``.
+    """
+    d = _as_casadi(d)
+    quadratic, linear, offset = (_as_casadi(v) for v in (quadratic, linear, offset))
+    if linear.shape[0] == 1 and linear.shape[1] != 1:
+        linear = linear.T
+    return casadi.bilin(quadratic, d, d) + casadi.dot(linear, d) - offset

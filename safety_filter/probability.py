@@ -1,0 +1,625 @@
+"""Probability that two uncertain spheres overlap, by the methods compared in Thomas et al. 2021.
+
+Model (SI units): robot centre ``x ~ N(mu_robot, cov_robot)``, obstacle centre
+``s ~ N(mu_obstacle, cov_obstacle)``, independent, radii ``radius_robot`` and
+``radius_obstacle``. With ``w = x - s ~ N(mu, S)``, ``mu = mu_robot - mu_obstacle``,
+``S = cov_robot + cov_obstacle`` and ``r = radius_robot + radius_obstacle``, the spheres
+overlap iff ``||w|| <= r``, so the collision probability is ``P(||w||^2 <= r^2)``: the CDF of a
+generalized chi-square ``sum_i l_i (z_i + b_i)^2`` with ``l = eig(S)``.
+
+:func:`collision_probability` evaluates it by any method of :data:`METHODS`; each method's
+docstring gives its source and whether it is a valid upper bound (recorded in
+:data:`VALID_UPPER_BOUND`). The project's default for the safety filter is ``pcc_bound``.
+Inputs broadcast over leading batch axes; a single pair returns a ``float``.
+
+Everything is computed in the eigenbasis of ``S`` (``S = V diag(l) V^T``, ``l`` ascending,
+``m = V^T mu``); eigenvalues below ``1e-13 * max(l_max, r^2)`` are rounding noise of a singular
+``S`` and are set to exactly zero, so singular covariances are handled as the degenerate
+Gaussians they are.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import special
+
+from safety_filter.validation import (
+    broadcast_batch,
+    check_covariance,
+    check_method,
+    check_points,
+    check_radius,
+    symmetric_eigh,
+)
+
+_ZERO_EIGENVALUE_RTOL = 1e-13
+_NEWTON_MAX_STEPS = 60
+
+
+# ----------------------------------------------------------------------------------------------
+# Pairs in the eigenbasis
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """A flat batch of validated robot/obstacle pairs and their relative Gaussian.
+
+    Attributes (``B`` pairs, dimension ``d``; metres and m^2):
+        mu_robot, cov_robot, mu_obstacle, cov_obstacle: the inputs, ``(B, d)``/``(B, d, d)``.
+        radius: combined radius ``r = radius_robot + radius_obstacle`` ``(B,)``.
+        mean: relative mean ``mu = mu_robot - mu_obstacle`` ``(B, d)``.
+        cov: relative covariance ``S = cov_robot + cov_obstacle`` ``(B, d, d)``.
+        eigval: eigenvalues of ``S``, ascending, tiny ones set to 0 ``(B, d)``.
+        eigvec: eigenvectors of ``S`` (columns) ``(B, d, d)``.
+        m: the mean in the eigenbasis, ``V^T mu`` ``(B, d)``.
+        batch_shape: shape of the caller's batch (``()`` for a single pair).
+    """
+
+    mu_robot: np.ndarray
+    cov_robot: np.ndarray
+    mu_obstacle: np.ndarray
+    cov_obstacle: np.ndarray
+    radius: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    eigval: np.ndarray
+    eigvec: np.ndarray
+    m: np.ndarray
+    batch_shape: tuple[int, ...]
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension (2 or 3)."""
+        return self.mean.shape[-1]
+
+    def to_eigenbasis(self, vectors: np.ndarray) -> np.ndarray:
+        """Vectors ``(B, ..., d)`` in world coordinates expressed in the eigenbasis of ``S``."""
+        return np.einsum("bji,b...j->b...i", self.eigvec, vectors)
+
+    def to_world(self, vectors: np.ndarray) -> np.ndarray:
+        """Vectors ``(B, ..., d)`` in the eigenbasis expressed in world coordinates."""
+        return np.einsum("bij,b...j->b...i", self.eigvec, vectors)
+
+
+def make_pairs(
+    mu_robot: Any,
+    cov_robot: Any,
+    mu_obstacle: Any,
+    cov_obstacle: Any,
+    radius_robot: Any,
+    radius_obstacle: Any,
+) -> Pairs:
+    """Validate and broadcast the inputs of :func:`collision_probability` into :class:`Pairs`.
+
+    ``cov_obstacle=None`` means a deterministic obstacle (zero covariance).
+    """
+    mu_robot = check_points("mu_robot", mu_robot)
+    dim = mu_robot.shape[-1]
+    mu_obstacle = check_points("mu_obstacle", mu_obstacle, dim)
+    cov_robot = check_covariance("cov_robot", cov_robot, dim)
+    if cov_obstacle is None:
+        cov_obstacle = np.zeros((dim, dim))
+    cov_obstacle = check_covariance("cov_obstacle", cov_obstacle, dim)
+    batch, arrays = broadcast_batch(
+        mu_robot=(mu_robot, 1),
+        cov_robot=(cov_robot, 2),
+        mu_obstacle=(mu_obstacle, 1),
+        cov_obstacle=(cov_obstacle, 2),
+        radius_robot=(check_radius("radius_robot", radius_robot), 0),
+        radius_obstacle=(check_radius("radius_obstacle", radius_obstacle), 0),
+    )
+    mux, covx, mus, covs, rx, rs = (a.reshape((-1,) + a.shape[len(batch):]) for a in arrays)
+    return relative_pairs(mux - mus, covx + covs, rx + rs, batch, mux, covx, mus, covs)
+
+
+def relative_pairs(
+    mean: np.ndarray,
+    cov: np.ndarray,
+    radius: np.ndarray,
+    batch_shape: tuple[int, ...],
+    mu_robot: np.ndarray | None = None,
+    cov_robot: np.ndarray | None = None,
+    mu_obstacle: np.ndarray | None = None,
+    cov_obstacle: np.ndarray | None = None,
+) -> Pairs:
+    """:class:`Pairs` from already validated flat relative quantities ``(B, d)``, ``(B, d, d)``,
+    ``(B,)``; the robot/obstacle split defaults to a deterministic obstacle at the origin."""
+    eigval, eigvec = symmetric_eigh(cov)
+    scale = np.maximum(eigval[:, -1], radius**2)
+    eigval = np.where(eigval > _ZERO_EIGENVALUE_RTOL * scale[:, None], eigval, 0.0)
+    return Pairs(
+        mu_robot=mean if mu_robot is None else mu_robot,
+        cov_robot=cov if cov_robot is None else cov_robot,
+        mu_obstacle=np.zeros_like(mean) if mu_obstacle is None else mu_obstacle,
+        cov_obstacle=np.zeros_like(cov) if cov_obstacle is None else cov_obstacle,
+        radius=radius,
+        mean=mean,
+        cov=cov,
+        eigval=eigval,
+        eigvec=eigvec,
+        m=np.einsum("bji,bj->bi", eigvec, mean),
+        batch_shape=batch_shape,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Shared numerical pieces
+# ----------------------------------------------------------------------------------------------
+
+
+def _ratio_cdf(numerator: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``Phi(numerator / std)``, with the degenerate ``std = 0`` limit ``[numerator >= 0]``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = special.ndtr(numerator / std)
+    return np.where(std > 0, value, (numerator >= 0).astype(float))
+
+
+def _interval_probability(mean: np.ndarray, std: np.ndarray, half_width: np.ndarray) -> np.ndarray:
+    """``P(|mean + std Z| <= half_width)`` for standard normal ``Z`` (``std = 0`` allowed)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = special.ndtr((half_width - mean) / std) - special.ndtr((-half_width - mean) / std)
+    return np.where(std > 0, value, (np.abs(mean) <= half_width).astype(float))
+
+
+def halfspace_probability(
+    direction: np.ndarray, m: np.ndarray, eigval: np.ndarray, radius: np.ndarray
+) -> np.ndarray:
+    """``P(a^T w <= r) = Phi((r - a^T mu) / sqrt(a^T S a))`` for unit ``a`` (eigenbasis).
+
+    The ball ``||w|| <= r`` lies in the half-space ``a^T w <= r``, so this is a valid upper
+    bound on the collision probability for every unit ``a``.
+    """
+    std = np.sqrt(np.einsum("bi,bi,bi->b", direction, eigval, direction))
+    return _ratio_cdf(radius - np.einsum("bi,bi->b", direction, m), std)
+
+
+def _secular_root(
+    m2: np.ndarray, eigval: np.ndarray, beta: np.ndarray, target: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Root ``c`` of ``sum_i m2_i / (beta + c l_i)^2 = target^2``, starting left of it.
+
+    ``1 / ||x(c)||`` with ``x_i = m_i / (beta + c l_i)`` is concave and increasing in ``c``
+    (it is the More-Sorensen secular function of ``(diag(beta / l) + c)^-1 (m / l)``), so Newton
+    steps on ``1/||x|| - 1/target`` from a start with ``||x|| >= target`` increase
+    monotonically to the root (or to +inf if there is none; the callers handle that).
+    """
+    for _ in range(_NEWTON_MAX_STEPS):
+        den = beta[:, None] + c[:, None] * eigval
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            x2 = m2 / den**2
+            norm2 = x2.sum(-1)
+            slope = (x2 * eigval / den).sum(-1) / norm2**1.5
+            step = (1.0 / target - 1.0 / np.sqrt(norm2)) / slope
+        step = np.where(np.isfinite(step) & (slope > 0), step, 0.0)
+        c = c + step
+        if np.all(np.abs(step) <= 1e-13 * (1.0 + np.abs(c))):
+            break
+    return c
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    """Rows of ``vectors`` scaled to unit norm (NaN rows where the norm is 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def _halfspace_candidates(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Candidate directions ``(B, 5, d)`` (eigenbasis) for the optimal half-space.
+
+    The maximiser of ``(a^T m - r) / sqrt(a^T L a)`` over unit ``a`` satisfies
+    ``m = (r I + c L) a`` (Lagrange), i.e. ``a_i = m_i / (r + c l_i)`` with ``||a|| = 1`` and
+    ``c > -r / l_max``: a secular equation solved by monotone Newton steps. The other
+    candidates cover its degenerate cases: the Zhu direction ``m / ||m||``, the top
+    eigenvector (coincident means), the "hard case" where ``m`` has no component along the top
+    eigenvector (``c = -r / l_max``), and the null-space direction of a singular ``S``.
+    Candidates may be NaN where undefined.
+    """
+    dim = m.shape[-1]
+    m2 = m * m
+    top = eigval[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        start = np.where(eigval > 0, (np.abs(m) - radius[:, None]) / eigval, -np.inf).max(-1)
+        lower = -radius / top
+    start = np.where(np.isfinite(start), np.maximum(start, lower), 0.0)
+    c = _secular_root(m2, eigval, radius, np.ones_like(radius), start)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        newton = _unit(m / (radius[:, None] + c[:, None] * eigval))
+        perp = m[:, :-1] / (radius[:, None] + lower[:, None] * eigval[:, :-1])
+    hard = np.concatenate(
+        [perp, np.sqrt(np.maximum(1.0 - (perp**2).sum(-1, keepdims=True), 0.0))], -1
+    )
+    top_vector = np.broadcast_to(np.eye(dim)[-1], m.shape)
+    null = _unit(np.where(eigval > 0, 0.0, m))
+    return np.stack([newton, _unit(m), top_vector, _unit(hard), null], 1)
+
+
+def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
+    """The optimal half-space bound ``min_a Phi((r - a^T mu) / sqrt(a^T S a))``.
+
+    Returns ``(direction (B, d) in world coordinates, bound (B,))``. The direction is found
+    by a Lagrange-multiplier root in the eigenbasis (see :func:`_halfspace_candidates`); the
+    bound is the exact half-space probability of the returned direction, so it is a valid
+    upper bound even where the optimiser is not exact.
+    """
+    candidates = _halfspace_candidates(pairs.m, pairs.eigval, pairs.radius)
+    count = candidates.shape[1]
+    flat = candidates.reshape(-1, pairs.dim)
+    values = halfspace_probability(
+        flat,
+        np.repeat(pairs.m, count, 0),
+        np.repeat(pairs.eigval, count, 0),
+        np.repeat(pairs.radius, count, 0),
+    ).reshape(-1, count)
+    values = np.where(np.isnan(candidates).any(-1), np.inf, values)
+    best = values.argmin(-1)
+    rows = np.arange(len(best))
+    return pairs.to_world(candidates[rows, best]), values[rows, best]
+
+
+def zhu_direction(pairs: Pairs) -> np.ndarray:
+    """Zhu 2019's half-space normal ``mu / ||mu||`` (eigenbasis); the top eigenvector of ``S``
+    where the means coincide (any unit vector gives a valid bound; this one the tightest)."""
+    unit = _unit(pairs.m)
+    return np.where(np.isnan(unit), np.eye(pairs.dim)[-1], unit)
+
+
+def bounding_ellipsoid_matrix(
+    cov_robot: np.ndarray, cov_obstacle: np.ndarray, radius: np.ndarray, k_sigma: float
+) -> np.ndarray:
+    """Shape matrix ``E (B, d, d)`` of the k-sigma bounding volume ``{w : w^T E^-1 w <= 1}``.
+
+    The bounding-volume method enlarges the robot and the obstacle by their k-sigma
+    ellipsoids; the enlarged bodies overlap iff ``mu`` lies in the Minkowski sum of the ball of
+    radius ``r`` and the two ellipsoids ``k^2 cov_robot``, ``k^2 cov_obstacle``. We use the
+    trace-minimal outer ellipsoid of that sum, ``E = (sum_j sqrt(tr E_j)) sum_j E_j /
+    sqrt(tr E_j)`` (exact when all three are balls, e.g. Table 1), which keeps the MPC
+    constraint a smooth quadratic.
+    """
+    dim = cov_robot.shape[-1]
+    parts = [radius[:, None, None] ** 2 * np.eye(dim), k_sigma**2 * cov_robot,
+             k_sigma**2 * cov_obstacle]
+    roots = [np.sqrt(np.trace(part, axis1=-2, axis2=-1))[:, None, None] for part in parts]
+    total = sum(roots)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return total * sum(np.where(root > 0, part / root, 0.0) for part, root in zip(parts, roots))
+
+
+def ellipsoid_quadratic(shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(E^-1 (B, d, d), singular (B,))`` for PSD shape matrices ``E``; a singular ``E`` (an
+    ellipsoid with empty interior) gives ``E^-1 = 0`` and ``singular = True``."""
+    eigval, eigvec = symmetric_eigh(shape)
+    singular = eigval[:, 0] <= _ZERO_EIGENVALUE_RTOL * eigval[:, -1]
+    with np.errstate(divide="ignore"):
+        inverse = np.where(singular[:, None], 0.0, 1.0 / eigval)
+    return np.einsum("bij,bj,bkj->bik", eigvec, inverse, eigvec), singular
+
+
+def ncx2_threshold(pairs: Pairs) -> np.ndarray:
+    """``alpha / lambda_min(S)`` (inf for singular ``S``), the ncx2 bound's CDF argument."""
+    with np.errstate(divide="ignore"):
+        return np.where(pairs.eigval[:, 0] > 0, pairs.radius**2 / pairs.eigval[:, 0], np.inf)
+
+
+def mahalanobis2(pairs: Pairs) -> np.ndarray:
+    """``mu^T S^-1 mu`` (inf if ``mu`` has a component in the null space of a singular S)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(pairs.m == 0, 0.0, pairs.m**2 / pairs.eigval)
+    return terms.sum(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Methods
+# ----------------------------------------------------------------------------------------------
+
+
+def _tanh_sinh(step: float, t_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tanh-sinh (double-exponential) nodes and weights on (0, 1)."""
+    t = np.arange(-t_max, t_max + step / 2, step)
+    s = 0.5 * np.pi * np.sinh(t)
+    return 0.5 * (1.0 + np.tanh(s)), step * 0.25 * np.pi * np.cosh(t) / np.cosh(s) ** 2
+
+
+_EXACT_NODES = _tanh_sinh(0.2, 3.5)
+_EXACT_CHUNK_3D = 2048
+
+
+def _ball_probability(
+    half: np.ndarray, m: np.ndarray, std: np.ndarray, nodes: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """``P(sum_i (m_i + std_i z_i)^2 <= half^2)`` by nested quadrature (one level per axis).
+
+    The first axis is integrated over its window ``|m_0 + std_0 z| <= half`` after the
+    probability-integral transform ``u = Phi(z)`` (so the Gaussian weight is exact and the
+    nodes sit where the mass is) with tanh-sinh nodes (which absorb the square-root end points
+    of the chord); the remaining axes see the chord ``sqrt(half^2 - w_0^2)``. The last axis
+    is the closed form ``Phi((h - m)/s) - Phi((-h - m)/s)``. Ordering the axes by increasing
+    variance keeps every level's integrand smooth (the closed-form axis has the largest
+    variance). ``std_0 = 0`` is a point mass: its window is all of (0, 1) or empty.
+    """
+    if m.shape[-1] == 1:
+        return _interval_probability(m[..., 0], std[..., 0], half)
+    x, w = nodes
+    m0, s0 = m[..., 0], std[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lower = np.where(s0 > 0, special.ndtr((-half - m0) / s0), 0.0)
+        upper = np.where(s0 > 0, special.ndtr((half - m0) / s0), np.abs(m0) <= half)
+    width = np.maximum(upper - lower, 0.0)
+    u = lower[..., None] + width[..., None] * x
+    z = special.ndtri(np.clip(u, 1e-300, 1.0 - 2.0**-53))
+    w0 = m0[..., None] + s0[..., None] * z
+    chord = np.sqrt(np.maximum((half[..., None] - w0) * (half[..., None] + w0), 0.0))
+    inner = _ball_probability(chord, m[..., None, 1:], std[..., None, 1:], nodes)
+    return (inner * w).sum(-1) * width
+
+
+def _exact(pairs: Pairs) -> np.ndarray:
+    """Exact probability (generalized chi-square CDF), absolute error <= 1e-6.
+
+    Source: the definition, ``P(||w||^2 <= r^2)`` for ``w ~ N(mu, S)``, integrated in the
+    eigenbasis of ``S`` by nested tanh-sinh quadrature over the probability-integral
+    transformed axes with a closed-form innermost axis (see :func:`_ball_probability`).
+    Handles anisotropic, singular and zero covariances and coincident means. Not a bound: the
+    reference value. (The paper's "numerical integral" gives 0.1728 on Table 1; the truth is
+    0.4325.)
+    """
+    m = np.abs(pairs.m)  # the ball is symmetric under sign flips of any eigen-axis
+    std = np.sqrt(pairs.eigval)
+    if pairs.dim == 2:
+        return _ball_probability(pairs.radius, m, std, _EXACT_NODES)
+    chunks = range(0, len(m), _EXACT_CHUNK_3D)
+    return np.concatenate(
+        [_ball_probability(pairs.radius[i:i + _EXACT_CHUNK_3D], m[i:i + _EXACT_CHUNK_3D],
+                           std[i:i + _EXACT_CHUNK_3D], _EXACT_NODES) for i in chunks]
+        or [np.zeros(0)]
+    )
+
+
+def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _sample_fraction(
+    terms: list[tuple[np.ndarray, np.ndarray]],
+    radius: np.ndarray,
+    n_samples: int,
+    rng: int | np.random.Generator | None,
+) -> np.ndarray:
+    """Fraction of ``n_samples`` draws of ``w = sum_j (mean_j + L_j z_j)`` with ``||w|| <= r``.
+
+    ``terms`` are ``(mean (B, d), square root (B, d, d))`` of independent Gaussians; draws
+    are made in blocks of about 2^22 numbers to bound memory.
+    """
+    if int(n_samples) < 1:
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
+    generator = _rng(rng)
+    batch, dim = terms[0][0].shape
+    block = max(1, 2**22 // max(1, batch * dim * len(terms)))
+    hits = np.zeros(batch)
+    for start in range(0, int(n_samples), block):
+        size = min(block, int(n_samples) - start)
+        w = sum(
+            mean + np.einsum("bij,sbj->sbi", root, generator.standard_normal((size, batch, dim)))
+            for mean, root in terms
+        )
+        hits += (np.einsum("sbi,sbi->sb", w, w) <= radius**2).sum(0)
+    return hits / int(n_samples)
+
+
+def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of PSD matrices ``(B, d, d)`` (singular allowed)."""
+    eigval, eigvec = symmetric_eigh(cov)
+    return np.einsum("bij,bj,bkj->bik", eigvec, np.sqrt(np.maximum(eigval, 0.0)), eigvec)
+
+
+def _monte_carlo(
+    pairs: Pairs, n_samples: int = 1_000_000, rng: int | np.random.Generator | None = 0
+) -> np.ndarray:
+    """Monte Carlo estimate: fraction of ``n_samples`` draws of ``w ~ N(mu, S)`` in the ball.
+
+    Source: the definition. Not a bound (standard error ``sqrt(p (1 - p) / n_samples)``).
+    ``rng`` is a ``numpy.random.Generator`` or a seed for ``default_rng`` (default 0).
+    """
+    return _sample_fraction([(pairs.mean, _sqrt_psd(pairs.cov))], pairs.radius, n_samples, rng)
+
+
+def _lambert2008(
+    pairs: Pairs, n_samples: int = 10_000, rng: int | np.random.Generator | None = 0
+) -> np.ndarray:
+    """Lambert, Gruyer, Saint Pierre 2008, "A fast Monte Carlo algorithm for collision
+    probability estimation": the double sum over robot and obstacle samples approximated by a
+    single sum over ``n_samples`` paired draws ``(x_i, s_i)``. An unbiased estimate, not a
+    bound (the paper reports 0.4280 on Table 1; the truth is 0.4325 +- 0.005 at 1e4 draws).
+    """
+    terms = [(pairs.mu_robot, _sqrt_psd(pairs.cov_robot)),
+             (-pairs.mu_obstacle, _sqrt_psd(pairs.cov_obstacle))]
+    return _sample_fraction(terms, pairs.radius, n_samples, rng)
+
+
+def _bounding_volume(pairs: Pairs, k_sigma: float = 3.0) -> np.ndarray:
+    """Bounding volume (Park 2012 ITOMP; Kamel 2017): enlarge robot and obstacle by their
+    ``k_sigma`` uncertainty ellipsoids; 1 if the enlarged bodies' interiors overlap, else 0.
+
+    The overlap region is the outer ellipsoid of :func:`bounding_ellipsoid_matrix`. NOT a valid
+    upper bound: it is 0 for any mean outside the enlarged volume, where the true probability
+    is positive.
+    """
+    if not k_sigma >= 0:
+        raise ValueError(f"k_sigma must be >= 0, got {k_sigma}")
+    inverse, singular = ellipsoid_quadratic(
+        bounding_ellipsoid_matrix(pairs.cov_robot, pairs.cov_obstacle, pairs.radius, k_sigma)
+    )
+    inside = np.einsum("bi,bij,bj->b", pairs.mean, inverse, pairs.mean) < 1.0
+    return (inside & ~singular).astype(float)
+
+
+def _park2018(pairs: Pairs) -> np.ndarray:
+    """Park, Park, Manocha 2018, "Fast and bounded probabilistic collision detection": volume
+    of the ball of radius ``r`` times the maximum of the density of ``w`` over the ball (at
+    ``mu`` if inside, else at the Lagrange point on the sphere), clipped to 1. A valid upper
+    bound (2.0 before clipping on Table 1). For singular ``S`` the density is unbounded on its
+    support: 1 if the support meets the ball, else 0.
+    """
+    dim, m, eigval, radius = pairs.dim, pairs.m, pairs.eigval, pairs.radius
+    outside = (m**2).sum(-1) > radius**2
+    # closest point in the Mahalanobis metric: w_i = m_i / (1 + nu l_i), ||w|| = r, nu >= 0
+    nu = _secular_root(m**2, eigval, np.ones_like(radius), np.maximum(radius, 1e-300),
+                       np.zeros_like(radius))
+    point = np.where(outside[:, None], m / (1.0 + nu[:, None] * eigval), m)
+    singular = eigval[:, 0] == 0
+    safe = np.where(singular[:, None], 1.0, eigval)
+    log_density = -0.5 * (((point - m) ** 2 / safe).sum(-1) + np.log(safe).sum(-1)
+                          + dim * np.log(2 * np.pi))
+    log_volume = 0.5 * dim * np.log(np.pi) - special.gammaln(0.5 * dim + 1) + dim * np.log(
+        np.maximum(radius, 1e-300))
+    regular = np.minimum(1.0, np.exp(np.minimum(log_volume + log_density, 0.0)))
+    null_distance2 = np.where(eigval > 0, 0.0, m**2).sum(-1)
+    return np.where(singular, (null_distance2 <= radius**2).astype(float), regular)
+
+
+def _zhu2019(pairs: Pairs) -> np.ndarray:
+    """Zhu, Alonso-Mora 2019, "Chance-constrained collision avoidance for MAVs in dynamic
+    environments": the linearised chance constraint ``P <= Phi((r - a^T mu)/sqrt(a^T S a))``
+    with ``a = mu / ||mu||``. A valid upper bound (the ball lies in the half-space
+    ``a^T w <= r``). Coincident means use the top eigenvector of ``S``.
+    """
+    return halfspace_probability(zhu_direction(pairs), pairs.m, pairs.eigval, pairs.radius)
+
+
+def _hardy2013(pairs: Pairs) -> np.ndarray:
+    """Hardy, Campbell 2013, "Contingency planning over probabilistic obstacle predictions":
+    the ball replaced by its bounding box aligned with the eigenvectors of ``S`` (the
+    minimum-area box in whitened coordinates); the probability of the box is the product of
+    the 1-D interval probabilities. A valid upper bound (0.5152 on Table 1; the paper's 0.1601
+    is below the truth 0.4325 and not reproducible by any valid box).
+    """
+    std = np.sqrt(pairs.eigval)
+    return np.prod(_interval_probability(pairs.m, std, pairs.radius[:, None]), -1)
+
+
+def _thomas2021(pairs: Pairs) -> np.ndarray:
+    """Thomas, Mastrogiovanni, Baglietto 2021 (the paper): ``F_chi2_n(lambda_max(S^-1) (alpha -
+    ||mu||^2))`` (0 if the argument is negative), i.e. the paper's corollary evaluated with the
+    CDF at ``x = mu``; gives the paper's 0.1772 on Table 1. NOT a valid upper bound: Lemma 3
+    treats the random ``x`` as fixed; the value is 0 whenever ``||mu|| >= r`` although the true
+    probability is not (0.1772 < truth 0.4325 on Table 1).
+    """
+    gap = pairs.radius**2 - (pairs.mean**2).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scaled = np.where(gap > 0, gap / pairs.eigval[:, 0], 0.0)
+    return special.chdtr(pairs.dim, scaled)
+
+
+def _ncx2_bound(pairs: Pairs) -> np.ndarray:
+    """Non-central chi-square bound: ``||w||^2 >= lambda_min(S) ||S^-1/2 w||^2``, so
+    ``P <= F_ncx2(alpha / lambda_min(S); n, mu^T S^-1 mu)``. A valid upper bound, exact for
+    isotropic ``S`` (project notes; Table 1: equals the exact 0.4325). 1 for singular ``S``.
+    """
+    threshold = ncx2_threshold(pairs)
+    finite = np.isfinite(threshold)
+    value = special.chndtr(np.where(finite, threshold, 0.0), pairs.dim,
+                           np.where(finite, mahalanobis2(pairs), 0.0))
+    return np.where(finite, value, 1.0)
+
+
+def _halfspace_bound(pairs: Pairs) -> np.ndarray:
+    """Optimal half-space bound ``min_a Phi((r - a^T mu) / sqrt(a^T S a))`` over unit ``a``
+    (Zhu 2019 is ``a = mu / ||mu||``). A valid upper bound for every ``a``; the optimum is a
+    Lagrange-multiplier root in the eigenbasis (:func:`optimal_halfspace`). Tighter than the
+    ncx2 bound for strongly anisotropic ``S``.
+    """
+    return optimal_halfspace(pairs)[1]
+
+
+def _pcc_bound(pairs: Pairs) -> np.ndarray:
+    """The project's bound: ``min(ncx2_bound, halfspace_bound)``. A valid upper bound (the
+    minimum of two); the default constraint of the safety filter.
+    """
+    return np.minimum(_ncx2_bound(pairs), _halfspace_bound(pairs))
+
+
+_METHODS: dict[str, Callable[..., np.ndarray]] = {
+    "exact": _exact,
+    "monte_carlo": _monte_carlo,
+    "lambert2008": _lambert2008,
+    "bounding_volume": _bounding_volume,
+    "park2018": _park2018,
+    "zhu2019": _zhu2019,
+    "hardy2013": _hardy2013,
+    "thomas2021": _thomas2021,
+    "ncx2_bound": _ncx2_bound,
+    "halfspace_bound": _halfspace_bound,
+    "pcc_bound": _pcc_bound,
+}
+
+#: Names of every method of :func:`collision_probability`.
+METHODS: tuple[str, ...] = tuple(_METHODS)
+
+#: Whether each method is guaranteed ``>= exact`` for every input (estimates are not bounds).
+VALID_UPPER_BOUND: dict[str, bool] = {
+    "exact": True,
+    "monte_carlo": False,
+    "lambert2008": False,
+    "bounding_volume": False,
+    "park2018": True,
+    "zhu2019": True,
+    "hardy2013": True,
+    "thomas2021": False,
+    "ncx2_bound": True,
+    "halfspace_bound": True,
+    "pcc_bound": True,
+}
+
+
+def method_doc(method: str) -> str:
+    """The docstring of ``method`` (its source and whether it is a valid upper bound)."""
+    return inspect.getdoc(_METHODS[check_method(method, METHODS)]) or ""
+
+
+def evaluate(pairs: Pairs, method: str = "exact", **options: Any) -> np.ndarray:
+    """Collision probability of validated :class:`Pairs`, flat ``(B,)``."""
+    function = _METHODS[check_method(method, METHODS)]
+    accepted = set(inspect.signature(function).parameters) - {"pairs"}
+    unknown = set(options) - accepted
+    if unknown:
+        raise ValueError(
+            f"unknown option(s) {', '.join(sorted(unknown))} for method {method!r}; "
+            f"accepted: {', '.join(sorted(accepted)) or 'none'}"
+        )
+    return function(pairs, **options)
+
+
+def collision_probability(
+    mu_robot: Any,
+    cov_robot: Any,
+    mu_obstacle: Any,
+    cov_obstacle: Any,
+    radius_robot: Any,
+    radius_obstacle: Any,
+    method: str = "exact",
+    **options: Any,
+) -> float | np.ndarray:
+    """Probability that the robot sphere and the obstacle sphere overlap.
+
+    Args:
+        mu_robot, mu_obstacle: centre means ``(..., d)`` in metres, ``d`` in ``{2, 3}``.
+        cov_robot, cov_obstacle: centre covariances ``(..., d, d)`` in m^2 (symmetric PSD;
+            singular allowed; ``cov_obstacle=None`` for a deterministic obstacle).
+        radius_robot, radius_obstacle: radii ``(...)`` in metres (>= 0).
+        method: one of :data:`METHODS` (see each method's docstring via :func:`method_doc`).
+        **options: method options (``n_samples``, ``rng`` for the sampling methods,
+            ``k_sigma`` for ``bounding_volume``).
+
+    Leading batch axes of all inputs broadcast together. Returns a ``float`` for a single pair,
+    else an array of the batch shape. Raises ``ValueError`` for invalid input.
+    """
+    check_method(method, METHODS)
+    pairs = make_pairs(mu_robot, cov_robot, mu_obstacle, cov_obstacle, radius_robot,
+                       radius_obstacle)
+    values = evaluate(pairs, method, **options).reshape(pairs.batch_shape)
+    return float(values) if values.ndim == 0 else values
