@@ -67,6 +67,7 @@ class SolveInfo:
         status: ``"ok"`` (the MPC plan is applied) or ``"fallback"``.
         solver_status: the solver's own return status (HPIPM: ``0`` = success).
         solve_time: wall time of the MPC solve, QP data and QP (s).
+        solve_cpu_time: its process CPU time (s), insensitive to other processes' load.
         total_time: wall time of the whole call, covariances and coefficients included (s).
         iterations: solver iterations (QP iterations for RTI; -1 if the solver does not say).
         max_slack: largest slack or constraint violation of the MPC plan (m, see the module
@@ -84,6 +85,7 @@ class SolveInfo:
     status: str
     solver_status: str
     solve_time: float
+    solve_cpu_time: float
     total_time: float
     iterations: int
     max_slack: float
@@ -291,6 +293,7 @@ class SafetyFilter:
             status="ok" if reason is None else "fallback",
             solver_status=solution.status,
             solve_time=solution.solve_time,
+            solve_cpu_time=solution.cpu_time,
             total_time=time.perf_counter() - start,
             iterations=solution.iterations,
             max_slack=max_slack,

@@ -122,6 +122,7 @@ class MPCSolution:
         status: the solver's return status.
         iterations: solver iterations (QP iterations for RTI, IPOPT iterations otherwise).
         solve_time: wall time of :meth:`ChanceConstrainedMPC.solve` (s).
+        cpu_time: its process CPU time (s): the same minus time the OS gave to other processes.
         jacobians: ``A_k = df/dx (x_k, u_k)`` ``(N, nx, nx)`` at the linearisation point (RTI:
             the warm start; IPOPT: the solution), for the next solve's covariance propagation.
     """
@@ -134,6 +135,7 @@ class MPCSolution:
     status: str
     iterations: int
     solve_time: float
+    cpu_time: float
     jacobians: np.ndarray
 
 
@@ -259,7 +261,7 @@ class ChanceConstrainedMPC:
         convergence. Solver exceptions and non-finite results are reported as
         ``success=False`` (the warm start is returned), never raised.
         """
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         layout = self._problem.layout
         x_init, cost, collision = problem.x_init, problem.cost, problem.collision
         params = np.concatenate(
@@ -302,6 +304,7 @@ class ChanceConstrainedMPC:
             status=status,
             iterations=int(iterations),
             solve_time=time.perf_counter() - start,
+            cpu_time=time.process_time() - start_cpu,
             jacobians=jac,
         )
 
@@ -316,7 +319,7 @@ class _Problem:
     """
 
     layout: _Layout
-    rti: ca.Function | None
+    rti: _Buffered | None
     nlp: ca.Function | None
     dynamics_jacobian: ca.Function
     lbg: np.ndarray
@@ -348,9 +351,38 @@ class _Problem:
         """``A_k`` ``(N, nx, nx)`` at the states and inputs of ``w``."""
         return self._blocks(self.dynamics_jacobian(w))
 
-    def _blocks(self, stacked: ca.DM) -> np.ndarray:
+    def _blocks(self, stacked: np.ndarray | ca.DM) -> np.ndarray:
+        """``(nx, N * nx)`` column-major (flat buffer or DM) to ``(N, nx, nx)``."""
         nx = self.layout.states.shape[1]
-        return np.asarray(stacked).reshape(nx, -1, nx).transpose(1, 0, 2)
+        flat = np.asarray(stacked).ravel(order="F")
+        return flat.reshape(-1, nx, nx).transpose(0, 2, 1)
+
+
+class _Buffered:
+    """Call a CasADi function with dense inputs/outputs through its zero-copy buffers.
+
+    Avoids the ``DM`` conversions of a normal call (~0.25 ms per quadrotor solve). Not
+    re-entrant: one call at a time (the MPC is single-threaded).
+    """
+
+    def __init__(self, function: ca.Function):
+        self._buffer, self._evaluate = function.buffer()
+        self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        for array, value in zip(self._inputs, args, strict=True):
+            array[...] = value
+        self._evaluate()
+        return [out.copy() for out in self._outputs]
+
+    def stats(self) -> dict:
+        """Statistics of the last call (for ``pcc_mpc_rti``: those of its QP solver)."""
+        return self._buffer.stats()
 
 
 @cache
@@ -440,7 +472,7 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     gap_rows = np.concatenate([np.arange(r[0] - nx, r[0]) for r in layout.collision_rows])
     # A_k = d gap_k / d x_k, stacked side by side: (nx, N * nx)
     blocks = ca.horzcat(*[jac[gap_rows[k * nx : (k + 1) * nx], state_idx[k]] for k in range(n)])
-    dynamics_jacobian = ca.Function("pcc_mpc_dynamics_jacobian", [w], [blocks])
+    dynamics_jacobian = ca.Function("pcc_mpc_dynamics_jacobian", [w], [ca.densify(blocks)])
 
     if solver == "ipopt":
         nlp = ca.nlpsol(
@@ -468,6 +500,8 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     h_, q_, a_, lba_, uba_, blocks_ = qp_data(w_in, p_in)
     sol = qp(h=h_, g=q_, a=a_, lba=lba_, uba=uba_, lbx=lbx_in, ubx=ubx_in, x0=w_in)
     rti = ca.Function(
-        "pcc_mpc_rti", [w_in, p_in, lbx_in, ubx_in], [sol["x"], sol["lam_a"], blocks_]
+        "pcc_mpc_rti",
+        [w_in, p_in, lbx_in, ubx_in],
+        [ca.densify(sol["x"]), ca.densify(sol["lam_a"]), ca.densify(blocks_)],
     )
-    return _Problem(layout, rti, None, dynamics_jacobian, lbg, ubg)
+    return _Problem(layout, _Buffered(rti), None, dynamics_jacobian, lbg, ubg)

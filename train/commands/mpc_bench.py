@@ -8,8 +8,10 @@ same problem (parameters and warm start, ``SafetyFilter.last_problem``) is solve
 away by IPOPT on the nonlinear program (exact Hessian, warm-started, default options), so
 machine load affects both alike. Per model:
 
-* ``median_ms`` / ``p95_ms`` -- the filter's MPC solve (default solver, RTI with HPIPM);
-* ``ipopt_median_ms`` / ``ipopt_p95_ms`` and ``speedup_vs_ipopt`` (ratio of medians);
+* ``median_ms`` / ``p95_ms`` -- wall time of the filter's MPC solve (default solver: RTI with
+  HPIPM); ``cpu_median_ms`` / ``cpu_p95_ms`` -- its process CPU time, which excludes time the
+  OS gave to other processes (on a shared machine the wall-time tail is mostly preemption);
+* ``ipopt_median_ms`` / ``ipopt_p95_ms`` and ``speedup_vs_ipopt`` (ratio of wall medians);
 * ``success_rate`` -- solves with solver success and zero slack (no fallback);
 * ``filter_median_ms`` / ``filter_p95_ms`` -- the whole ``certify_action`` (covariance
   propagation and constraint coefficients included);
@@ -55,15 +57,17 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
         return 0
     print(
-        f"{'model':<10} {'median':>7} {'p95':>7} {'IPOPT':>8} {'speedup':>8} {'success':>8} "
-        f"{'filter':>7} {'solves':>7}  (ms; filter = whole certify_action)"
+        f"{'model':<10} {'median':>7} {'p95':>7} {'cpu p95':>8} {'IPOPT':>8} {'speedup':>8} "
+        f"{'success':>8} {'filter':>7} {'solves':>7}"
     )
     for model, row in report.items():
         print(
             f"{model:<10} {row['median_ms']:>7.2f} {row['p95_ms']:>7.2f} "
-            f"{row['ipopt_median_ms']:>8.2f} {row['speedup_vs_ipopt']:>7.1f}x "
-            f"{row['success_rate']:>8.3f} {row['filter_median_ms']:>7.2f} {row['solves']:>7}"
+            f"{row['cpu_p95_ms']:>8.2f} {row['ipopt_median_ms']:>8.2f} "
+            f"{row['speedup_vs_ipopt']:>7.1f}x {row['success_rate']:>8.3f} "
+            f"{row['filter_median_ms']:>7.2f} {row['solves']:>7}"
         )
+    print("(ms per robot per step; filter = the whole certify_action, median)")
     return 0
 
 
@@ -81,7 +85,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
     )
     policy = GoalSeeking(keep_right=0.5)
     ipopt: ChanceConstrainedMPC | None = None
-    times, totals, ipopt_times, ok, ipopt_ok = [], [], [], [], []
+    times, cpu, totals, ipopt_times, ok, ipopt_ok = [], [], [], [], [], []
     steps = reached = collided = 0
     progress = tqdm(desc=f"bench mpc {model}", unit="step", leave=False)
     for episode in range(episodes):
@@ -93,6 +97,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
             for agent, info in infos.items():
                 report = info["filter"]
                 times.append(report["solve_time"])
+                cpu.append(report["solve_cpu_time"])
                 totals.append(report["total_time"])
                 ok.append(report["status"] == "ok")
                 safety_filter = env.filters[agent]
@@ -112,6 +117,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
                 collided += bool(info["collided"])
     progress.close()
     ms = 1e3 * np.array(times)
+    cpu_ms = 1e3 * np.array(cpu)
     ipopt_ms = 1e3 * np.array(ipopt_times)
     filter_ms = 1e3 * np.array(totals)
     return {
@@ -122,6 +128,8 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
         "solves": len(times),
         "median_ms": float(np.median(ms)),
         "p95_ms": float(np.percentile(ms, 95)),
+        "cpu_median_ms": float(np.median(cpu_ms)),
+        "cpu_p95_ms": float(np.percentile(cpu_ms, 95)),
         "ipopt_median_ms": float(np.median(ipopt_ms)),
         "ipopt_p95_ms": float(np.percentile(ipopt_ms, 95)),
         "speedup_vs_ipopt": float(np.median(ipopt_ms) / np.median(ms)),
