@@ -13,6 +13,8 @@ machine load affects both alike. Per model:
   OS gave to other processes (on a shared machine the wall-time tail is mostly preemption);
 * ``ipopt_median_ms`` / ``ipopt_p95_ms`` and ``speedup_vs_ipopt`` (ratio of wall medians);
 * ``success_rate`` -- solves with solver success and zero slack (no fallback);
+* ``input_gap_median`` / ``input_gap_p95`` -- ``|u_0(RTI) - u_0(IPOPT)|_inf`` in action units
+  (the env's ``[-1, 1]`` box) over solves where both succeed: what one RTI step gives away;
 * ``filter_median_ms`` / ``filter_p95_ms`` -- the whole ``certify_action`` (covariance
   propagation and constraint coefficients included);
 * episode outcome (steps, goals reached, collisions).
@@ -85,7 +87,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
     )
     policy = GoalSeeking(keep_right=0.5)
     ipopt: ChanceConstrainedMPC | None = None
-    times, cpu, totals, ipopt_times, ok, ipopt_ok = [], [], [], [], [], []
+    times, cpu, totals, ipopt_times, ok, ipopt_ok, gaps = [], [], [], [], [], [], []
     steps = reached = collided = 0
     progress = tqdm(desc=f"bench mpc {model}", unit="step", leave=False)
     for episode in range(episodes):
@@ -102,9 +104,9 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
                 ok.append(report["status"] == "ok")
                 safety_filter = env.filters[agent]
                 if ipopt is None:
-                    mpc = safety_filter.mpc
+                    rti = safety_filter.mpc
                     ipopt = ChanceConstrainedMPC(
-                        mpc.model, mpc.horizon, mpc.max_neighbours, "ipopt"
+                        rti.model, rti.horizon, rti.max_neighbours, "ipopt"
                     )
                 solution = ipopt.solve(safety_filter.last_problem)
                 ipopt_times.append(solution.solve_time)
@@ -113,6 +115,10 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
                     and solution.slacks.max()
                     <= safety_filter.margin + safety_filter.slack_tolerance
                 )
+                if ok[-1] and ipopt_ok[-1]:
+                    span = ipopt.model.u_high - ipopt.model.u_low
+                    gap = 2 * (report["plan_inputs"][0] - solution.inputs[0]) / span
+                    gaps.append(float(np.abs(gap).max()))
                 reached += bool(info["goal_reached"])
                 collided += bool(info["collided"])
     progress.close()
@@ -135,6 +141,8 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
         "speedup_vs_ipopt": float(np.median(ipopt_ms) / np.median(ms)),
         "success_rate": float(np.mean(ok)),
         "ipopt_success_rate": float(np.mean(ipopt_ok)),
+        "input_gap_median": float(np.median(gaps)),
+        "input_gap_p95": float(np.percentile(gaps, 95)),
         "filter_median_ms": float(np.median(filter_ms)),
         "filter_p95_ms": float(np.percentile(filter_ms, 95)),
         "target_median_ms": _TARGETS[model],
