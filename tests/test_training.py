@@ -107,3 +107,22 @@ def test_default_config_round_trips_and_bad_values_name_the_field(tmp_path):
         load_config(gamma=1.5)
     with pytest.raises(ValueError, match="^activation:"):
         load_config(activation="sigmoid")
+
+
+def test_proximity_penalty_grows_as_robots_close_in():
+    from train.shaping import ProximityPenalty
+
+    swap = EnvSpec(scenario="swap", n_agents=2)  # head-on at full speed: they meet and collide
+    plain, shaped = swap.make(), ProximityPenalty(swap.make(), weight=0.5, distance=0.3)
+    plain.reset(seed=4)
+    shaped.reset(seed=4)
+    penalties = []
+    while plain.agents:
+        actions = {a: np.array([1.0, 0.0], np.float32) for a in plain.agents}
+        _, rewards, _, _, infos = plain.step(actions)
+        _, shaped_rewards, _, _, _ = shaped.step(actions)
+        for agent, reward in rewards.items():
+            gap = infos[agent]["min_clearance"]
+            penalties.append(reward - shaped_rewards[agent])
+            assert penalties[-1] == pytest.approx(0.5 * max(0.0, 1.0 - gap / 0.3))
+    assert penalties[0] == 0 and max(penalties) >= 0.5 * (1 - 0.05 / 0.3)

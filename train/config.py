@@ -47,6 +47,9 @@ class TrainConfig:
             action units).
         torch_threads: torch intra-op threads (1 is fastest for these small networks).
         checkpoint_freq: SB3 timesteps between checkpoints.
+        proximity_weight: training-only shaping penalty per step at contact with another robot
+            or obstacle (:mod:`train.shaping`); 0 turns it off.
+        proximity_distance: clearance (m) below which the shaping penalty starts.
         env: extra :class:`pcc_envs.config.EnvConfig` fields for the training env (e.g.
             ``{"max_steps": 300}``); ``model``, ``n_agents``, ``scenario`` come from the CLI.
     """
@@ -69,6 +72,8 @@ class TrainConfig:
     log_std_init: float
     torch_threads: int
     checkpoint_freq: int
+    proximity_weight: float
+    proximity_distance: float
     env: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -79,7 +84,8 @@ class TrainConfig:
             raise ValueError(f"subprocess: must be true or false, got {self.subprocess!r}")
         for name in ("learning_rate", "clip_range", "max_grad_norm"):
             _real(name, getattr(self, name), low=0.0, low_open=True)
-        for name in ("ent_coef", "vf_coef"):
+        _real("proximity_distance", self.proximity_distance, low=0.0, low_open=True)
+        for name in ("ent_coef", "vf_coef", "proximity_weight"):
             _real(name, getattr(self, name), low=0.0)
         for name in ("gamma", "gae_lambda"):
             _real(name, getattr(self, name), low=0.0, high=1.0)

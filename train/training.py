@@ -21,6 +21,7 @@ the whole session including PPO updates.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import time
@@ -72,7 +73,9 @@ def train(options: TrainOptions) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.torch_threads)
     spec = options.env.replace(options={**config.env, **options.env.options})
-    venv = ParallelVecEnv([spec.make] * config.n_copies, subprocess=config.subprocess,
+    factory = functools.partial(training_env, spec, config.proximity_weight,
+                                config.proximity_distance)
+    venv = ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
                           success_key="goal_reached")
     checkpoint = find_checkpoint(options.resume) if options.resume is not None else None
     try:
@@ -127,6 +130,16 @@ def train(options: TrainOptions) -> dict[str, Any]:
     return summary
 
 
+def training_env(spec: EnvSpec, proximity_weight: float, proximity_distance: float) -> Any:
+    """``spec``'s env, with the proximity shaping of :mod:`train.shaping` when the weight > 0."""
+    env = spec.make()
+    if proximity_weight > 0:
+        from train.shaping import ProximityPenalty
+
+        env = ProximityPenalty(env, proximity_weight, proximity_distance)
+    return env
+
+
 def find_checkpoint(path: Path) -> Path:
     """``path`` if it is a zip, else the checkpoint with most timesteps in a run directory."""
     path = Path(path)
@@ -139,8 +152,13 @@ def find_checkpoint(path: Path) -> Path:
     return found[-1][1]
 
 
-def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec) -> None:
-    """Mean return and goal/collision (and intervention) rates against SB3 timesteps."""
+def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec,
+                        window: int = 10) -> None:
+    """Mean return and goal/collision (and intervention) rates against SB3 timesteps.
+
+    Each point is the mean over the last ``window`` rollouts (episode-weighted for the
+    per-episode figures), as single rollouts finish only tens of agent episodes.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,20 +168,35 @@ def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec
     for ax, keys in ((ax_return, ("mean_return",)),
                      (ax_rate, ("goal_rate", "collision_rate", "intervention_rate"))):
         for key in keys:
-            points = [(row["timesteps"], row[key]) for row in history if row[key] is not None]
+            points = _moving_average(history, key, window)
             if points:
                 x, y = zip(*points, strict=True)
                 ax.plot(x, y, label=key.replace("_", " "))
         ax.set_xlabel("timesteps (agent slots)")
         ax.grid(alpha=0.3)
     ax_return.set_ylabel("mean agent-episode return")
-    ax_rate.set_ylabel("fraction of agent episodes / steps")
+    ax_rate.set_ylabel("fraction of agent episodes (steps)")
     ax_rate.set_ylim(-0.02, 1.02)
     ax_rate.legend(loc="best")
     title = f"PPO, {spec.n_agents} {spec.model}s, {spec.scenario}"
-    fig.suptitle(title + (f", filter eps={spec.epsilon} ({spec.method})" if spec.filter else ""))
+    title += f", filter eps={spec.epsilon} ({spec.method})" if spec.filter else ", no filter"
+    fig.suptitle(f"{title} — moving average over {window} rollouts")
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _moving_average(history: list[dict[str, Any]], key: str,
+                    window: int) -> list[tuple[int, float]]:
+    """``(timesteps, mean)`` per row; episode figures are weighted by ``agent_episodes``."""
+    per_step = key in ("intervention_rate", "mean_correction_norm")
+    points = []
+    for i, row in enumerate(history):
+        recent = [r for r in history[max(0, i - window + 1):i + 1] if r[key] is not None]
+        weights = [1.0 if per_step else r["agent_episodes"] for r in recent]
+        if recent and sum(weights) > 0:
+            value = sum(w * r[key] for w, r in zip(weights, recent, strict=True)) / sum(weights)
+            points.append((row["timesteps"], value))
+    return points
 
 
 def _read_history(path: Path) -> list[dict[str, Any]]:
