@@ -16,10 +16,11 @@ uses differ only in parameter values (:func:`filter_cost`: ``ur_0 = u_nominal``;
 :func:`goal_cost`: ``xr_k = goal``). Unused neighbour slots get ``Q = 0, c = 0, b = -1``
 (``g = 1``). The collision rows of one step share one slack ``s_k`` (exact L1 penalty
 ``rho_1`` plus a small ``rho_2`` for strict convexity); the slacks are extra stage controls so
-the problem keeps its optimal-control stage structure, ``w = [x_0, u_0, x_1, (u_1, s_1), ...,
-x_N, s_N]``. The cost has no cross-stage terms for the same reason (HPIPM needs a
-stage-wise cost): the plan is regularised towards the reference input instead of by
-input differences.
+the problem keeps its optimal-control stage structure, ``w = [x_0, (u_0, s_1), x_1,
+(u_1, s_2), ..., x_N]``, and the rows of step ``k + 1`` are written through ``f(x_k, u_k)``
+(equal to ``x_{k+1}`` at any feasible point) so that every row involves one stage only. The
+cost has no cross-stage terms for the same reason (HPIPM needs a stage-wise cost): the plan is
+regularised towards the reference input instead of by input differences.
 
 Solvers (``solver=``):
 
@@ -32,8 +33,14 @@ Solvers (``solver=``):
 * ``"ipopt"`` -- the same nonlinear program solved to convergence by IPOPT (exact Hessian,
   warm-started, default options otherwise); the baseline of ``pcc bench mpc``.
 
-Measured choice (``pcc bench mpc``, see ``docs/safety_filter.md`` for the figures): RTI with
-HPIPM is the default.
+Measured choice (``pcc bench mpc``; figures and method in ``docs/safety_filter.md``): RTI with
+HPIPM is the default. Median solve per robot per step: unicycle (N = 10, 3 neighbours) 0.32 ms,
+quadrotor (N = 20, 5 neighbours) 1.79 ms, against 4.1 ms and 49 ms for IPOPT on the same
+problems; PIQP is as fast on the unicycle and 1.6x slower on the quadrotor. HPIPM options that
+matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit), ``mode = speed``
+with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The RTI function is
+called through CasADi's zero-copy buffers. C code generation of the QP data would save another
+0.6 ms on the quadrotor but costs 20-50 s of gcc per problem size; it is not used.
 """
 
 from __future__ import annotations
