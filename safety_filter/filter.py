@@ -72,7 +72,8 @@ class SolveInfo:
         iterations: solver iterations (QP iterations for RTI; -1 if the solver does not say).
         max_slack: largest slack or constraint violation of the MPC plan (m, see the module
             docstring); 0 means every chance constraint holds at every planned step.
-        active_constraints: ``(neighbour name, step)`` of the collision rows at their boundary.
+        active_constraints: ``(neighbour name, step)`` of the collision rows the MPC pushes
+            against (positive multiplier) or that are at the chance-constraint boundary.
         correction_norm: ``||a_safe - a_nominal||_2`` in action units (the env's ``[-1, 1]`` box).
         plan_states: the plan the robot follows ``(N + 1, nx)``; plan_inputs: ``(N, nu)``.
         plan_means: its positions ``(N + 1, d)`` (m), for publication.
