@@ -229,7 +229,7 @@ class ChanceConstrainedMPC:
         slack_weights: ``(rho_1, rho_2)`` of the slack penalty ``rho_1 s + rho_2 s^2``.
 
     The CasADi functions are built once per ``(model, horizon, max_neighbours, solver)`` and
-    shared by every instance.
+    shared by every instance. Copies and pickles carry the arguments and rebuild (cached).
     """
 
     def __init__(
@@ -260,6 +260,18 @@ class ChanceConstrainedMPC:
         self._lbx[layout.inputs] = model.u_low
         self._ubx[layout.inputs] = model.u_high
         self._lbx[layout.slacks] = 0.0
+
+    def __getstate__(self) -> dict:
+        return {
+            "model": self.model,
+            "horizon": self.horizon,
+            "max_neighbours": self.max_neighbours,
+            "solver": self.solver,
+            "slack_weights": self.slack_weights,
+        }
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(**state)
 
     def solve(self, problem: MPCProblem) -> MPCSolution:
         """Solve ``problem`` once from its warm start.

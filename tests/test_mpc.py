@@ -138,3 +138,15 @@ def test_bad_construction_arguments(kwargs, message):
     arguments = {"horizon": 10, "max_neighbours": 1, **kwargs}
     with pytest.raises(ValueError, match=message):
         ChanceConstrainedMPC(unicycle(), **arguments)
+
+
+def test_copies_and_pickles_rebuild():
+    import copy
+    import pickle
+
+    model = unicycle()
+    mpc = ChanceConstrainedMPC(model, 10, 2, "piqp")
+    problem = _problem(model, 10, filter_cost(model, 10, np.array([0.3, 0.2])), _inactive(10, 2, 2))
+    for clone in (copy.deepcopy(mpc), pickle.loads(pickle.dumps(mpc))):
+        assert (clone.horizon, clone.max_neighbours, clone.solver) == (10, 2, "piqp")
+        np.testing.assert_allclose(clone.solve(problem).inputs, mpc.solve(problem).inputs)
