@@ -91,7 +91,8 @@ def _always(dim: int, batch: int, sign: float) -> tuple[np.ndarray, np.ndarray, 
 def _select(mask: np.ndarray, first: tuple, second: tuple) -> tuple:
     """Per pair, the coefficients ``first`` where ``mask`` else ``second``."""
     return tuple(
-        np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(first, second)
+        np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        for a, b in zip(first, second, strict=True)
     )
 
 

@@ -287,7 +287,9 @@ def bounding_ellipsoid_matrix(
     roots = [np.sqrt(np.trace(part, axis1=-2, axis2=-1))[:, None, None] for part in parts]
     total = sum(roots)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return total * sum(np.where(root > 0, part / root, 0.0) for part, root in zip(parts, roots))
+        scaled = [np.where(root > 0, part / root, 0.0) for part, root in zip(parts, roots,
+                                                                              strict=True)]
+    return total * sum(scaled)
 
 
 def ellipsoid_quadratic(shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -325,8 +327,11 @@ def _tanh_sinh(step: float, t_max: float) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (1.0 + np.tanh(s)), step * 0.25 * np.pi * np.cosh(t) / np.cosh(s) ** 2
 
 
-_EXACT_NODES = _tanh_sinh(0.2, 3.5)
-_EXACT_CHUNK_3D = 2048
+# tanh-sinh rules per dimension (step, t_max): measured max abs error against a 10x finer rule
+# on random cases with variance ratios up to 1e6, singular S and means near the boundary:
+# 6e-9 (2-D, 49 nodes), 1.3e-8 (3-D, 36 x 36 nodes)
+_EXACT_NODES = {2: _tanh_sinh(0.15, 3.6), 3: _tanh_sinh(0.2, 3.5)}
+_EXACT_CHUNK = 2048
 
 
 def _ball_probability(
@@ -353,9 +358,26 @@ def _ball_probability(
     u = lower[..., None] + width[..., None] * x
     z = special.ndtri(np.clip(u, 1e-300, 1.0 - 2.0**-53))
     w0 = m0[..., None] + s0[..., None] * z
-    chord = np.sqrt(np.maximum((half[..., None] - w0) * (half[..., None] + w0), 0.0))
+    chord = _chord(half[..., None], w0)
     inner = _ball_probability(chord, m[..., None, 1:], std[..., None, 1:], nodes)
     return (inner * w).sum(-1) * width
+
+
+def _chord(half: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Half-length ``sqrt(half^2 - offset^2)`` of a chord (0 where the line misses)."""
+    return np.sqrt(np.maximum((half - offset) * (half + offset), 0.0))
+
+
+def _axis_order(m: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Per pair, the order of the eigen-axes (outer to inner) for :func:`_ball_probability`.
+
+    Ascending ``std_i (|m_i| + std_i)``: point masses and axes tangent to the boundary near
+    the mass go outside, the axis most normal to it (in standard deviations) is the closed-form
+    innermost one, so no level's integrand has a steep step inside its window. (Measured: on
+    random 3-D cases with variance ratios up to 1e6 this order is within 1e-8 of the best of all
+    six, while ascending variance alone errs by up to 7e-3.)
+    """
+    return np.argsort(std * (np.abs(m) + std), axis=-1, kind="stable")
 
 
 def _exact(pairs: Pairs) -> np.ndarray:
@@ -363,21 +385,21 @@ def _exact(pairs: Pairs) -> np.ndarray:
 
     Source: the definition, ``P(||w||^2 <= r^2)`` for ``w ~ N(mu, S)``, integrated in the
     eigenbasis of ``S`` by nested tanh-sinh quadrature over the probability-integral
-    transformed axes with a closed-form innermost axis (see :func:`_ball_probability`).
-    Handles anisotropic, singular and zero covariances and coincident means. Not a bound: the
-    reference value. (The paper's "numerical integral" gives 0.1728 on Table 1; the truth is
-    0.4325.)
+    transformed axes with a closed-form innermost axis (see :func:`_ball_probability`; axis
+    order from :func:`_axis_order`). Handles anisotropic, singular and zero covariances and
+    coincident means. Not a bound: the reference value. (The paper's "numerical integral"
+    gives 0.1728 on Table 1; the truth is 0.4325.)
     """
     m = np.abs(pairs.m)  # the ball is symmetric under sign flips of any eigen-axis
     std = np.sqrt(pairs.eigval)
-    if pairs.dim == 2:
-        return _ball_probability(pairs.radius, m, std, _EXACT_NODES)
-    chunks = range(0, len(m), _EXACT_CHUNK_3D)
-    return np.concatenate(
-        [_ball_probability(pairs.radius[i:i + _EXACT_CHUNK_3D], m[i:i + _EXACT_CHUNK_3D],
-                           std[i:i + _EXACT_CHUNK_3D], _EXACT_NODES) for i in chunks]
-        or [np.zeros(0)]
-    )
+    values = []
+    for i in range(0, len(m), _EXACT_CHUNK):
+        part = slice(i, i + _EXACT_CHUNK)
+        order = _axis_order(m[part], std[part])
+        values.append(_ball_probability(
+            pairs.radius[part], np.take_along_axis(m[part], order, -1),
+            np.take_along_axis(std[part], order, -1), _EXACT_NODES[pairs.dim]))
+    return np.concatenate(values) if values else np.zeros(0)
 
 
 def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:
