@@ -1,4 +1,8 @@
-"""``PPOPolicy``: a saved stable-baselines3 PPO model as a nominal multi-agent :class:`Policy`."""
+"""``PPOPolicy``: a saved stable-baselines3 PPO model as a nominal multi-agent :class:`Policy`.
+
+Also home of :class:`RunningObservationNorm`, the observation standardisation of the networks
+``pcc train`` builds: it is part of the saved policy, so a model zip needs nothing else to act.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,55 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+
+class RunningObservationNorm(BaseFeaturesExtractor):
+    """SB3 features extractor: ``clip((obs - mean) / sqrt(var + 1e-8), -clip, +clip)``.
+
+    ``mean``/``var`` are torch buffers (saved in the model zip) holding the running moments of
+    every observation passed to :meth:`update`; before the first update the map is the
+    identity. ``train.masked_ppo.MaskedPPO`` updates them with each rollout's real (not padded)
+    observations after the PPO update, so the statistics stay fixed during a rollout and its
+    update.
+
+    Args:
+        observation_space: a Box; observations are flattened.
+        clip: bound of the standardised features.
+    """
+
+    def __init__(self, observation_space: spaces.Box, clip: float = 10.0) -> None:
+        dim = int(np.prod(observation_space.shape))
+        super().__init__(observation_space, features_dim=dim)
+        self.clip = float(clip)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros(()))
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        x = observations.flatten(start_dim=1)
+        return ((x - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-self.clip, self.clip)
+
+    @torch.no_grad()
+    def update(self, observations: np.ndarray) -> None:
+        """Merge the moments of a batch ``(n, *obs_shape)`` (Chan et al.'s parallel update)."""
+        batch = torch.as_tensor(observations.reshape(len(observations), -1), dtype=torch.float64)
+        if len(batch) == 0:
+            return
+        n, count = float(len(batch)), float(self.count)
+        batch_mean, batch_var = batch.mean(0), batch.var(0, unbiased=False)
+        if count == 0:
+            mean, var = batch_mean, batch_var
+        else:
+            delta = batch_mean - self.mean.double()
+            total = count + n
+            mean = self.mean.double() + delta * n / total
+            var = (self.var.double() * count + batch_var * n + delta**2 * count * n / total) / total
+        self.mean.copy_(mean)
+        self.var.copy_(var)
+        self.count.fill_(count + n)
 
 
 def resolve_model_path(path: str | Path) -> Path:

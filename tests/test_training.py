@@ -126,3 +126,26 @@ def test_proximity_penalty_grows_as_robots_close_in():
             penalties.append(reward - shaped_rewards[agent])
             assert penalties[-1] == pytest.approx(0.5 * max(0.0, 1.0 - gap / 0.3))
     assert penalties[0] == 0 and max(penalties) >= 0.5 * (1 - 0.05 / 0.3)
+
+
+def test_observation_norm_merges_moments_and_counts_real_transitions(run_dir):
+    import torch
+    from gymnasium import spaces
+    from stable_baselines3 import PPO
+
+    from agents.ppo import RunningObservationNorm
+
+    norm = RunningObservationNorm(spaces.Box(-np.inf, np.inf, (3,), np.float32))
+    data = np.random.default_rng(0).normal([1.0, -2.0, 5.0], [0.5, 2.0, 0.1], size=(300, 3))
+    for chunk in np.split(data, [10, 150]):
+        norm.update(chunk)
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(0), rtol=1e-5)
+    features = norm(torch.as_tensor(data, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(features.mean(0), 0.0, atol=1e-4)
+
+    extractor = PPO.load(run_dir / "model.zip", device="cpu").policy.features_extractor
+    assert isinstance(extractor, RunningObservationNorm)
+    summary = json.loads((run_dir / "training.json").read_text())
+    assert int(extractor.count) == summary["agent_steps"]  # padding is not counted
+

@@ -43,6 +43,8 @@ class TrainConfig:
         target_kl: early-stop an update's epochs above this KL; ``None`` = never.
         net_arch: hidden layer widths of the policy and (separately) the value network.
         activation: ``"tanh"`` or ``"relu"``.
+        normalize_observations: standardise observations by their running moments inside the
+            policy (:class:`agents.ppo.RunningObservationNorm`, saved with the model).
         log_std_init: initial log standard deviation of the Gaussian actions (in ``[-1, 1]``
             action units).
         torch_threads: torch intra-op threads (1 is fastest for these small networks).
@@ -69,6 +71,7 @@ class TrainConfig:
     target_kl: float | None
     net_arch: tuple[int, ...]
     activation: str
+    normalize_observations: bool
     log_std_init: float
     torch_threads: int
     checkpoint_freq: int
@@ -80,8 +83,9 @@ class TrainConfig:
         for name in ("n_copies", "n_steps", "batch_size", "n_epochs", "torch_threads",
                      "checkpoint_freq"):
             _positive_int(name, getattr(self, name))
-        if not isinstance(self.subprocess, bool):
-            raise ValueError(f"subprocess: must be true or false, got {self.subprocess!r}")
+        for name in ("subprocess", "normalize_observations"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: must be true or false, got {getattr(self, name)!r}")
         for name in ("learning_rate", "clip_range", "max_grad_norm"):
             _real(name, getattr(self, name), low=0.0, low_open=True)
         _real("proximity_distance", self.proximity_distance, low=0.0, low_open=True)
@@ -108,6 +112,13 @@ class TrainConfig:
 
         activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[self.activation]
         arch = list(self.net_arch)
+        policy_kwargs: dict[str, Any] = {"net_arch": {"pi": arch, "vf": arch},
+                                         "activation_fn": activation,
+                                         "log_std_init": self.log_std_init}
+        if self.normalize_observations:
+            from agents.ppo import RunningObservationNorm
+
+            policy_kwargs["features_extractor_class"] = RunningObservationNorm
         return {
             "n_steps": self.n_steps,
             "batch_size": self.batch_size,
@@ -120,8 +131,7 @@ class TrainConfig:
             "vf_coef": self.vf_coef,
             "max_grad_norm": self.max_grad_norm,
             "target_kl": self.target_kl,
-            "policy_kwargs": {"net_arch": {"pi": arch, "vf": arch}, "activation_fn": activation,
-                              "log_std_init": self.log_std_init},
+            "policy_kwargs": policy_kwargs,
         }
 
     def to_dict(self) -> dict[str, Any]:

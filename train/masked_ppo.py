@@ -23,6 +23,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import RolloutBufferSamples
 from stable_baselines3.common.vec_env import VecEnv
 
+from agents.ppo import RunningObservationNorm
+
 _SAMPLED_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
 
 
@@ -87,3 +89,14 @@ class MaskedPPO(PPO):
             rollout_buffer.mask_source = None
         self.logger.record("rollout/valid_fraction", rollout_buffer.valid_fraction)
         return collected
+
+    def train(self) -> None:
+        """The PPO update, then the observation statistics of a
+        :class:`~agents.ppo.RunningObservationNorm` extractor from this rollout's real
+        transitions (so they stay fixed during a rollout and its update)."""
+        super().train()
+        extractor = self.policy.features_extractor
+        buffer = self.rollout_buffer
+        if isinstance(extractor, RunningObservationNorm) and isinstance(buffer,
+                                                                        MaskedRolloutBuffer):
+            extractor.update(buffer.observations[buffer.valid.ravel()])
