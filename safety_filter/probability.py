@@ -162,6 +162,8 @@ def _ratio_cdf(numerator: np.ndarray, std: np.ndarray) -> np.ndarray:
 
 def _interval_probability(mean: np.ndarray, std: np.ndarray, half_width: np.ndarray) -> np.ndarray:
     """``P(|mean + std Z| <= half_width)`` for standard normal ``Z`` (``std = 0`` allowed)."""
+    if np.all(std > 0):  # the common case, without the full-size masks
+        return special.ndtr((half_width - mean) / std) - special.ndtr((-half_width - mean) / std)
     with np.errstate(divide="ignore", invalid="ignore"):
         value = special.ndtr((half_width - mean) / std) - special.ndtr((-half_width - mean) / std)
     return np.where(std > 0, value, (np.abs(mean) <= half_width).astype(float))
@@ -324,14 +326,19 @@ def _tanh_sinh(step: float, t_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Tanh-sinh (double-exponential) nodes and weights on (0, 1)."""
     t = np.arange(-t_max, t_max + step / 2, step)
     s = 0.5 * np.pi * np.sinh(t)
-    return 0.5 * (1.0 + np.tanh(s)), step * 0.25 * np.pi * np.cosh(t) / np.cosh(s) ** 2
+    # strictly inside (0, 1) so that Phi^-1 of the nodes is finite
+    nodes = np.clip(0.5 * (1.0 + np.tanh(s)), 2.0**-1000, 1.0 - 2.0**-53)
+    weights = step * 0.25 * np.pi * np.cosh(t) / np.cosh(s) ** 2
+    return nodes, weights / weights.sum()  # integrate constants exactly
 
 
 # tanh-sinh rules per dimension (step, t_max): measured max abs error against a 10x finer rule
 # on random cases with variance ratios up to 1e6, singular S and means near the boundary:
-# 2e-9 (2-D, 49 nodes), 2.3e-8 (3-D, 41 x 41 nodes)
-_EXACT_NODES = {2: _tanh_sinh(0.15, 3.6), 3: _tanh_sinh(0.18, 3.6)}
-_EXACT_CHUNK = 2048
+# 1.2e-10 (2-D, 51 nodes), 4e-9 (3-D, 41 x 41 nodes)
+_EXACT_NODES = {2: _tanh_sinh(0.12, 3.0), 3: _tanh_sinh(0.15, 3.0)}
+# pairs per block: about 2^18 quadrature points (2 MB per temporary, cache-friendly; 1.5x
+# faster in 3-D than 8x larger blocks)
+_EXACT_BLOCK_POINTS = 2**18
 
 
 def _ball_probability(
@@ -355,9 +362,10 @@ def _ball_probability(
         lower = np.where(s0 > 0, special.ndtr((-half - m0) / s0), 0.0)
         upper = np.where(s0 > 0, special.ndtr((half - m0) / s0), np.abs(m0) <= half)
     width = np.maximum(upper - lower, 0.0)
-    u = lower[..., None] + width[..., None] * x
-    z = special.ndtri(np.clip(u, 1e-300, 1.0 - 2.0**-53))
-    w0 = m0[..., None] + s0[..., None] * z
+    # an empty window still needs finite nodes (0 * Phi^-1(0) would be NaN for std_0 = 0)
+    u = np.where(width > 0, lower, 0.5)[..., None] + width[..., None] * x
+    # u in [0, 1]; Phi^-1 = -+inf only where std_0 > 0 (a chord of length 0, zero weight)
+    w0 = m0[..., None] + s0[..., None] * special.ndtri(u)
     chord = _chord(half[..., None], w0)
     inner = _ball_probability(chord, m[..., None, 1:], std[..., None, 1:], nodes)
     return (inner * w).sum(-1) * width
@@ -392,13 +400,15 @@ def _exact(pairs: Pairs) -> np.ndarray:
     """
     m = np.abs(pairs.m)  # the ball is symmetric under sign flips of any eigen-axis
     std = np.sqrt(pairs.eigval)
+    nodes = _EXACT_NODES[pairs.dim]
+    block = max(1, _EXACT_BLOCK_POINTS // len(nodes[0]) ** (pairs.dim - 1))
     values = []
-    for i in range(0, len(m), _EXACT_CHUNK):
-        part = slice(i, i + _EXACT_CHUNK)
+    for i in range(0, len(m), block):
+        part = slice(i, i + block)
         order = _axis_order(m[part], std[part])
         values.append(_ball_probability(
             pairs.radius[part], np.take_along_axis(m[part], order, -1),
-            np.take_along_axis(std[part], order, -1), _EXACT_NODES[pairs.dim]))
+            np.take_along_axis(std[part], order, -1), nodes))
     return np.clip(np.concatenate(values), 0.0, 1.0) if values else np.zeros(0)
 
 

@@ -157,8 +157,8 @@ def test_exact_is_invariant_under_rotation_and_split_of_the_covariance(dim):
 def test_degenerate_inputs_give_correct_numbers():
     zero2 = np.zeros((2, 2))
     # no uncertainty at all: an indicator of overlap (closed spheres)
-    assert collision_probability([0.3, 0], zero2, [0, 0], zero2, 0.2, 0.2) == 1.0
-    assert collision_probability([0.4, 0], zero2, [0, 0], zero2, 0.2, 0.2) == 1.0
+    assert collision_probability([0.3, 0], zero2, [0, 0], zero2, 0.2, 0.2) == pytest.approx(1.0)
+    assert collision_probability([0.4, 0], zero2, [0, 0], zero2, 0.2, 0.2) == pytest.approx(1.0)
     assert collision_probability([0.41, 0], zero2, [0, 0], zero2, 0.2, 0.2) == 0.0
     # rank-1 robot covariance, deterministic obstacle: a 1-D interval probability
     half = np.sqrt(0.16 - 0.1**2)

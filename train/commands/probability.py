@@ -1,0 +1,381 @@
+"""``pcc table1``, ``pcc validity`` and ``pcc bench probability``: the collision-probability core.
+
+``table1`` reproduces Table 1 of Thomas et al. 2021 beside the paper's numbers, ``validity``
+sweeps 2-D/3-D cases against ``exact`` (which methods under-estimate the truth, how tight the
+valid bounds are), ``bench probability`` times every method. numpy, scipy and matplotlib are
+imported inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+# Table 1 of the paper: robot (0.38, 0) m, radius 0.2 m, covariance diag(0.04, 0.04) m^2;
+# obstacle at the origin, radius 0.2 m, deterministic. Paper values per method (None: no row).
+PAPER_TABLE1: dict[str, float | None] = {
+    "exact": 0.1728,  # "Numerical integral" -- wrong, the truth is 0.4325
+    "monte_carlo": None,
+    "lambert2008": 0.4280,
+    "bounding_volume": 1.0,
+    "park2018": 1.0,
+    "zhu2019": 0.5398,
+    "hardy2013": 0.1601,
+    "thomas2021": 0.1772,  # "Our approach"
+    "ncx2_bound": None,
+    "halfspace_bound": None,
+    "pcc_bound": None,
+}
+_SAMPLING = ("monte_carlo", "lambert2008")
+# a method "under-estimates" when it is below exact by more than this (exact's measured
+# quadrature error is <= 4e-9, its guarantee 1e-6)
+UNDERESTIMATE_TOLERANCE = 1e-7
+
+
+def register(subparsers: argparse._SubParsersAction,
+             bench_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``table1`` and ``validity`` to ``pcc`` and ``probability`` to ``pcc bench``."""
+    table = subparsers.add_parser(
+        "table1", help="Table 1 of the paper beside the correct values",
+        description="Collision probability of the paper's Table 1 case by every method, the "
+        "paper's value, whether the method is a valid upper bound and its time per call.")
+    table.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    table.add_argument("--repeats", type=int, default=20,
+                       help="timed evaluations per method (default 20)")
+    table.add_argument("--obstacle-cov", type=float, default=0.0, metavar="VAR",
+                       help="obstacle covariance VAR * I in m^2 (default 0: the paper's case; "
+                       "the paper's values are shown only for 0)")
+    table.set_defaults(func=_table1)
+
+    validity = subparsers.add_parser(
+        "validity", help="which methods under-estimate the exact probability",
+        description="Sweep 2-D and 3-D cases (distance, isotropic and anisotropic covariance "
+        "up to ratio 10, random rotations, certain and uncertain obstacle) against 'exact': "
+        "per method the fraction of cases where it under-estimates the truth and the median "
+        "bound/true ratio where it does not.")
+    validity.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    validity.add_argument("--plot", type=Path, metavar="FILE",
+                          help="write a PNG of bound/true against distance")
+    validity.set_defaults(func=_validity)
+
+    bench = bench_subparsers.add_parser(
+        "probability", help="time every collision-probability method",
+        description="Microseconds per pair of every method, single call and batched, in 2-D "
+        "and 3-D; exact against monte_carlo (speed ratio and error) in the same run.")
+    bench.add_argument("--json", action="store_true", help="print the result as JSON")
+    bench.add_argument("--pairs", type=int, default=10_000,
+                       help="pairs of the batched calls (default 10000; sampling methods use "
+                       "a hundredth)")
+    bench.add_argument("--mc-samples", type=int, default=1_000_000,
+                       help="samples of monte_carlo (default 1000000)")
+    bench.set_defaults(func=_bench)
+
+
+def _positive(name: str, value: int) -> int:
+    if value < 1:
+        raise SystemExit(f"pcc: {name} must be a positive integer, got {value}")
+    return value
+
+
+def _progress(iterable: Any, total: int, description: str) -> Any:
+    """tqdm progress on stderr (silent when stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=description, file=sys.stderr, leave=False,
+                disable=None)
+
+
+# --- table1 -----------------------------------------------------------------------------------
+
+
+def table1_rows(repeats: int = 20, obstacle_cov: float = 0.0) -> list[dict[str, Any]]:
+    """Rows of Table 1 (keys of ``pcc table1 --json``)."""
+    import numpy as np
+
+    from safety_filter.probability import METHODS, VALID_UPPER_BOUND, collision_probability
+
+    if obstacle_cov < 0:
+        raise SystemExit(f"pcc: --obstacle-cov must be >= 0, got {obstacle_cov}")
+    case = ([0.38, 0.0], np.diag([0.04, 0.04]), [0.0, 0.0], obstacle_cov * np.eye(2), 0.2, 0.2)
+    rows = []
+    for method in _progress(METHODS, len(METHODS), "table1"):
+        times, value = [], collision_probability(*case, method=method)  # warm-up
+        for _ in range(repeats):
+            start = time.perf_counter()
+            value = collision_probability(*case, method=method)
+            times.append(1e3 * (time.perf_counter() - start))
+        rows.append({
+            "method": method,
+            "probability": value,
+            "paper": PAPER_TABLE1[method] if obstacle_cov == 0 else None,
+            "valid_upper_bound": VALID_UPPER_BOUND[method],
+            "time_ms_mean": float(np.mean(times)),
+            "time_ms_std": float(np.std(times)),
+        })
+    return rows
+
+
+def _format_table1(rows: list[dict[str, Any]], obstacle_cov: float) -> str:
+    by_name = {row["method"]: row for row in rows}
+    exact = by_name["exact"]["probability"]
+    lines = [
+        "Table 1: robot (0.38, 0) m, r = 0.2 m, cov diag(0.04, 0.04) m^2; obstacle (0, 0), "
+        f"r = 0.2 m, cov {obstacle_cov:g} I m^2",
+        f"{'method':<16} {'ours':>8} {'paper':>8} {'valid bound':>12} {'below truth':>12} "
+        f"{'time ms':>18}",
+    ]
+    for row in rows:
+        paper = "-" if row["paper"] is None else f"{row['paper']:.4f}"
+        # sampling estimates scatter around the truth; flag only the deterministic methods
+        below = row["probability"] < exact - UNDERESTIMATE_TOLERANCE
+        under = "yes" if below and row["method"] not in _SAMPLING else ""
+        lines.append(
+            f"{row['method']:<16} {row['probability']:>8.4f} {paper:>8} "
+            f"{'yes' if row['valid_upper_bound'] else 'NO':>12} {under:>12} "
+            f"{row['time_ms_mean']:>9.3f} +- {row['time_ms_std']:<6.3f}")
+    lines.append("")
+    lines.append(f"exact (generalized chi-square CDF, abs error <= 1e-6) = {exact:.4f}; "
+                 f"monte_carlo (1e6 samples) = {by_name['monte_carlo']['probability']:.4f}.")
+    if obstacle_cov == 0:
+        thomas = by_name["thomas2021"]["probability"]
+        lines += [
+            f"The paper's numerical integral 0.1728 is wrong: the truth is {exact:.4f} "
+            "(and its Lambert 2008 row, 0.4280, is close to the truth, not 'much higher').",
+            f"thomas2021 (the paper's approach) gives {thomas:.4f} < truth {exact:.4f}: it "
+            "under-estimates the collision probability, so it is NOT an upper bound.",
+            f"The paper's Hardy 2013 value 0.1601 is below the truth too; the box bound is "
+            f"{by_name['hardy2013']['probability']:.4f}. Our valid bound pcc_bound = "
+            f"{by_name['pcc_bound']['probability']:.4f}.",
+        ]
+    return "\n".join(lines)
+
+
+def _table1(args: argparse.Namespace) -> int:
+    rows = table1_rows(_positive("--repeats", args.repeats), args.obstacle_cov)
+    print(json.dumps(rows, indent=2) if args.json else _format_table1(rows, args.obstacle_cov))
+    return 0
+
+
+# --- validity ---------------------------------------------------------------------------------
+
+
+def validity_cases(dim: int, seed: int = 0) -> dict[str, Any]:
+    """The sweep of one dimension: combined radius 0.4 m; sigma 0.1, 0.2, 0.3 m; eigenvalue
+    ratio 1, 3, 10; obstacle share of the covariance 0 or 0.5; random rotation and mean
+    direction; 12 distances from 0 to r + 4 sigma. Returns the arrays and the normalised
+    clearance ``(||mu|| - r) / sigma`` of every case."""
+    import itertools
+
+    import numpy as np
+
+    rng = np.random.default_rng(seed + dim)
+    means, robot, obstacle, clearance = [], [], [], []
+    radius = 0.4
+    for sigma, ratio, share in itertools.product((0.1, 0.2, 0.3), (1.0, 3.0, 10.0), (0.0, 0.5)):
+        for distance in np.linspace(0.0, radius + 4 * sigma, 12):
+            rotation = np.linalg.qr(rng.normal(size=(dim, dim)))[0]
+            eig = sigma**2 / ratio ** np.linspace(0.0, 1.0, dim)
+            cov = rotation @ np.diag(eig) @ rotation.T
+            direction = rng.normal(size=dim)
+            means.append(distance * direction / np.linalg.norm(direction))
+            robot.append((1 - share) * cov)
+            obstacle.append(share * cov)
+            clearance.append((distance - radius) / sigma)
+    return {"mu": np.array(means), "cov_robot": np.array(robot),
+            "cov_obstacle": np.array(obstacle), "radius": radius,
+            "clearance": np.array(clearance)}
+
+
+def validity_rows(seed: int = 0) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows of ``pcc validity --json`` and the per-case ratios for the plot."""
+    import numpy as np
+
+    from safety_filter.probability import METHODS, VALID_UPPER_BOUND, collision_probability
+
+    methods = [method for method in METHODS if method != "exact"]
+    results: dict[int, dict[str, Any]] = {}
+    for dim in _progress((2, 3), 2, "validity"):
+        case = validity_cases(dim, seed)
+        args = (case["mu"], case["cov_robot"], np.zeros(dim), case["cov_obstacle"],
+                0.5 * case["radius"], 0.5 * case["radius"])
+        exact = collision_probability(*args)
+        values = {}
+        for method in methods:
+            options = {"n_samples": 100_000} if method == "monte_carlo" else {}
+            values[method] = collision_probability(*args, method=method, **options)
+        results[dim] = {"exact": exact, "values": values, "clearance": case["clearance"]}
+    rows = []
+    for method in methods:
+        row: dict[str, Any] = {"method": method, "valid_upper_bound": VALID_UPPER_BOUND[method]}
+        under_all = []
+        for dim, result in results.items():
+            value, exact = result["values"][method], result["exact"]
+            under = value < exact - UNDERESTIMATE_TOLERANCE
+            usable = ~under & (exact > 1e-12)
+            row[f"underestimate_fraction_{dim}d"] = float(under.mean())
+            row[f"median_ratio_{dim}d"] = (float(np.median(value[usable] / exact[usable]))
+                                           if usable.any() else None)
+            under_all.append(under)
+        row["underestimate_fraction"] = float(np.concatenate(under_all).mean())
+        row["cases"] = int(sum(len(u) for u in under_all))
+        rows.append(row)
+    return rows, results
+
+
+def _format_validity(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        f"{rows[0]['cases']} cases (2-D and 3-D, distance 0 to r + 4 sigma, covariance ratio "
+        "1-10, random rotations, certain/uncertain obstacle) against exact",
+        f"{'method':<16} {'valid bound':>11} {'under truth 2D':>14} {'3D':>6} {'all':>6} "
+        f"{'median bound/true 2D':>21} {'3D':>6}",
+    ]
+    for row in rows:
+        medians = ["-" if row[f"median_ratio_{d}d"] is None else f"{row[f'median_ratio_{d}d']:.2f}"
+                   for d in (2, 3)]
+        lines.append(
+            f"{row['method']:<16} {'yes' if row['valid_upper_bound'] else 'NO':>11} "
+            f"{row['underestimate_fraction_2d']:>14.1%} {row['underestimate_fraction_3d']:>6.1%} "
+            f"{row['underestimate_fraction']:>6.1%} {medians[0]:>21} {medians[1]:>6}")
+    return "\n".join(lines)
+
+
+def _plot_validity(results: dict[int, dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    figure, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for axis, (dim, result) in zip(axes, results.items(), strict=True):
+        exact, clearance = result["exact"], result["clearance"]
+        levels = np.unique(np.round(clearance, 6))
+        for method, value in result["values"].items():
+            if method == "monte_carlo":
+                continue
+            ratio = np.where(exact > 1e-12, value / np.maximum(exact, 1e-300), np.nan)
+            median = [np.nanmedian(ratio[np.isclose(clearance, level)]) for level in levels]
+            axis.plot(levels, np.clip(median, 1e-3, 1e3), marker=".", label=method)
+        axis.axhline(1.0, color="k", lw=0.8)
+        axis.set_yscale("log")
+        axis.set_title(f"{dim}-D: median bound / exact (below 1 = under-estimates)")
+        axis.set_xlabel("clearance (||mu|| - r) / sigma")
+    axes[0].set_ylabel("bound / exact (clipped to [1e-3, 1e3])")
+    axes[1].legend(fontsize=7, ncol=2)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def _validity(args: argparse.Namespace) -> int:
+    rows, results = validity_rows()
+    if args.plot is not None:
+        _plot_validity(results, args.plot)
+    print(json.dumps(rows, indent=2) if args.json else _format_validity(rows))
+    if args.plot is not None and not args.json:
+        print(f"wrote {args.plot}")
+    return 0
+
+
+# --- bench probability ------------------------------------------------------------------------
+
+
+def _bench_pairs(dim: int, count: int, seed: int) -> tuple:
+    """Random anisotropic pairs near the combined radius (the regime an MPC sees)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    rotation = np.linalg.qr(rng.normal(size=(count, dim, dim)))[0]
+    eig = 0.2**2 / 10 ** rng.uniform(0, 1, size=(count, dim))
+    cov = np.einsum("bij,bj,bkj->bik", rotation, eig, rotation)
+    direction = rng.normal(size=(count, dim))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    mean = direction * rng.uniform(0.2, 1.2, size=(count, 1))
+    return mean, cov, np.zeros(dim), 0.5 * cov, 0.2, 0.2
+
+
+def _first_pair(batch: tuple) -> tuple:
+    """The first pair of a :func:`_bench_pairs` batch."""
+    mean, cov, mu_obstacle, cov_obstacle, radius_robot, radius_obstacle = batch
+    return mean[0], cov[0], mu_obstacle, cov_obstacle[0], radius_robot, radius_obstacle
+
+
+def _seconds(function: Any, repeats: int) -> float:
+    """Median wall time of ``function()`` over ``repeats`` calls (s)."""
+    import numpy as np
+
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def bench_result(pairs: int = 10_000, mc_samples: int = 1_000_000) -> dict[str, Any]:
+    """Result of ``pcc bench probability --json``."""
+    import numpy as np
+
+    from safety_filter.probability import METHODS, collision_probability
+
+    rows = []
+    jobs = [(dim, method) for dim in (2, 3) for method in METHODS]
+    for dim, method in _progress(jobs, len(jobs), "bench probability"):
+        options = {"n_samples": mc_samples} if method == "monte_carlo" else {}
+        count = max(1, pairs // 100) if method in _SAMPLING else pairs
+        batch = _bench_pairs(dim, count, seed=dim)
+        single = _first_pair(batch)
+        single_s = _seconds(lambda s=single, m=method, o=options:
+                            collision_probability(*s, method=m, **o),
+                            3 if method in _SAMPLING else 50)
+        batched_s = _seconds(lambda b=batch, m=method, o=options:
+                             collision_probability(*b, method=m, **o), 1 if count > 1000 else 3)
+        rows.append({
+            "method": method, "dim": dim, "single_us": 1e6 * single_s,
+            "batched_us_per_pair": 1e6 * batched_s / count,
+            "batched_pairs_per_s": count / batched_s, "batch_pairs": count,
+            "n_samples": options.get("n_samples"),
+        })
+    comparison = []
+    for dim in (2, 3):
+        case = _first_pair(_bench_pairs(dim, 1, seed=10 + dim))
+        exact_s = _seconds(lambda c=case: collision_probability(*c), 20)
+        start = time.perf_counter()
+        sampled = collision_probability(*case, method="monte_carlo", n_samples=mc_samples, rng=0)
+        mc_s = time.perf_counter() - start
+        exact = collision_probability(*case)
+        comparison.append({
+            "dim": dim, "exact": exact, "monte_carlo": sampled, "n_samples": mc_samples,
+            "abs_error": abs(sampled - exact),
+            "monte_carlo_stderr": float(np.sqrt(exact * (1 - exact) / mc_samples)),
+            "exact_us": 1e6 * exact_s, "monte_carlo_us": 1e6 * mc_s,
+            "speed_ratio": mc_s / exact_s,
+        })
+    return {"methods": rows, "exact_vs_monte_carlo": comparison}
+
+
+def _format_bench(result: dict[str, Any]) -> str:
+    lines = [f"{'method':<16} {'dim':>3} {'single us':>11} {'batched us/pair':>16} "
+             f"{'pairs/s':>12} {'batch':>7}"]
+    for row in result["methods"]:
+        lines.append(f"{row['method']:<16} {row['dim']:>3} {row['single_us']:>11.1f} "
+                     f"{row['batched_us_per_pair']:>16.3f} {row['batched_pairs_per_s']:>12.0f} "
+                     f"{row['batch_pairs']:>7}")
+    for row in result["exact_vs_monte_carlo"]:
+        lines.append(
+            f"{row['dim']}-D exact {row['exact']:.6f} in {row['exact_us']:.0f} us vs monte_carlo "
+            f"({row['n_samples']} samples) {row['monte_carlo']:.6f} in "
+            f"{row['monte_carlo_us'] / 1e3:.0f} ms: {row['speed_ratio']:.0f}x slower, error "
+            f"{row['abs_error']:.1e} (stderr {row['monte_carlo_stderr']:.1e})")
+    return "\n".join(lines)
+
+
+def _bench(args: argparse.Namespace) -> int:
+    result = bench_result(_positive("--pairs", args.pairs),
+                          _positive("--mc-samples", args.mc_samples))
+    print(json.dumps(result, indent=2) if args.json else _format_bench(result))
+    return 0
