@@ -1,0 +1,254 @@
+"""MPC constraint forms: on each boundary the method's own probability is eps, the valid
+methods keep the exact probability <= eps on and beyond it, CasADi expressions, bad input."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from safety_filter.constraints import (
+    CONSTRAINT_METHODS,
+    ConstraintCoefficients,
+    casadi_constraint,
+    constraint_coefficients,
+)
+from safety_filter.probability import VALID_UPPER_BOUND, collision_probability
+
+VALID = [m for m in CONSTRAINT_METHODS if VALID_UPPER_BOUND[m]]
+
+
+def random_setup(seed, n, dim):
+    """Rotated anisotropic robot/obstacle covariances (ratio up to 10), radii, references."""
+    rng = np.random.default_rng(seed)
+    rotation = np.linalg.qr(rng.normal(size=(n, dim, dim)))[0]
+    eig = (10 ** rng.uniform(-1.5, -0.5, size=(n, 1))) ** 2 / 10 ** rng.uniform(0, 1, (n, dim))
+    cov = np.einsum("bij,bj,bkj->bik", rotation, eig, rotation)
+    share = rng.uniform(0, 1, size=(n, 1, 1))
+    radius = rng.uniform(0.1, 0.3, size=n)
+    direction = rng.normal(size=(n, dim))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    d_ref = direction * rng.uniform(0.3, 1.5, size=(n, 1))
+    return d_ref, (1 - share) * cov, share * cov, radius
+
+
+def prob(method, d, cov_robot, cov_obstacle, radius):
+    return collision_probability(d, cov_robot, np.zeros(d.shape[-1]), cov_obstacle,
+                                 0.5 * radius, 0.5 * radius, method)
+
+
+def coefficients(method, d_ref, cov_robot, cov_obstacle, radius, eps):
+    return constraint_coefficients(method, d_ref, cov_robot, cov_obstacle, 0.5 * radius,
+                                   0.5 * radius, eps)
+
+
+def on_ray_where(method, direction, setup, eps):
+    """Per pair, the point t * direction where the method's probability crosses eps
+    (bisection on t in [0, 5]; ~0 far out), and whether it is above eps at t = 0."""
+    lo, hi = np.zeros(len(direction)), np.full(len(direction), 5.0)
+    crossed = prob(method, 0 * direction, *setup) > eps
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = prob(method, mid[:, None] * direction, *setup) > eps
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    return hi[:, None] * direction, crossed
+
+
+def subset(coef, mask):
+    return ConstraintCoefficients(coef.quadratic[mask], coef.linear[mask], coef.offset[mask])
+
+
+def quadratic_boundary(coef, direction):
+    """Points on ``d^T Q d = offset`` along ``direction`` (offset 1 for the quadratic forms)."""
+    scale = np.einsum("bi,bij,bj->b", direction, coef.quadratic, direction)
+    return direction / np.sqrt(scale)[:, None]
+
+
+def plane_points(coef, rng, spread=0.5):
+    """Points on ``linear^T d = offset`` (unit ``linear``), scattered along the plane."""
+    normal = coef.linear
+    tangent = rng.normal(size=normal.shape)
+    tangent -= np.einsum("bi,bi->b", tangent, normal)[:, None] * normal
+    return coef.offset[:, None] * normal + spread * tangent
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("eps", [0.01, 0.1, 0.4])
+def test_ncx2_and_thomas_boundaries_have_probability_eps(dim, eps):
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(dim, 300, dim)
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=d_ref.shape)
+    for method in ("ncx2_bound", "thomas2021"):
+        coef = coefficients(method, d_ref, cov_robot, cov_obstacle, radius, eps)
+        needed = coef.offset == 1  # the others always hold (kappa <= 0)
+        assert needed.sum() > 100
+        coef = subset(coef, needed)
+        points = quadratic_boundary(coef, direction[needed])
+        setup = (cov_robot[needed], cov_obstacle[needed], radius[needed])
+        np.testing.assert_allclose(prob(method, points, *setup), eps, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(coef.values(points), 0, atol=1e-12)
+        exact = prob("exact", points, *setup)
+        if method == "ncx2_bound":
+            assert np.all(exact <= eps + 1e-8)
+        else:  # the paper's constraint admits points with exact probability above eps
+            assert np.mean(exact > eps + 1e-3) > 0.5
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("eps", [0.01, 0.1, 0.4])
+def test_zhu_boundary_has_probability_eps(dim, eps):
+    setup_all = random_setup(10 + dim, 300, dim)
+    d_ref, setup = setup_all[0], setup_all[1:]
+    coef = coefficients("zhu2019", *setup_all, eps)
+    np.testing.assert_allclose(coef.linear, d_ref / np.linalg.norm(d_ref, axis=1, keepdims=True))
+    boundary = coef.offset[:, None] * coef.linear  # on the ray of d_ref
+    np.testing.assert_allclose(prob("zhu2019", boundary, *setup), eps, atol=1e-9, rtol=0)
+    assert np.all(prob("exact", boundary, *setup) <= eps + 1e-8)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("method", ["halfspace_bound", "pcc_bound"])
+@pytest.mark.parametrize("eps", [0.01, 0.1, 0.4])
+def test_tight_at_a_reference_on_the_boundary(dim, method, eps):
+    """With d_ref on the method's boundary, g(d_ref) = 0; along the whole constraint boundary
+    the method's probability and the exact one stay <= eps."""
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(20 + dim, 200, dim)
+    d_ref, crossed = on_ray_where(method, d_ref / np.linalg.norm(d_ref, axis=1, keepdims=True),
+                                  (cov_robot, cov_obstacle, radius), eps)
+    # (where the probability is below eps even at d = 0 the constraint always holds)
+    assert crossed.mean() > 0.8
+    d_ref, cov_robot, cov_obstacle, radius = (a[crossed] for a in (d_ref, cov_robot,
+                                                                     cov_obstacle, radius))
+    setup = (cov_robot, cov_obstacle, radius)
+    np.testing.assert_allclose(prob(method, d_ref, *setup), eps, atol=1e-9)
+    coef = coefficients(method, d_ref, *setup, eps)
+    np.testing.assert_allclose(coef.values(d_ref), 0.0, atol=1e-7)
+    rng = np.random.default_rng(2)
+    linear = np.linalg.norm(coef.linear, axis=1) > 0
+    points = d_ref.copy()
+    points[linear] = plane_points(subset(coef, linear), rng)
+    directions = rng.normal(size=d_ref.shape)[~linear]
+    points[~linear] = quadratic_boundary(subset(coef, ~linear), directions)
+    np.testing.assert_allclose(coef.values(points), 0.0, atol=1e-9)
+    assert np.all(prob(method, points, *setup) <= eps + 1e-9)
+    assert np.all(prob("exact", points, *setup) <= eps + 1e-8)
+    if method == "pcc_bound":
+        assert 0 < linear.sum() < len(linear)  # both forms occur
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("method", VALID)
+def test_valid_methods_keep_exact_below_eps_in_the_feasible_region(dim, method):
+    eps = 0.1
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(30 + dim, 150, dim)
+    coef = coefficients(method, d_ref, cov_robot, cov_obstacle, radius, eps)
+    rng = np.random.default_rng(3)
+    samples = d_ref[None] + rng.normal(size=(20,) + d_ref.shape) * 0.5
+    g = coef.values(samples)
+    feasible = g >= 0
+    assert feasible.mean() > 0.2
+    exact = collision_probability(samples, cov_robot, np.zeros(dim), cov_obstacle, 0.5 * radius,
+                                  0.5 * radius)
+    assert np.all(exact[feasible] <= eps + 1e-8)
+
+
+def test_paper_constraint_is_inside_the_combined_radius():
+    # NOTES.md: eps = 0.1, S = 0.04 I, r = 0.4: ||mu|| down to 0.3893 m, true P 0.4157
+    coef = constraint_coefficients("thomas2021", [0.5, 0.0], np.eye(2) * 0.04, None, 0.2, 0.2,
+                                   0.1)
+    boundary = 1 / np.sqrt(coef.quadratic[0, 0])
+    assert round(boundary, 4) == 0.3893
+    exact = collision_probability([boundary, 0], np.eye(2) * 0.04, [0, 0], None, 0.2, 0.2)
+    assert round(exact, 4) == 0.4157
+    ncx2 = constraint_coefficients("ncx2_bound", [0.5, 0.0], np.eye(2) * 0.04, None, 0.2, 0.2, 0.1)
+    assert round(1 / np.sqrt(ncx2.quadratic[0, 0]), 3) == 0.615
+
+
+def test_bounding_volume_boundary_switches_its_indicator():
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(40, 100, 3)
+    coef = coefficients("bounding_volume", d_ref, cov_robot, cov_obstacle, radius, 0.1)
+    boundary = quadratic_boundary(coef, d_ref)
+    setup = (cov_robot, cov_obstacle, radius)
+    assert np.all(prob("bounding_volume", 0.999 * boundary, *setup) == 1)
+    assert np.all(prob("bounding_volume", 1.001 * boundary, *setup) == 0)
+    # isotropic, deterministic obstacle: the ball of radius r + 3 sigma
+    iso = constraint_coefficients("bounding_volume", [1, 0], np.eye(2) * 0.04, None, 0.2, 0.2,
+                                  0.1)
+    np.testing.assert_allclose(iso.quadratic, np.eye(2) / 1.0**2)
+
+
+def test_degenerate_cases_have_constant_constraints():
+    # the central chi-square already meets eps: the ncx2 constraint always holds
+    always = constraint_coefficients("ncx2_bound", [0.1, 0], np.eye(2) * 0.04, None, 0.01, 0.01,
+                                     0.4)
+    assert always.values([0.0, 0.0]) == 1.0
+    # singular S: the ncx2 bound is 1 everywhere, its constraint can never hold ...
+    singular = np.diag([0.04, 0.0])
+    never = constraint_coefficients("ncx2_bound", [0.5, 0], singular, None, 0.2, 0.2, 0.1)
+    assert never.values([5.0, 5.0]) == -1.0
+    # ... while pcc_bound falls back on the half-space, which is valid and feasible
+    pcc = constraint_coefficients("pcc_bound", [0.5, 0], singular, None, 0.2, 0.2, 0.1)
+    assert pcc.values([5.0, 0.0]) > 0
+    assert collision_probability([pcc.offset, 0], singular, [0, 0], None, 0.2, 0.2) <= 0.1
+    # thomas with a small radius: kappa <= 0, always holds
+    assert constraint_coefficients("thomas2021", [0.1, 0], np.eye(2), None, 0.01, 0.01,
+                                   0.1).values([0, 0]) == 1.0
+
+
+@pytest.mark.parametrize("method", CONSTRAINT_METHODS)
+def test_shapes_scaling_and_convexity(method):
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(50, 24, 2)
+    coef = constraint_coefficients(method, d_ref.reshape(4, 6, 2), cov_robot.reshape(4, 6, 2, 2),
+                                   cov_obstacle.reshape(4, 6, 2, 2), 0.5 * radius.reshape(4, 6),
+                                   0.1, np.full(6, 0.1))
+    assert isinstance(coef, ConstraintCoefficients)
+    assert coef.quadratic.shape == (4, 6, 2, 2) and coef.linear.shape == (4, 6, 2)
+    assert coef.offset.shape == (4, 6)
+    assert np.all(np.linalg.eigvalsh(coef.quadratic) >= -1e-12)  # g convex in d
+    quadratic = np.abs(coef.quadratic).sum(axis=(-2, -1)) > 0
+    linear = np.linalg.norm(coef.linear, axis=-1)
+    np.testing.assert_allclose(coef.offset[quadratic], 1.0)
+    np.testing.assert_allclose(linear[linear > 0], 1.0)
+    single = constraint_coefficients(method, d_ref[0], cov_robot[0], cov_obstacle[0],
+                                     0.5 * radius[0], 0.1, 0.1)
+    assert single.quadratic.shape == (2, 2) and single.offset.shape == ()
+    np.testing.assert_allclose(single.quadratic, coef.quadratic[0, 0], atol=1e-14)
+
+
+@pytest.mark.parametrize("symbol", [ca.SX, ca.MX])
+@pytest.mark.parametrize("method", ["pcc_bound", "halfspace_bound", "ncx2_bound"])
+def test_casadi_expression_matches_numpy(symbol, method):
+    coef = constraint_coefficients(method, [0.5, 0.2, 0.1], np.diag([0.04, 0.02, 0.01]), None,
+                                   0.2, 0.2, 0.1)
+    d = symbol.sym("d", 3)
+    point = np.array([0.3, -0.4, 0.2])
+    numeric = ca.Function("g", [d], [casadi_constraint(d, coef.quadratic, coef.linear,
+                                                       coef.offset)])
+    assert float(numeric(point)) == pytest.approx(float(coef.values(point)), abs=1e-12)
+    # CasADi coefficients (MPC parameters) work too, and nothing becomes a numpy object array
+    q, c, b = symbol.sym("q", 3, 3), symbol.sym("c", 3), symbol.sym("b")
+    expression = casadi_constraint(d, q, c, b)
+    assert isinstance(expression, symbol) and expression.shape == (1, 1)
+    parametric = ca.Function("g", [d, q, c, b], [expression])
+    value = parametric(point, coef.quadratic, coef.linear, coef.offset)
+    assert float(value) == pytest.approx(float(coef.values(point)), abs=1e-12)
+
+
+@pytest.mark.parametrize("epsilon, message", [
+    (0.0, r"epsilon must be in \(0, 1\), got 0.0"),
+    (1.0, r"epsilon must be in \(0, 1\), got 1.0"),
+    (np.nan, r"epsilon is not finite"),
+    ([0.1, 0.2, 1.5], r"epsilon\[2\] must be in \(0, 1\), got 1.5"),
+])
+def test_bad_epsilon(epsilon, message):
+    with pytest.raises(ValueError, match=message):
+        constraint_coefficients("pcc_bound", np.ones((3, 2)), np.eye(2), None, 0.2, 0.2, epsilon)
+
+
+def test_bad_method_and_inputs():
+    with pytest.raises(ValueError, match="unknown method 'exact'; valid names: pcc_bound, thomas"):
+        constraint_coefficients("exact", [1, 0], np.eye(2), None, 0.2, 0.2, 0.1)
+    with pytest.raises(ValueError, match=r"cov_robot is not positive semi-definite"):
+        constraint_coefficients("pcc_bound", [1, 0], -np.eye(2), None, 0.2, 0.2, 0.1)
+    with pytest.raises(ValueError, match=r"radius_obstacle is negative"):
+        constraint_coefficients("pcc_bound", [1, 0], np.eye(2), None, 0.2, -0.2, 0.1)
+    with pytest.raises(ValueError, match=r"d_ref\[1\] is not finite"):
+        constraint_coefficients("pcc_bound", [1, np.inf], np.eye(2), None, 0.2, 0.2, 0.1)
