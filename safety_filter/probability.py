@@ -425,21 +425,23 @@ def _sample_fraction(
     """Fraction of ``n_samples`` draws of ``w = sum_j (mean_j + L_j z_j)`` with ``||w|| <= r``.
 
     ``terms`` are ``(mean (B, d), square root (B, d, d))`` of independent Gaussians; draws
-    are made in blocks of about 2^22 numbers to bound memory.
+    are made in blocks of about 2^20 per component to bound memory.
     """
     if int(n_samples) < 1:
         raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
     generator = _rng(rng)
     batch, dim = terms[0][0].shape
-    block = max(1, 2**22 // max(1, batch * dim * len(terms)))
+    block = max(1, 2**20 // batch)
     hits = np.zeros(batch)
     for start in range(0, int(n_samples), block):
         size = min(block, int(n_samples) - start)
-        w = sum(
-            mean + np.einsum("bij,sbj->sbi", root, generator.standard_normal((size, batch, dim)))
-            for mean, root in terms
-        )
-        hits += (np.einsum("sbi,sbi->sb", w, w) <= radius**2).sum(0)
+        z = generator.standard_normal((len(terms), dim, size, batch))
+        norm2 = np.zeros((size, batch))
+        for i in range(dim):  # component i of w: d^2 multiply-adds over (size, batch) arrays
+            component = sum(mean[:, i] + sum(root[:, i, j] * z[t, j] for j in range(dim))
+                            for t, (mean, root) in enumerate(terms))
+            norm2 += component * component
+        hits += (norm2 <= radius**2).sum(0)
     return hits / int(n_samples)
 
 
