@@ -35,6 +35,7 @@ Every valid method's region ``g(d) >= 0`` implies ``P_exact(collision) <= epsilo
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,13 +107,78 @@ def _quadratic_form(matrix: np.ndarray, kappa: np.ndarray) -> tuple:
     return _select(positive, form, _always(dim, batch, 1.0))
 
 
+_KAPPA_NODES = 600
+# thresholds beyond: the large-ball expansion (chndtrinc takes milliseconds there; the
+# expansion's CDF error is < 2e-8 beyond 1e7 and on the safe side for eps < 0.5)
+_KAPPA_ASYMPTOTIC = 1e7
+
+
+def _kappa_scale(threshold: np.ndarray, epsilon: float) -> np.ndarray:
+    return (np.sqrt(threshold) + abs(special.ndtri(1.0 - epsilon)) + 1.0) ** 2
+
+
+@functools.lru_cache(maxsize=64)
+def _kappa_table(dim: int, epsilon: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cubic Hermite table of the ncx2 non-centrality over ``t = log(threshold)``.
+
+    Tabulates ``q = kappa / (sqrt(x) + |z| + 1)^2``, smooth from ``kappa = 0`` at the central
+    quantile to ``kappa ~ (sqrt(x) + z)^2``, with its exact derivative from ``dkappa/dx =
+    sqrt(kappa / x) I_{k/2-1}(sqrt(kappa x)) / I_{k/2}(sqrt(kappa x))``. Built once per
+    ``(dim, epsilon)`` (~0.2 s) from ``scipy.special.chndtrinc`` (~25 us per value, too slow
+    for every MPC step); the interpolated CDF is within 1e-9 of ``epsilon`` (tested).
+    """
+    t = np.linspace(np.log(special.chdtri(dim, 1.0 - epsilon)), np.log(_KAPPA_ASYMPTOTIC),
+                    _KAPPA_NODES)
+    x = np.exp(t)
+    kappa = special.chndtrinc(x, dim, epsilon)
+    kappa[0] = 0.0
+    y = np.sqrt(kappa * x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.sqrt(kappa / x) * special.ive(0.5 * dim - 1, y) / special.ive(0.5 * dim, y)
+    slope = np.where(kappa > 0, slope, dim / x)  # the central chi-square limit
+    scale = _kappa_scale(x, epsilon)
+    dscale = np.sqrt(scale / x)  # d scale / dx
+    return t, kappa / scale, x * (slope / scale - kappa * dscale / scale**2)
+
+
+def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
+    """``kappa`` with ``F_ncx2(threshold; dim, kappa) = epsilon``, 0 where the central
+    chi-square already gives ``F(threshold; dim, 0) <= epsilon`` (the constraint always holds).
+
+    For a uniform ``epsilon``: a cached table per ``(dim, epsilon)`` (:func:`_kappa_table`) and,
+    beyond ``threshold = 1e7``, the large-ball expansion ``sqrt(kappa) = R + z - (n - 1) /
+    (2 (R + z))`` (``R = sqrt(threshold)``, ``z = Phi^-1(1 - eps)``; CDF error O(1/R^2));
+    ``scipy.special.chndtrinc`` for per-pair ``epsilon``.
+    """
+    threshold, epsilon = np.broadcast_arrays(np.asarray(threshold, float), epsilon)
+    kappa = np.zeros(threshold.shape)
+    needed = special.chndtr(threshold, dim, 0.0) > epsilon
+    if not needed.any():
+        return kappa
+    if not np.all(epsilon == epsilon.flat[0]):
+        kappa[needed] = special.chndtrinc(threshold[needed], dim, epsilon[needed])
+        return kappa
+    eps = float(epsilon.flat[0])
+    far = needed & (threshold > _KAPPA_ASYMPTOTIC)
+    shifted = np.sqrt(threshold[far]) + special.ndtri(1.0 - eps)
+    kappa[far] = (shifted - 0.5 * (dim - 1) / shifted) ** 2
+    near = needed & ~far
+    t_nodes, q, dq = _kappa_table(dim, eps)
+    step = t_nodes[1] - t_nodes[0]
+    t = np.log(threshold[near])
+    i = np.clip(((t - t_nodes[0]) / step).astype(int), 0, len(t_nodes) - 2)
+    s = (t - t_nodes[i]) / step
+    value = ((1 + 2 * s) * (1 - s) ** 2 * q[i] + s * (1 - s) ** 2 * step * dq[i]
+             + s * s * (3 - 2 * s) * q[i + 1] + s * s * (s - 1) * step * dq[i + 1])
+    kappa[near] = np.maximum(value * _kappa_scale(threshold[near], eps), 0.0)
+    return kappa
+
+
 def _ncx2_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
     threshold = probability.ncx2_threshold(pairs)
     finite = np.isfinite(threshold)
     threshold = np.where(finite, threshold, 1.0)
-    needed = special.chndtr(threshold, pairs.dim, 0.0) > epsilon
-    kappa = np.zeros_like(threshold)
-    kappa[needed] = special.chndtrinc(threshold[needed], pairs.dim, epsilon[needed])
+    kappa = ncx2_noncentrality(threshold, pairs.dim, epsilon)
     with np.errstate(divide="ignore"):
         inverse_eig = np.where(pairs.eigval > 0, 1.0 / pairs.eigval, 0.0)
     inverse = np.einsum("bij,bj,bkj->bik", pairs.eigvec, inverse_eig, pairs.eigvec)

@@ -20,6 +20,7 @@ Gaussians they are.
 
 from __future__ import annotations
 
+import functools
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -174,11 +175,14 @@ def halfspace_probability(
 ) -> np.ndarray:
     """``P(a^T w <= r) = Phi((r - a^T mu) / sqrt(a^T S a))`` for unit ``a`` (eigenbasis).
 
-    The ball ``||w|| <= r`` lies in the half-space ``a^T w <= r``, so this is a valid upper
-    bound on the collision probability for every unit ``a``.
+    ``direction`` is ``(B, ..., d)`` (several per pair allowed), ``m``, ``eigval`` ``(B, d)``,
+    ``radius`` ``(B,)``. The ball ``||w|| <= r`` lies in the half-space ``a^T w <= r``, so
+    this is a valid upper bound on the collision probability for every unit ``a``.
     """
-    std = np.sqrt(np.einsum("bi,bi,bi->b", direction, eigval, direction))
-    return _ratio_cdf(radius - np.einsum("bi,bi->b", direction, m), std)
+    std = np.sqrt(np.einsum("b...i,bi->b...", direction * direction, eigval))
+    centre = np.einsum("b...i,bi->b...", direction, m)
+    radius = radius.reshape(radius.shape + (1,) * (centre.ndim - 1))
+    return _ratio_cdf(radius - centre, std)
 
 
 def _secular_root(
@@ -191,17 +195,19 @@ def _secular_root(
     steps on ``1/||x|| - 1/target`` from a start with ``||x|| >= target`` increase
     monotonically to the root (or to +inf if there is none; the callers handle that).
     """
-    for _ in range(_NEWTON_MAX_STEPS):
-        den = beta[:, None] + c[:, None] * eigval
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            x2 = m2 / den**2
+    beta, inverse_target = beta[:, None], 1.0 / target
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(_NEWTON_MAX_STEPS):
+            inverse = 1.0 / (beta + c[:, None] * eigval)
+            x2 = m2 * inverse * inverse
             norm2 = x2.sum(-1)
-            slope = (x2 * eigval / den).sum(-1) / norm2**1.5
-            step = (1.0 / target - 1.0 / np.sqrt(norm2)) / slope
-        step = np.where(np.isfinite(step) & (slope > 0), step, 0.0)
-        c = c + step
-        if np.all(np.abs(step) <= 1e-13 * (1.0 + np.abs(c))):
-            break
+            inverse_norm = 1.0 / np.sqrt(norm2)
+            slope = (x2 * eigval * inverse).sum(-1) * inverse_norm / norm2
+            step = (inverse_target - inverse_norm) / slope
+            step[~(np.isfinite(step) & (slope > 0))] = 0.0
+            c = c + step
+            if np.all(np.abs(step) <= 1e-12 * (1.0 + np.abs(c))):
+                break
     return c
 
 
@@ -250,15 +256,8 @@ def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
     upper bound even where the optimiser is not exact.
     """
     candidates = _halfspace_candidates(pairs.m, pairs.eigval, pairs.radius)
-    count = candidates.shape[1]
-    flat = candidates.reshape(-1, pairs.dim)
-    values = halfspace_probability(
-        flat,
-        np.repeat(pairs.m, count, 0),
-        np.repeat(pairs.eigval, count, 0),
-        np.repeat(pairs.radius, count, 0),
-    ).reshape(-1, count)
-    values = np.where(np.isnan(candidates).any(-1), np.inf, values)
+    values = halfspace_probability(candidates, pairs.m, pairs.eigval, pairs.radius)
+    values[np.isnan(candidates).any(-1)] = np.inf
     best = values.argmin(-1)
     rows = np.arange(len(best))
     return pairs.to_world(candidates[rows, best]), values[rows, best]
@@ -616,10 +615,15 @@ def method_doc(method: str) -> str:
     return inspect.getdoc(_METHODS[check_method(method, METHODS)]) or ""
 
 
+@functools.cache
+def _accepted_options(method: str) -> frozenset[str]:
+    return frozenset(inspect.signature(_METHODS[method]).parameters) - {"pairs"}
+
+
 def evaluate(pairs: Pairs, method: str = "exact", **options: Any) -> np.ndarray:
     """Collision probability of validated :class:`Pairs`, flat ``(B,)``."""
     function = _METHODS[check_method(method, METHODS)]
-    accepted = set(inspect.signature(function).parameters) - {"pairs"}
+    accepted = _accepted_options(method)
     unknown = set(options) - accepted
     if unknown:
         raise ValueError(

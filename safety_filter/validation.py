@@ -65,6 +65,17 @@ def symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([small, big], -1), vectors
 
 
+def symmetric_eigvalsh(matrix: np.ndarray) -> np.ndarray:
+    """Ascending eigenvalues of symmetric ``(..., d, d)`` matrices: closed form for ``d = 2``
+    (mean -+ half gap, ~10x faster than LAPACK on small batches), LAPACK otherwise (the
+    closed-form cubic loses ~sqrt(machine eps) at repeated eigenvalues)."""
+    if matrix.shape[-1] != 2:
+        return np.linalg.eigvalsh(matrix)
+    a, b, c = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1]
+    mean, half_gap = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    return np.stack([mean - half_gap, mean + half_gap], -1)
+
+
 def check_dimension(dim: int, name: str = "dimension") -> int:
     """``dim`` if it is 2 or 3 (planar or spatial robots)."""
     if dim not in DIMENSIONS:
@@ -100,7 +111,7 @@ def check_covariance(name: str, value: Any, dim: int) -> np.ndarray:
             f"{_where(name, bad)} is not symmetric (max |C - C^T| = {asym[bad].flat[0]:.3g})"
         )
     array = 0.5 * (array + np.swapaxes(array, -1, -2))
-    smallest = symmetric_eigh(array)[0][..., 0]
+    smallest = symmetric_eigvalsh(array)[..., 0]
     bad = smallest < -(PSD_RTOL * scale + _ATOL)
     if bad.any():
         raise ValueError(

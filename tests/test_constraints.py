@@ -4,12 +4,14 @@ methods keep the exact probability <= eps on and beyond it, CasADi expressions, 
 import casadi as ca
 import numpy as np
 import pytest
+from scipy import special
 
 from safety_filter.constraints import (
     CONSTRAINT_METHODS,
     ConstraintCoefficients,
     casadi_constraint,
     constraint_coefficients,
+    ncx2_noncentrality,
 )
 from safety_filter.probability import VALID_UPPER_BOUND, collision_probability
 
@@ -252,3 +254,26 @@ def test_bad_method_and_inputs():
         constraint_coefficients("pcc_bound", [1, 0], np.eye(2), None, 0.2, -0.2, 0.1)
     with pytest.raises(ValueError, match=r"d_ref\[1\] is not finite"):
         constraint_coefficients("pcc_bound", [1, np.inf], np.eye(2), None, 0.2, 0.2, 0.1)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("eps", [1e-4, 0.01, 0.1, 0.4, 0.9])
+def test_ncx2_noncentrality_solves_the_cdf_equation(dim, eps):
+    """The cached table (and the large-ball expansion beyond 1e7) solve F_ncx2 = eps."""
+    threshold = np.exp(np.random.default_rng(0).uniform(-3, np.log(1e8), 300))
+    kappa = ncx2_noncentrality(threshold, dim, np.full(300, eps))
+    needed = special.chndtr(threshold, dim, 0.0) > eps
+    np.testing.assert_array_equal(kappa == 0, ~needed)
+    error = special.chndtr(threshold[needed], dim, kappa[needed]) - eps
+    table = threshold[needed] <= 1e7
+    assert np.abs(error[table]).max() < 1e-9
+    assert np.abs(error[~table]).max() < 2e-8
+    if eps < 0.5:
+        assert np.all(error[~table] <= 0)  # the expansion errs on the safe side
+    # a per-pair epsilon takes scipy's chndtrinc directly: the same numbers
+    moderate = threshold[threshold < 1e4][:30]
+    per_pair = np.full(len(moderate) + 1, eps)
+    per_pair[0] = 0.5 * eps
+    mixed = ncx2_noncentrality(np.concatenate([[10.0], moderate]), dim, per_pair)
+    np.testing.assert_allclose(mixed[1:], ncx2_noncentrality(moderate, dim, eps), rtol=1e-7,
+                               atol=1e-9)
