@@ -298,6 +298,15 @@ def _bench_pairs(dim: int, count: int, seed: int) -> tuple:
     return mean, cov, np.zeros(dim), 0.5 * cov, 0.2, 0.2
 
 
+# exact against monte_carlo: Table 1 in 2-D; in 3-D an anisotropic robot near an uncertain
+# obstacle (true probability 0.438)
+_COMPARISON_CASES = {
+    2: ([0.38, 0.0], [[0.04, 0.0], [0.0, 0.04]], [0.0, 0.0], [[0.0, 0.0], [0.0, 0.0]], 0.2, 0.2),
+    3: ([0.35, 0.1, 0.05], [[0.04, 0.01, 0.0], [0.01, 0.02, 0.0], [0.0, 0.0, 0.01]],
+        [0.0, 0.0, 0.0], [[0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.01]], 0.2, 0.2),
+}
+
+
 def _first_pair(batch: tuple) -> tuple:
     """The first pair of a :func:`_bench_pairs` batch."""
     mean, cov, mu_obstacle, cov_obstacle, radius_robot, radius_obstacle = batch
@@ -341,8 +350,7 @@ def bench_result(pairs: int = 10_000, mc_samples: int = 1_000_000) -> dict[str, 
             "n_samples": options.get("n_samples"),
         })
     comparison = []
-    for dim in (2, 3):
-        case = _first_pair(_bench_pairs(dim, 1, seed=10 + dim))
+    for dim, case in _COMPARISON_CASES.items():
         exact_s = _seconds(lambda c=case: collision_probability(*c), 20)
         start = time.perf_counter()
         sampled = collision_probability(*case, method="monte_carlo", n_samples=mc_samples, rng=0)
