@@ -163,10 +163,10 @@ def _ratio_cdf(numerator: np.ndarray, std: np.ndarray) -> np.ndarray:
 
 def _interval_probability(mean: np.ndarray, std: np.ndarray, half_width: np.ndarray) -> np.ndarray:
     """``P(|mean + std Z| <= half_width)`` for standard normal ``Z`` (``std = 0`` allowed)."""
-    if np.all(std > 0):  # the common case, without the full-size masks
-        return special.ndtr((half_width - mean) / std) - special.ndtr((-half_width - mean) / std)
     with np.errstate(divide="ignore", invalid="ignore"):
         value = special.ndtr((half_width - mean) / std) - special.ndtr((-half_width - mean) / std)
+    if np.all(std > 0):  # the common case, without the full-size masks
+        return value
     return np.where(std > 0, value, (np.abs(mean) <= half_width).astype(float))
 
 
@@ -349,9 +349,9 @@ def _ball_probability(
     probability-integral transform ``u = Phi(z)`` (so the Gaussian weight is exact and the
     nodes sit where the mass is) with tanh-sinh nodes (which absorb the square-root end points
     of the chord); the remaining axes see the chord ``sqrt(half^2 - w_0^2)``. The last axis
-    is the closed form ``Phi((h - m)/s) - Phi((-h - m)/s)``. Ordering the axes by increasing
-    variance keeps every level's integrand smooth (the closed-form axis has the largest
-    variance). ``std_0 = 0`` is a point mass: its window is all of (0, 1) or empty.
+    is the closed form ``Phi((h - m)/s) - Phi((-h - m)/s)``. The caller orders the axes
+    (:func:`_axis_order`) so that every level's integrand is smooth. ``std_0 = 0`` is a point
+    mass: its window is all of (0, 1) or empty.
     """
     if m.shape[-1] == 1:
         return _interval_probability(m[..., 0], std[..., 0], half)
