@@ -19,7 +19,8 @@ SWAP_KEYS = {"success_rate", "collisions", "min_separation", "mpc_ms_mean", "mpc
              "mpc_ms_per_robot", "path_length_mean", "duration_mean", "per_run", "spec",
              "paper", "runs", "fallback_rate"}
 RUN_KEYS = {"seed", "success", "collisions", "min_separation", "path_length", "duration",
-            "mpc_ms_mean", "mpc_ms_p95", "mpc_ms_per_robot", "reached", "collided"}
+            "mpc_ms_mean", "mpc_ms_p95", "mpc_ms_per_robot", "reached", "collided",
+            "final_distance"}
 
 
 def cli_json(capsys, *args: str) -> dict:
@@ -103,15 +104,16 @@ def test_epsilon_sweep_rows(capsys, tmp_path):
 
 
 def test_report_writes_markdown_json_and_figures(tmp_path, capsys):
-    plan = ReportPlan(runs=1, scale_runs=1, table2_runs=1, sweep_runs=1, max_steps=15,
-                      horizon=8, swaps=(("unicycle", 2), ("quadrotor", 2)),
-                      scale=(("unicycle", 3),), epsilons=(0.1,), sweep_agents=2)
+    plan = ReportPlan(runs=1, scale_runs=1, table2_runs=1, sweep_runs=1,
+                      swaps=(("unicycle", 2), ("quadrotor", 2)), scale=(("unicycle", 3),),
+                      epsilons=(0.1,)).shortened(horizon=8, max_steps=15)
     path = build_report(tmp_path, plan, progress=False)
     text = path.read_text()
     results = json.loads((tmp_path / "results.json").read_text())
-    assert {s["group"] for s in results["swaps"]} == {"paper", "baseline", "scale"}
+    assert {s["group"] for s in results["swaps"]} == {"paper", "baseline", "ablation", "scale"}
     for figure in ("scaling", "table2", "epsilon_sweep", "swap_unicycle_2_filter",
-                   "swap_quadrotor_2_filter", "swap_unicycle_4_nominal", "swap_unicycle_3_filter"):
+                   "swap_quadrotor_2_filter", "swap_unicycle_4_nominal",
+                   "swap_unicycle_4_filter_margin", "swap_unicycle_3_filter"):
         assert (tmp_path / "figures" / f"{figure}.png").exists(), figure
         assert f"figures/{figure}.png" in text
     assert "## Targets of issue 5" in text and "nan" not in text

@@ -28,12 +28,11 @@ def register(subparsers: argparse._SubParsersAction,
         description="N robots evenly spaced on a circle drive to the antipodal points; every "
         "robot treats the others as moving obstacles through their communicated plans. Prints "
         "success, collisions, minimum true separation, path length, duration and MPC solve "
-        "times beside the paper's numbers.")
-    swap.add_argument("--model", choices=_MODELS, default="unicycle")
-    swap.add_argument("--agents", type=int, default=4, help="robots (default 4)")
+        "times beside the paper's numbers. Unset options take the experiment's defaults "
+        "(train.experiments.runner.ExperimentSpec), printed with the result.")
     swap.add_argument("--runs", type=int, default=10, help="seeded runs (default 10, as the "
                       "paper)")
-    _add_driver_arguments(swap, mode="filter", risk_samples=0)
+    _add_spec_arguments(swap, agents=True)
     _add_output_arguments(swap)
     swap.set_defaults(func=_swap)
 
@@ -41,14 +40,13 @@ def register(subparsers: argparse._SubParsersAction,
         "table2", help="the paper's Table 2: crossing an uncertain obstacle at 1/4/16 Sigma",
         description="One robot from (0, 0) to (3, 0) past an obstacle at (1.5, 0): minimum "
         "distance d, path length l and duration T per method and measurement noise, beside "
-        "the paper's numbers.")
+        "the paper's numbers. Unset options take train.experiments.table2.CROSSING.")
     table2.add_argument("--runs", type=int, default=10, help="runs per cell (default 10)")
     table2.add_argument("--methods", nargs="+", default=None,
                         help="constraint methods (default bounding_volume thomas2021 pcc_bound)")
     table2.add_argument("--noise-scales", nargs="+", type=float, default=None,
                         help="measurement noise factors (default 1 4 16)")
-    _add_driver_arguments(table2, mode="mpc-only", risk_samples=RISK_SAMPLES, model=True,
-                          method=False)
+    _add_spec_arguments(table2, method=False)
     _add_output_arguments(table2)
     table2.set_defaults(func=_table2)
 
@@ -56,16 +54,14 @@ def register(subparsers: argparse._SubParsersAction,
         "epsilon-sweep", help="success and empirical per-step collision probability vs eps",
         description="Seeded swaps at eps from 0.01 to 0.3 for thomas2021 and pcc_bound: "
         "success rate and the per-step collision probability under the robots' beliefs "
-        "(Monte Carlo) against eps.")
-    sweep.add_argument("--model", choices=_MODELS, default="unicycle")
-    sweep.add_argument("--agents", type=int, default=4, help="robots (default 4)")
+        "(Monte Carlo) against eps. Unset options take train.experiments.epsilon_sweep.SWEEP "
+        "(4 unicycles, the filter's own 0.03 m margin).")
     sweep.add_argument("--runs", type=int, default=5, help="runs per point (default 5)")
     sweep.add_argument("--epsilons", nargs="+", type=float, default=None,
                        help="thresholds (default 0.01 0.02 0.05 0.1 0.15 0.2 0.25 0.3)")
     sweep.add_argument("--methods", nargs="+", default=None,
                        help="constraint methods (default thomas2021 pcc_bound)")
-    _add_driver_arguments(sweep, mode="filter", risk_samples=RISK_SAMPLES, epsilon=False,
-                          method=False)
+    _add_spec_arguments(sweep, agents=True, epsilon=False, method=False)
     _add_output_arguments(sweep)
     sweep.set_defaults(func=_sweep)
 
@@ -86,42 +82,41 @@ def register(subparsers: argparse._SubParsersAction,
                         help="runs per epsilon-sweep point (default 10)")
     report.add_argument("--horizon", type=int, default=None, help="MPC steps (default: the "
                         "filter's, 10 unicycle / 20 quadrotor)")
-    report.add_argument("--max-steps", type=int, default=400,
+    report.add_argument("--max-steps", type=int, default=None,
                         help="episode step limit (default 400 = 40 s)")
     report.add_argument("--render-only", action="store_true",
-                        help="rewrite results.md and the figures' text from OUT/results.json "
-                        "without running anything")
+                        help="rewrite results.md and the JSON-derived figures from "
+                        "OUT/results.json without running anything")
     report.add_argument("--seed", type=int, default=0)
     report.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     report.set_defaults(func=_report)
 
 
-def _add_driver_arguments(parser: argparse.ArgumentParser, mode: str, risk_samples: int,
-                          model: bool = False, epsilon: bool = True,
-                          method: bool = True) -> None:
-    """Who drives the robots and how long runs are."""
-    if model:
-        parser.add_argument("--model", choices=_MODELS, default="unicycle")
-    parser.add_argument("--mode", choices=_MODES, default=mode,
-                        help="filter: goal-seeking nominal through the safety filter; "
-                        "mpc-only: the paper's goal-tracking MPC; nominal: no filter "
-                        f"(default {mode})")
+def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
+                        epsilon: bool = True, method: bool = True) -> None:
+    """The :class:`~train.experiments.runner.ExperimentSpec` fields; unset = the base spec's."""
+    parser.add_argument("--model", choices=_MODELS, help="robot model (default unicycle)")
+    if agents:
+        parser.add_argument("--agents", type=int, help="robots (default 4)")
+    parser.add_argument("--mode", choices=_MODES,
+                        help="filter: goal-seeking nominal through the safety filter "
+                        "(default); mpc-only: the paper's goal-tracking MPC; nominal: no filter")
     if epsilon:
-        parser.add_argument("--epsilon", type=float, default=0.1,
+        parser.add_argument("--epsilon", type=float,
                             help="collision-probability bound per neighbour and step "
                             "(default 0.1)")
     if method:
-        parser.add_argument("--method", default="pcc_bound",
-                            help="constraint method (default pcc_bound)")
-    parser.add_argument("--horizon", type=int, default=None,
+        parser.add_argument("--method", help="constraint method (default pcc_bound)")
+    parser.add_argument("--horizon", type=int,
                         help="MPC steps (default: 10 unicycle, 20 quadrotor)")
-    parser.add_argument("--max-steps", type=int, default=400,
-                        help="episode step limit (default 400 = 40 s)")
-    parser.add_argument("--keep-right", type=float, default=0.3,
-                        help="lateral aim offset of the goal-seeking nominal (m, default 0.3)")
-    parser.add_argument("--risk-samples", type=int, default=risk_samples,
+    parser.add_argument("--max-steps", type=int, help="episode step limit (default 400 = 40 s)")
+    parser.add_argument("--keep-right", type=float,
+                        help="lateral aim offset of the goal-seeking nominal (m)")
+    parser.add_argument("--margin", type=float,
+                        help="the filter's soft robustness margin (m; the filter's own is 0.03)")
+    parser.add_argument("--risk-samples", type=int,
                         help="Monte Carlo draws per pair-step of the collision probability "
-                        f"under the beliefs (0 = off; default {risk_samples})")
+                        f"under the beliefs (0 = off; default {RISK_SAMPLES})")
 
 
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,17 +126,26 @@ def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-def _spec(args: argparse.Namespace, **fields: Any) -> Any:
-    from train.experiments.runner import ExperimentSpec
+_SPEC_ARGUMENTS = {"model": "model", "agents": "n_agents", "mode": "mode", "epsilon": "epsilon",
+                   "method": "method", "horizon": "horizon", "max_steps": "max_steps",
+                   "keep_right": "keep_right", "margin": "margin",
+                   "risk_samples": "risk_samples"}
 
-    values = {"mode": args.mode, "horizon": args.horizon, "max_steps": args.max_steps,
-              "keep_right": args.keep_right, "risk_samples": args.risk_samples}
-    for name in ("model", "epsilon", "method"):
-        if hasattr(args, name):
-            values[name] = getattr(args, name)
-    if hasattr(args, "agents"):
-        values["n_agents"] = args.agents
-    return ExperimentSpec(**{**values, **fields})
+
+def _spec(args: argparse.Namespace, base: Any) -> Any:
+    """``base`` with every spec option given on the command line."""
+    from dataclasses import replace
+
+    given = {field: getattr(args, name) for name, field in _SPEC_ARGUMENTS.items()
+             if getattr(args, name, None) is not None}
+    return replace(base, **given)
+
+
+def _settings(spec: dict[str, Any]) -> str:
+    """One line with the settings of a spec (its ``describe()``), for the text output."""
+    keys = ("mode", "method", "epsilon", "horizon", "max_steps", "keep_right", "margin",
+            "risk_samples")
+    return "settings: " + ", ".join(f"{k} {spec[k]}" for k in keys if k in spec)
 
 
 def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any) -> int:
@@ -158,44 +162,45 @@ def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any
 
 
 def _swap(args: argparse.Namespace) -> int:
+    from train.experiments.runner import ExperimentSpec
     from train.experiments.swap import plot_swap, robot_table, run_swap, swap_table
 
-    result = run_swap(_spec(args, scenario="swap"), args.runs, args.seed, not args.no_progress)
+    result = run_swap(_spec(args, ExperimentSpec()), args.runs, args.seed, not args.no_progress)
     summary = result.summary
-    text = f"{swap_table([summary])}\n\nper robot over {summary['runs']} run(s):\n" + \
-        robot_table(summary)
+    text = (f"{swap_table([summary])}\n\nper robot over {summary['runs']} run(s):\n"
+            f"{robot_table(summary)}\n\n{_settings(summary['spec'])}")
     return _emit(args, summary, text, lambda path: plot_swap(result, path))
 
 
 def _table2(args: argparse.Namespace) -> int:
     from train.experiments import paper
-    from train.experiments.table2 import METHODS, plot_table2, run_table2, table2_table
+    from train.experiments.table2 import CROSSING, METHODS, plot_table2, run_table2, table2_table
 
-    result = run_table2(_spec(args, scenario="crossing", n_agents=1), args.runs, args.seed,
+    result = run_table2(_spec(args, CROSSING), args.runs, args.seed,
                         tuple(args.methods or METHODS),
                         tuple(args.noise_scales or paper.TABLE2_NOISE_SCALES),
                         not args.no_progress)
-    return _emit(args, result, table2_table(result), lambda path: plot_table2(result, path))
+    text = f"{table2_table(result)}\n\n{_settings(result['spec'])}"
+    return _emit(args, result, text, lambda path: plot_table2(result, path))
 
 
 def _sweep(args: argparse.Namespace) -> int:
     from train.experiments.epsilon_sweep import (
         EPSILONS,
         METHODS,
+        SWEEP,
         plot_sweep,
         run_epsilon_sweep,
         sweep_table,
     )
 
-    if not args.risk_samples:
+    spec = _spec(args, SWEEP)
+    if not spec.risk_samples:
         print("pcc epsilon-sweep: --risk-samples must be > 0", file=sys.stderr)
         return 2
-    result = run_epsilon_sweep(_spec(args, scenario="swap"), args.runs, args.seed,
-                               tuple(args.epsilons or EPSILONS), tuple(args.methods or METHODS),
-                               not args.no_progress)
-    text = sweep_table(result)
-    if result["paper"]:
-        text += f"\n\npaper: {result['paper']}"
+    result = run_epsilon_sweep(spec, args.runs, args.seed, tuple(args.epsilons or EPSILONS),
+                               tuple(args.methods or METHODS), not args.no_progress)
+    text = f"{sweep_table(result)}\n\npaper: {result['paper']}\n{_settings(result['spec'])}"
     return _emit(args, result, text, lambda path: plot_sweep(result, path))
 
 
@@ -207,7 +212,7 @@ def _report(args: argparse.Namespace) -> int:
     else:
         plan = ReportPlan(runs=args.runs, scale_runs=args.scale_runs,
                           table2_runs=args.table2_runs, sweep_runs=args.sweep_runs,
-                          horizon=args.horizon, max_steps=args.max_steps, seed=args.seed)
+                          seed=args.seed).shortened(args.horizon, args.max_steps)
         path = build_report(args.out, plan, progress=not args.no_progress)
     print(f"wrote {path}")
     return 0

@@ -24,6 +24,9 @@ from train.experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
 METHODS = ("thomas2021", "pcc_bound")
+SWEEP = ExperimentSpec(margin=None)
+"""The default sweep spec: 4-unicycle swaps with the filter's own margin (0.03 m), so that the
+constraint, not the experiments' 0.2 m margin, sets how close robots come."""
 
 
 def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,

@@ -17,23 +17,30 @@ import json
 import os
 import platform
 import subprocess
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
 
 from train.experiments import RISK_SAMPLES, paper
-from train.experiments.epsilon_sweep import EPSILONS, plot_sweep, run_epsilon_sweep, sweep_table
+from train.experiments.boundary import boundary_rows
+from train.experiments.epsilon_sweep import (
+    EPSILONS,
+    SWEEP,
+    plot_sweep,
+    run_epsilon_sweep,
+    sweep_table,
+)
 from train.experiments.runner import ExperimentSpec
 from train.experiments.swap import plot_scaling, plot_swap, robot_table, run_swap, swap_table
-from train.experiments.table2 import plot_table2, run_table2, table2_table
+from train.experiments.table2 import CROSSING, plot_table2, run_table2, table2_table
 from train.experiments.tables import cell, markdown_table, percent
 
 SWAPS = (("unicycle", 2), ("unicycle", 4), ("quadrotor", 4), ("quadrotor", 6))
 SCALE = (("unicycle", 8), ("unicycle", 16), ("quadrotor", 10))
 BASELINE = ("unicycle", 4)
-"""The unfiltered goal-seeking swap shown beside the filtered ones."""
+"""The swap also run unfiltered (the nominal alone) and with the filter's own 0.03 m margin."""
 
 
 @dataclass(frozen=True)
@@ -41,67 +48,67 @@ class ReportPlan:
     """How much :func:`build_report` runs (the defaults are the committed report's).
 
     Attributes:
-        runs: seeded runs per swap of :data:`SWAPS` (and the baseline).
-        scale_runs: runs per swap of :data:`SCALE`.
+        swap: the spec of every swap (model and robots are set per swap); ``mode`` ``filter``.
+        crossing: the spec of Table 2 (method and noise are set per cell).
+        sweep: the spec of the epsilon sweep (method and eps are set per point).
+        runs: seeded runs per swap of ``swaps`` (and of the unfiltered baseline).
+        scale_runs: runs per swap of ``scale``.
         table2_runs: runs per Table 2 cell.
         sweep_runs: runs per epsilon-sweep point.
-        horizon: MPC steps (``None``: the filter's defaults).
-        max_steps: episode step limit.
         seed: run ``i`` of every experiment uses ``seed + i``.
-        epsilon: threshold of the swaps and Table 2.
-        sweep_model, sweep_agents: the swap the epsilon sweep runs.
         swaps, scale: ``(model, robots)`` of the paper's swaps and of the larger ones.
         epsilons: the sweep's thresholds.
     """
 
+    swap: ExperimentSpec = ExperimentSpec()
+    crossing: ExperimentSpec = CROSSING
+    sweep: ExperimentSpec = SWEEP
     runs: int = 20
     scale_runs: int = 5
     table2_runs: int = 20
     sweep_runs: int = 10
-    horizon: int | None = None
-    max_steps: int = 400
     seed: int = 0
-    epsilon: float = 0.1
-    sweep_model: str = "unicycle"
-    sweep_agents: int = 4
     swaps: tuple[tuple[str, int], ...] = SWAPS
     scale: tuple[tuple[str, int], ...] = SCALE
     epsilons: tuple[float, ...] = EPSILONS
+
+    def shortened(self, horizon: int | None, max_steps: int | None) -> ReportPlan:
+        """The plan with every spec's ``horizon`` and/or ``max_steps`` replaced (if given)."""
+        changes = {k: v for k, v in (("horizon", horizon), ("max_steps", max_steps))
+                   if v is not None}
+        return replace(self, **{name: replace(getattr(self, name), **changes)
+                                for name in ("swap", "crossing", "sweep")})
 
 
 def build_report(out: str | Path, plan: ReportPlan = ReportPlan(),
                  progress: bool = True) -> Path:
     """Run everything of ``plan``; write ``results.json``, the figures and ``results.md``."""
     out = Path(out)
-    figures = out / "figures"
-    common = {"epsilon": plan.epsilon, "horizon": plan.horizon, "max_steps": plan.max_steps}
-    swaps = [("paper", m, n, plan.runs, "filter") for m, n in plan.swaps]
-    swaps += [("baseline", *BASELINE, plan.runs, "nominal")]
-    swaps += [("scale", m, n, plan.scale_runs, "filter") for m, n in plan.scale]
+    model, n = BASELINE
+    swaps = [("paper", replace(plan.swap, model=m, n_agents=k), plan.runs) for m, k in plan.swaps]
+    swaps += [("baseline", replace(plan.swap, model=model, n_agents=n, mode="nominal"),
+               plan.runs),
+              ("ablation", replace(plan.swap, model=model, n_agents=n, margin=None), plan.runs)]
+    swaps += [("scale", replace(plan.swap, model=m, n_agents=k), plan.scale_runs)
+              for m, k in plan.scale]
     bar = tqdm(total=len(swaps) + 2, desc="report", unit="experiment", disable=not progress,
                dynamic_ncols=True)
-    results: dict[str, Any] = {"plan": asdict(plan), "machine": machine(), "swaps": []}
-    for group, model, n, runs, mode in swaps:
-        spec = ExperimentSpec(model=model, n_agents=n, mode=mode, risk_samples=RISK_SAMPLES,
-                              **common)
+    results: dict[str, Any] = {"plan": asdict(plan), "machine": machine(),
+                               "boundary": boundary_rows(), "swaps": []}
+    for group, spec, runs in swaps:
         result = run_swap(spec, runs, plan.seed, progress)
         result.summary["group"] = group
-        result.summary["figure"] = f"figures/swap_{model}_{n}_{mode}.png"
+        kind = "filter_margin" if group == "ablation" else spec.mode
+        result.summary["figure"] = f"figures/swap_{spec.model}_{spec.n_agents}_{kind}.png"
         plot_swap(result, out / result.summary["figure"])
         results["swaps"].append(result.summary)
         bar.update()
-    crossing = ExperimentSpec(scenario="crossing", n_agents=1, mode="mpc-only",
-                              risk_samples=RISK_SAMPLES, **common)
-    results["table2"] = run_table2(crossing, plan.table2_runs, plan.seed, progress=progress)
+    results["table2"] = run_table2(plan.crossing, plan.table2_runs, plan.seed, progress=progress)
     bar.update()
-    sweep = ExperimentSpec(model=plan.sweep_model, n_agents=plan.sweep_agents,
-                           risk_samples=RISK_SAMPLES, horizon=plan.horizon,
-                           max_steps=plan.max_steps)
-    results["epsilon_sweep"] = run_epsilon_sweep(sweep, plan.sweep_runs, plan.seed,
+    results["epsilon_sweep"] = run_epsilon_sweep(plan.sweep, plan.sweep_runs, plan.seed,
                                                  epsilons=plan.epsilons, progress=progress)
     bar.update()
     bar.close()
-    figures.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     return render_report(out)
 
@@ -111,7 +118,7 @@ def render_report(out: str | Path) -> Path:
     out = Path(out)
     results = json.loads((out / "results.json").read_text())
     figures = out / "figures"
-    plot_scaling([s for s in results["swaps"] if s["group"] != "baseline"],
+    plot_scaling([s for s in results["swaps"] if s["group"] in ("paper", "scale")],
                  figures / "scaling.png")
     plot_table2(results["table2"], figures / "table2.png")
     plot_sweep(results["epsilon_sweep"], figures / "epsilon_sweep.png")
@@ -123,40 +130,63 @@ def render_report(out: str | Path) -> Path:
 def markdown(results: dict[str, Any]) -> str:
     """The report text; every number is read from ``results``."""
     plan, m = results["plan"], results["machine"]
-    swaps = [s for s in results["swaps"] if s["group"] in ("paper", "baseline")]
+    swaps = [s for s in results["swaps"] if s["group"] in ("paper", "baseline", "ablation")]
     scale = [s for s in results["swaps"] if s["group"] == "scale"]
     table2, sweep = results["table2"], results["epsilon_sweep"]
-    options = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in plan.items()
-                       if k in ("runs", "scale_runs", "table2_runs", "sweep_runs", "max_steps",
-                                "seed") and v is not None)
+    options = " ".join(f"--{k.replace('_', '-')} {plan[k]}"
+                       for k in ("runs", "scale_runs", "table2_runs", "sweep_runs", "seed"))
+    if plan["swap"]["horizon"] is not None:
+        options += f" --horizon {plan['swap']['horizon']}"
+    if plan["swap"]["max_steps"] != ExperimentSpec().max_steps:
+        options += f" --max-steps {plan['swap']['max_steps']}"
     lines = [
         "# Results: the paper's experiments, rerun",
         "",
         f"Generated by `pcc report {options}` at commit `{m['commit']}` on {m['cpu']} "
-        f"({m['cpus']} CPUs; Python {m['python']}, CasADi {m['casadi']}). Every number comes "
-        "from `results.json`, written by the same run; rerun the command to regenerate this "
-        "page (`pcc report --render-only` rewrites it from the JSON). The paper's numbers "
-        f"come from its text (MPC times: {paper.HARDWARE}).",
+        f"({m['cpus']} CPUs shared with other jobs; Python {m['python']}, CasADi "
+        f"{m['casadi']}). Every number comes from `results.json`, written by the same run; "
+        "rerun the command to regenerate this page (`pcc report --render-only` rewrites it "
+        "from the JSON). The paper's numbers come from its text (MPC times: "
+        f"{paper.HARDWARE}).",
         "",
         "Conventions: *success* = every robot reached its goal and no two true spheres (robots "
         "of radius 0.2 m, obstacles) ever overlapped; *collisions* = robots that collided, "
         "summed over runs; *min separation* = least true surface gap (m) over all runs; "
         "*MPC ms* = wall time of one MPC solve (QP data and QP) per robot and step; *step "
         "P(collision)* = collision probability of a pair under the robots' EKF beliefs at one "
-        f"step (Monte Carlo, {RISK_SAMPLES} draws), whose peak over an encounter the chance "
-        "constraint promises to keep below eps. Run *i* uses seed *i* in every experiment.",
+        f"step (Monte Carlo, {RISK_SAMPLES} draws), which the chance constraint promises to "
+        "keep below eps for every neighbour and planned step. Run *i* uses seed *i* in every "
+        "experiment. Episodes end at the goal, at a collision or after "
+        f"{plan['swap']['max_steps']} steps of 0.1 s.",
         "",
-        "## Where we beat the paper",
+        "## Summary: ours beside the paper",
         "",
         *_findings(results),
         "",
+        "## Where we fall short",
+        "",
+        *_shortfalls(results),
+        "",
+        "## Why: where each constraint puts the edge of its safe set",
+        "",
+        "One robot with position covariance 0.04 I m^2 beside a deterministic obstacle, radii "
+        "0.2 m each (combined radius 0.4 m), along the x axis: the least centre distance each "
+        "method's constraint lets a plan reach, and the exact collision probability there "
+        "(`train/experiments/boundary.py`). A valid bound allows at most eps; "
+        "`bounding_volume` ignores eps.",
+        "",
+        _boundary_table(results["boundary"]),
+        "",
         "## Swaps (the paper's Fig. 2 and 3)",
         "",
-        "Robots evenly spaced on a circle drive to the antipodal points; each runs the safety "
-        "filter (`pcc_bound`, eps = "
-        f"{plan['epsilon']:g}) over a goal-seeking nominal and treats the others as moving "
-        "obstacles through their communicated plans. `no filter` is the same nominal "
-        "unfiltered.",
+        "Robots evenly spaced on a circle of radius 2 m drive to the antipodal points "
+        "(quadrotors alternate between 1 m and 2 m altitude and end on the other layer); "
+        f"each robot runs {_driver(plan['swap'])} and treats the others as moving obstacles "
+        "through their communicated plans. The `no filter` row is the same nominal without "
+        "the filter; the row with the filter's own margin (0.03 m) shows why the "
+        "experiments use a 0.2 m margin: robots that meet in the middle brake at the edge of "
+        "the safe set and process noise (1 cm per step, even at rest) pushes them into each "
+        "other.",
         "",
         swap_table(swaps),
         "",
@@ -166,8 +196,9 @@ def markdown(results: dict[str, Any]) -> str:
     lines += [
         "## Beyond the paper: more robots",
         "",
-        "Solve time per robot and step against the number of neighbours (every robot "
-        "constrains itself against every other robot at every planned step).",
+        "The same swap with more robots on the same 2 m circle. Solve time per robot and step "
+        "against the number of neighbours (every robot constrains itself against every other "
+        "robot at every planned step):",
         "",
         swap_table(scale),
         "",
@@ -180,12 +211,13 @@ def markdown(results: dict[str, Any]) -> str:
     lines += [
         "## Table 2: crossing an uncertain obstacle",
         "",
-        "One robot from (0, 0) to (3, 0) past an obstacle of radius 0.2 m at (1.5, 0) with "
-        "measurement noise Sigma, 4 Sigma and 16 Sigma, running the paper's goal-tracking MPC. "
-        "d = least true centre distance robot-obstacle (m), l = path length (m), T = duration "
-        f"(s), means over {table2['runs']} runs; the paper's values in brackets (its \"our "
-        "method\" is `thomas2021`). The robot is faster than the paper's (0.5 m/s top speed), "
-        "so compare orderings, not absolute l and T.",
+        "One robot from (0, 0) to (3, 0) past an obstacle of radius 0.2 m whose centre is "
+        "N((1.5, 0), 0.01 I) (drawn at every run), at measurement noise Sigma, 4 Sigma and 16 "
+        f"Sigma; the robot runs {_driver(table2['spec'])}. d = least true centre distance "
+        "robot-obstacle (m), l = path length (m), T = time to the goal (s; the step limit if "
+        f"it never got there), means over {table2['runs']} runs; the paper's values in "
+        "brackets (its \"our method\" is `thomas2021`). Our unicycle is faster than the "
+        "paper's (0.5 m/s top speed), so compare orderings, not absolute l and T.",
         "",
         table2_table(table2),
         "",
@@ -195,10 +227,12 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "## Epsilon sweep",
         "",
-        f"{sweep['spec']['model']} swap with {sweep['spec']['n_agents']} robots, "
-        f"{sweep['runs']} runs per point. *Mean peak P* = mean over runs and robot pairs of the "
-        "pair's highest per-step collision probability under the beliefs; a valid constraint "
-        "keeps it at or below eps.",
+        f"{sweep['spec']['model']} swap with {sweep['spec']['n_agents']} robots running "
+        f"{_driver(sweep['spec'])} (the filter's own margin, so that the constraint, not a "
+        f"margin, sets how close robots come), {sweep['runs']} runs per point. *Mean peak P* "
+        "= mean over runs and robot pairs of the pair's highest per-step collision "
+        "probability under the beliefs; a valid constraint keeps it at or below eps while the "
+        "filter's plans are feasible.",
         "",
         f"The paper: {sweep['paper']}.",
         "",
@@ -214,6 +248,19 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _driver(spec: dict[str, Any]) -> str:
+    """How a spec drives its robots, in words."""
+    nominal = f"the goal-seeking nominal aiming {spec['keep_right']:g} m right of its goal"
+    if spec["mode"] == "nominal":
+        return nominal + " without any filter"
+    margin = "its own margin" if spec["margin"] is None else f"margin {spec['margin']:g} m"
+    horizon = "default horizon" if spec["horizon"] is None else f"horizon {spec['horizon']}"
+    what = f"`{spec['method']}`, eps {spec['epsilon']:g}, {margin}, {horizon}"
+    if spec["mode"] == "mpc-only":
+        return f"the paper's goal-tracking MPC ({what})"
+    return f"{nominal} through the safety filter ({what})"
+
+
 def machine() -> dict[str, Any]:
     """CPU model and count, versions and the git commit (nothing else of the environment)."""
     import casadi
@@ -225,59 +272,130 @@ def machine() -> dict[str, Any]:
         names = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
                  if line.startswith("model name")]
         cpu = names[0] if names else cpu
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
+    if _git("status", "--porcelain", "--untracked-files=no"):
+        commit += " + uncommitted changes"
     return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(),
             "casadi": casadi.__version__, "numpy": numpy.__version__, "commit": commit}
 
 
+def _git(*args: str) -> str | None:
+    """Output of a git command in this package's checkout, or ``None`` without git."""
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def _findings(results: dict[str, Any]) -> list[str]:
-    """Bullet points comparing our measurements with the paper's claims."""
+    """Bullet points: our measurements beside the paper's claims (phrased from the numbers)."""
     lines = []
+    eps = results["plan"]["swap"]["epsilon"]
+    edges = {(r["method"], r["epsilon"]): r for r in results["boundary"]}
+    theirs, ours = edges.get(("thomas2021", eps)), edges.get(("pcc_bound", eps))
+    if theirs and ours:
+        inside = "inside" if theirs["boundary"] < theirs["combined_radius"] else "outside"
+        lines.append(
+            f"- **Bound.** At eps = {eps:g} the paper's constraint lets the mean come to "
+            f"{cell(theirs['boundary'], 3)} m, {inside} the combined radius "
+            f"{cell(theirs['combined_radius'], 1)} m, where the exact collision probability is "
+            f"{cell(theirs['probability'], 3)} ({cell(theirs['ratio'], 1)} x eps); `pcc_bound` "
+            f"stops at {cell(ours['boundary'], 3)} m, where it is {cell(ours['probability'], 3)}."
+        )
     for s in results["swaps"]:
         published = s.get("paper")
-        if s["spec"]["mode"] != "filter" or published is None:
+        if s["group"] != "paper" or published is None:
             continue
+        speed = s["mpc_ms_mean"] / published["mpc_ms_mean"]
         lines.append(
-            f"- {s['spec']['model']} x{s['spec']['n_agents']} swap: {percent(s['success_rate'])}"
-            f" success, {s['collisions']} collisions over {s['runs']} runs (paper: "
-            f"{percent(published['success_rate'])} over {published['runs'] or 'unstated'} "
-            f"runs); MPC {cell(s['mpc_ms_mean'])} ms mean, {cell(s['mpc_ms_p95'])} ms p95 "
-            f"(paper {cell(published['mpc_ms_mean'])} ms)."
+            f"- **{s['spec']['model']} x{s['spec']['n_agents']} swap.** "
+            f"{percent(s['success_rate'])} success and {s['collisions']} collisions over "
+            f"{s['runs']} runs (paper: {percent(published['success_rate'])} over "
+            f"{published['runs'] or 'an unstated number of'} runs); MPC "
+            f"{cell(s['mpc_ms_mean'])} ms mean, {cell(s['mpc_ms_p95'])} ms p95 per solve, "
+            f"{cell(speed, 2)} x the paper's {cell(published['mpc_ms_mean'])} ms."
         )
     rows = results["epsilon_sweep"]["rows"]
     by = {(r["method"], r["epsilon"]): r for r in rows}
-    for epsilon in sorted({r["epsilon"] for r in rows}):
-        theirs, ours = by.get(("thomas2021", epsilon)), by.get(("pcc_bound", epsilon))
-        if theirs and ours and epsilon == results["plan"]["epsilon"]:
-            peak = cell(theirs["peak_collision_probability_mean"], 3)
-            lines.append(
-                f"- At eps = {epsilon:g} the paper's constraint (`thomas2021`) let the robots' "
-                f"per-step collision probability reach {peak} on average at each encounter "
-                f"({cell(theirs['peak_over_epsilon'], 1)} x eps; "
-                f"{percent(theirs['pairs_above_epsilon_fraction'])} of encounters above eps); "
-                f"`pcc_bound` {cell(ours['peak_collision_probability_mean'], 3)} "
-                f"({cell(ours['peak_over_epsilon'], 1)} x eps, "
-                f"{percent(ours['pairs_above_epsilon_fraction'])} above eps)."
-            )
-    ratios = [r["peak_over_epsilon"] for r in rows if r["method"] == "thomas2021"]
-    if ratios:
+    theirs, ours = by.get(("thomas2021", eps)), by.get(("pcc_bound", eps))
+    if theirs and ours:
         lines.append(
-            f"- Over the sweep, `thomas2021`'s mean peak collision probability was "
-            f"{cell(min(ratios), 1)}-{cell(max(ratios), 1)} x eps: its bound is not an upper "
-            "bound (it is 0 whenever the mean is outside the combined radius), so failures at "
-            "large eps come from the constraint, not from eps."
+            f"- **Empirical risk (sweep, eps = {eps:g}).** Mean peak per-step collision "
+            f"probability under the beliefs: `thomas2021` "
+            f"{cell(theirs['peak_collision_probability_mean'], 3)} "
+            f"({cell(theirs['peak_over_epsilon'], 2)} x eps, "
+            f"{percent(theirs['pairs_above_epsilon_fraction'])} of encounters above eps, "
+            f"{percent(theirs['success_rate'])} success), `pcc_bound` "
+            f"{cell(ours['peak_collision_probability_mean'], 3)} "
+            f"({cell(ours['peak_over_epsilon'], 2)} x eps, "
+            f"{percent(ours['pairs_above_epsilon_fraction'])} above eps, "
+            f"{percent(ours['success_rate'])} success)."
         )
+    for method in ("thomas2021", "pcc_bound"):
+        mine = [r for r in rows if r["method"] == method]
+        if mine:
+            above = [r["epsilon"] for r in mine if r["peak_over_epsilon"] > 1.0]
+            peaks = [r["peak_collision_probability_mean"] for r in mine]
+            lines.append(
+                f"- **Sweep, `{method}`.** Mean peak P from {cell(min(peaks), 3)} to "
+                f"{cell(max(peaks), 3)} over eps {mine[0]['epsilon']:g}-{mine[-1]['epsilon']:g};"
+                f" above eps at {len(above)} of {len(mine)} thresholds"
+                f"{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''}; success "
+                + ", ".join(f"{percent(r['success_rate'])} at {r['epsilon']:g}" for r in mine)
+                + "."
+            )
     for o in results["table2"]["ordering"]:
         lines.append(
-            f"- Table 2 at {o['noise_scale']:g} Sigma: `pcc_bound` path length "
-            f"{'below' if o['l_below_bounding_volume'] else 'NOT below'} and duration "
-            f"{'below' if o['T_below_bounding_volume'] else 'NOT below'} the bounding volume's."
+            f"- **Table 2, {o['noise_scale']:g} Sigma.** `pcc_bound` path length "
+            f"{'below' if o['l_below_bounding_volume'] else 'not below'} and duration "
+            f"{'below' if o['T_below_bounding_volume'] else 'not below'} the bounding "
+            "volume's (the paper's ordering for its method)."
         )
     return lines
+
+
+def _shortfalls(results: dict[str, Any]) -> list[str]:
+    """Bullet points for every filtered swap, and every ``pcc_bound`` Table 2 cell and sweep
+    point, that did not always succeed."""
+    lines = []
+    for s in results["swaps"]:
+        if s["spec"]["mode"] != "nominal" and s["success_rate"] < 1.0:
+            margin = s["spec"]["margin"]
+            missed = [d for r in s["per_run"]
+                      for d, reached, hit in zip(r["final_distance"], r["reached"],
+                                                 r["collided"], strict=True)
+                      if not reached and not hit]
+            where = (f"; {len(missed)} robot(s) neither reached nor collided, ending "
+                     f"{cell(min(missed))}-{cell(max(missed))} m from their goals"
+                     if missed else "")
+            lines.append(
+                f"- {_name(s)}, margin {'of the filter' if margin is None else margin}: "
+                f"{percent(s['success_rate'])} success, {s['collisions']} collisions in "
+                f"{s['runs']} runs{where}."
+            )
+    for r in results["table2"]["rows"]:
+        if r["method"] == "pcc_bound" and r["success_rate"] < 1.0:
+            lines.append(
+                f"- Table 2, `pcc_bound` at {r['noise_scale']:g} Sigma: "
+                f"{percent(r['success_rate'])} of runs reached the goal, {r['collisions']} "
+                "collisions."
+            )
+    for r in results["epsilon_sweep"]["rows"]:
+        if r["method"] == "pcc_bound" and r["success_rate"] < 1.0:
+            lines.append(
+                f"- Epsilon sweep, `pcc_bound` at eps {r['epsilon']:g}: "
+                f"{percent(r['success_rate'])} success, {r['collisions']} collisions, mean peak "
+                f"P {cell(r['peak_collision_probability_mean'], 3)}."
+            )
+    return lines or ["- Nothing: every `pcc_bound` run succeeded."]
+
+
+def _boundary_table(rows: list[dict[str, Any]]) -> str:
+    return markdown_table(
+        ["method", "eps", "least centre distance (m)", "exact P there", "P / eps"],
+        [[r["method"], f"{r['epsilon']:g}", cell(r["boundary"], 3), cell(r["probability"], 4),
+          cell(r["ratio"], 2)] for r in rows])
 
 
 def _ordering_lines(table2: dict[str, Any]) -> list[str]:
@@ -291,7 +409,7 @@ def _ordering_lines(table2: dict[str, Any]) -> list[str]:
 
 def _targets(results: dict[str, Any]) -> str:
     """The issue's targets with the measured numbers and whether each was met."""
-    epsilon = results["plan"]["epsilon"]
+    epsilon = results["plan"]["swap"]["epsilon"]
     rows = []
     for s in results["swaps"]:
         if s["group"] != "paper":

@@ -19,7 +19,8 @@ unless said otherwise; metres, seconds):
   (centre distance minus both radii; < 0 is a collision); ``min_distance`` -- least true
   centre distance (Table 2's ``d``);
 * ``path_length`` / ``duration`` per robot -- length of its true trail and time until it was
-  done (goal, collision or the step limit; Table 2's ``l`` and ``T``);
+  done (goal, collision or the step limit; Table 2's ``l`` and ``T``); ``final_distance`` --
+  true distance from its goal at the end (below ``goal_tolerance`` = 0.1 m if it reached it);
 * ``mpc_ms`` -- wall time of each MPC solve (``SolveInfo.solve_time``: QP data and QP) per
   robot-step, in milliseconds; ``total_ms`` -- the whole filter call (covariance propagation
   and constraint coefficients too); ``fallbacks`` -- robot-steps that used the fallback action;
@@ -42,6 +43,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pcc_envs.history import EpisodeHistory
+from train.experiments import RISK_SAMPLES
 
 MODES = ("filter", "mpc-only", "nominal")
 _FAR_SIGMAS = 6.0  # pairs farther than this many std devs outside contact get probability 0
@@ -62,7 +64,12 @@ class ExperimentSpec:
         max_steps: episode length limit (steps of ``dt`` = 0.1 s).
         noise_scale: factor on the measurement covariance (Table 2: 1, 4, 16).
         keep_right: lateral aim offset of the goal-seeking nominal (m), so that robots meeting
-            head-on pass on the same side (``filter`` and ``nominal`` modes).
+            head-on pass on the same side like traffic in a roundabout (``filter`` and
+            ``nominal`` modes; 0.5 m as in ``docs/safety_filter.md``).
+        margin: the filter's soft robustness margin (m, extra clearance asked of every
+            collision row; ``None``: the filter's default, 0.03 m). The experiments default to
+            0.2 m: with 0.03 m, robots that brake at the boundary of the safe set in a jam are
+            pushed into each other by process noise (measured in ``docs/results.md``).
         risk_samples: Monte Carlo draws per pair-step of the belief collision probability
             (0: not measured).
         env_options: further :class:`pcc_envs.config.EnvConfig` fields.
@@ -77,8 +84,9 @@ class ExperimentSpec:
     horizon: int | None = None
     max_steps: int = 400
     noise_scale: float = 1.0
-    keep_right: float = 0.3
-    risk_samples: int = 0
+    keep_right: float = 0.5
+    margin: float | None = 0.2
+    risk_samples: int = RISK_SAMPLES
     env_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -94,7 +102,7 @@ class ExperimentSpec:
         values = asdict(self)
         values["env_options"] = dict(self.env_options)
         if self.mode == "nominal":
-            values.update(epsilon=None, method=None, horizon=None)
+            values.update(epsilon=None, method=None, horizon=None, margin=None)
         return values
 
     def make_env(self) -> Any:
@@ -126,9 +134,10 @@ class ExperimentSpec:
         return GoalSeeking(keep_right=self.keep_right)
 
     def _filter_options(self) -> dict[str, Any]:
-        options: dict[str, Any] = {"epsilon": self.epsilon, "method": self.method}
-        if self.horizon is not None:
-            options["horizon"] = self.horizon
+        options: dict[str, Any] = {"epsilon": self.epsilon, "method": self.method,
+                                   "horizon": self.horizon}
+        if self.margin is not None:
+            options["margin"] = self.margin
         return options
 
 
@@ -161,6 +170,7 @@ class Episode:
             "min_separation": float(gap.min()),
             "min_distance": float(distance.min()),
             "path_length": trail.tolist(),
+            "final_distance": np.linalg.norm(h.true_positions[-1] - h.goals, axis=1).tolist(),
             "duration": (self.done_step * h.dt).tolist(),
             "mpc_ms_per_robot": [_mean(t) for t in self.mpc_ms],
             "mpc_ms_mean": _mean(sum(self.mpc_ms, [])),

@@ -35,8 +35,9 @@ def swap_table(summaries: list[dict[str, Any]]) -> str:
     rows = []
     for s in summaries:
         spec, published = s["spec"], s.get("paper") or {}
+        margin = "filter's" if spec["margin"] is None else f"{spec['margin']:g} m"
         what = "no filter" if spec["mode"] == "nominal" else (
-            f"{spec['mode']}, {spec['method']}, eps {spec['epsilon']:g}")
+            f"{spec['mode']}, {spec['method']}, eps {spec['epsilon']:g}, margin {margin}")
         rows.append([
             f"{spec['model']} x{spec['n_agents']}",
             what,

@@ -7,7 +7,7 @@ paper's values (:data:`train.experiments.paper.TABLE2`; the paper's "our method"
 ``thomas2021``). Rows also give ground-truth ``collisions`` and ``collision_rate`` (runs with a
 collision / runs) and the largest per-step collision probability under the beliefs
 (``step_collision_probability_max``, Monte Carlo), which a valid method keeps near or below
-``epsilon``. By default the robot runs the paper's goal-tracking MPC (``mode="mpc-only"``).
+``epsilon``. The default spec is :data:`CROSSING`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,11 @@ from train.experiments.runner import ExperimentSpec, run
 from train.experiments.tables import cell, markdown_table, percent, versus
 
 METHODS = ("bounding_volume", "thomas2021", "pcc_bound")
-ROW_KEYS = ("method", "noise_scale", "d", "l", "T", "collisions")
+CROSSING = ExperimentSpec(scenario="crossing", n_agents=1, keep_right=1.0)
+"""The default Table 2 spec: the goal-seeking nominal through the filter, aiming 1 m right of
+the goal. The obstacle sits on the straight line; with a smaller offset the nominal heads into
+it and the filter stops the robot in front of it, and the paper's goal-tracking MPC
+(``mode="mpc-only"``, one RTI step per control step) stops there too."""
 
 
 def run_table2(base: ExperimentSpec, runs: int, seed: int = 0,
