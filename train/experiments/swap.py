@@ -50,9 +50,11 @@ def swap_table(summaries: list[dict[str, Any]]) -> str:
             cell(s["path_length_mean"]),
             cell(s["duration_mean"], 1),
             percent(s["fallback_rate"]),
+            cell(s.get("step_collision_probability_max"), 3),
         ])
     headers = ["robots", "driver", "runs", "success", "collisions", "min separation (m)",
-               "MPC ms mean", "MPC ms p95", "path (m)", "duration (s)", "fallback steps"]
+               "MPC ms mean", "MPC ms p95", "path (m)", "duration (s)", "fallback steps",
+               "max step P"]
     return markdown_table(headers, rows)
 
 
