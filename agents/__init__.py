@@ -1,7 +1,7 @@
 """Nominal policies: goal-seeking, PPO-backed and the MPC-only baseline.
 
-``GoalSeeking`` and ``MPCOnly`` are imported on first access, so ``import agents.ppo`` does not
-build CasADi solvers.
+``GoalSeeking``, ``MPCOnly`` and ``PPOPolicy`` are imported on first access, so importing one
+does not pull in the others' dependencies (CasADi solvers, torch).
 """
 
 from __future__ import annotations
@@ -11,9 +11,13 @@ from typing import Any
 
 from agents.policy import Policy
 
-_LAZY = {"GoalSeeking": "agents.goal_seeking", "MPCOnly": "agents.mpc_only"}
+_LAZY = {
+    "GoalSeeking": "agents.goal_seeking",
+    "MPCOnly": "agents.mpc_only",
+    "PPOPolicy": "agents.ppo",
+}
 
-__all__ = ["GoalSeeking", "MPCOnly", "Policy"]
+__all__ = ["GoalSeeking", "MPCOnly", "PPOPolicy", "Policy"]
 
 
 def __getattr__(name: str) -> Any:
