@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from pcc_envs.ekf import check_covariance
 from pcc_envs.models import MODEL_NAMES
 
 SCENARIO_NAMES = ("swap", "crossing", "random")
@@ -223,14 +224,4 @@ def _covariance(name: str, spec: NoiseSpec, dim: int, definite: bool) -> np.ndar
         raise ValueError(f"{name}: not a numeric array ({error})") from None
     if array.shape == (dim,):
         array = np.diag(array)
-    if array.shape != (dim, dim):
-        raise ValueError(
-            f"{name}: needs {dim} variances or a ({dim}, {dim}) matrix, got shape {array.shape}"
-        )
-    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T, atol=1e-12):
-        raise ValueError(f"{name}: must be finite and symmetric")
-    smallest = np.linalg.eigvalsh(array).min()
-    if smallest < -1e-12 or (definite and smallest <= 0):
-        kind = "positive definite" if definite else "positive semi-definite (no negative noise)"
-        raise ValueError(f"{name}: must be {kind}; smallest eigenvalue {smallest:.3g}")
-    return array
+    return check_covariance(array, dim, name, definite=definite)

@@ -38,9 +38,9 @@ class ExtendedKalmanFilter:
 
     def __init__(self, model: RobotModel, process_cov: np.ndarray, measurement_cov: np.ndarray):
         self.model = model
-        self.process_cov = _checked_cov(process_cov, model.state_dim, "process_cov")
-        self.measurement_cov = _checked_cov(
-            measurement_cov, model.measurement_dim, "measurement_cov", strictly_positive=True
+        self.process_cov = check_covariance(process_cov, model.state_dim, "process_cov")
+        self.measurement_cov = check_covariance(
+            measurement_cov, model.measurement_dim, "measurement_cov", definite=True
         )
         self._h = np.zeros((model.measurement_dim, model.state_dim))
         self._h[np.arange(model.measurement_dim), list(model.measurement_indices)] = 1.0
@@ -98,9 +98,12 @@ class ExtendedKalmanFilter:
         return mean
 
 
-def _checked_cov(
-    cov: np.ndarray, dim: int, name: str, strictly_positive: bool = False
-) -> np.ndarray:
+def check_covariance(cov: np.ndarray, dim: int, name: str, definite: bool = False) -> np.ndarray:
+    """``cov`` as a float ``(dim, dim)`` array, or a ``ValueError`` naming ``name``.
+
+    Checks shape, finiteness, symmetry (to 1e-12) and positive semi-definiteness (definiteness
+    with ``definite=True``; eigenvalues down to -1e-12 count as zero).
+    """
     cov = np.asarray(cov, dtype=float)
     if cov.shape != (dim, dim):
         raise ValueError(f"{name} must have shape ({dim}, {dim}), got {cov.shape}")
@@ -109,7 +112,7 @@ def _checked_cov(
     if not np.allclose(cov, cov.T, atol=1e-12):
         raise ValueError(f"{name} must be symmetric")
     eig_min = np.linalg.eigvalsh(cov).min()
-    if eig_min < -1e-12 or (strictly_positive and eig_min <= 0):
-        kind = "positive definite" if strictly_positive else "positive semi-definite"
+    if eig_min < -1e-12 or (definite and eig_min <= 0):
+        kind = "positive definite" if definite else "positive semi-definite"
         raise ValueError(f"{name} must be {kind} (smallest eigenvalue {eig_min:.3g})")
     return cov
