@@ -13,7 +13,7 @@ from pcc_envs.history import EpisodeHistory
 from safety_filter.probability import collision_probability
 from train.cli import main
 from train.experiments.report import ReportPlan, build_report
-from train.experiments.runner import belief_collision_probability
+from train.experiments.runner import Episode, belief_collision_probability
 
 SWAP_KEYS = {"success_rate", "collisions", "min_separation", "mpc_ms_mean", "mpc_ms_p95",
              "mpc_ms_per_robot", "path_length_mean", "duration_mean", "per_run", "spec",
@@ -147,3 +147,17 @@ def test_belief_collision_probability_matches_the_exact_value():
     assert exact[0] > 0.1  # the close pair is a real test of the estimate
     assert np.all(probability[2] == 0.0)  # 4 m apart: pruned, below 1e-9
     assert np.all(probability[:, 1:] == 0.0)  # the obstacle is far from both robots
+
+
+def test_certified_steps_exclude_pairs_with_a_fallen_back_robot():
+    means = np.zeros((3, 3, 2))
+    covs = np.broadcast_to(0.01 * np.eye(2), (3, 3, 2, 2)).copy()
+    fallback = np.zeros((3, 3), bool)
+    fallback[1, 2] = True  # robot_2 fell back on the step leading to index 1
+    episode = Episode(0, _history(means, covs), np.ones(3, int), [[], [], []], [[], [], []],
+                      fallback, np.full((3, 6), 0.5), [])
+    names = ["0-1", "0-2", "1-2", "0-o", "1-o", "2-o"]
+    certified = dict(zip(names, episode.certified().T.tolist(), strict=True))
+    assert certified["0-1"] == [True, True, True] and certified["0-o"] == [True, True, True]
+    for pair in ("0-2", "1-2", "2-o"):
+        assert certified[pair] == [True, False, True]

@@ -39,7 +39,10 @@ def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
     ``success_rate``, ``collisions``, ``collision_rate``, ``step_collision_probability_max``
     (largest over runs, pairs and steps), ``peak_collision_probability_mean`` (mean over runs
     and pairs of each pair's peak), ``pairs_above_epsilon_fraction``, ``peak_over_epsilon``
-    (the mean peak divided by eps) and ``mpc_ms_mean``.
+    (the mean peak divided by eps), the same peaks over *certified* steps only
+    (``certified_peak_collision_probability_mean``, ``certified_step_collision_probability_max``:
+    steps where neither robot of the pair had fallen back, so the constraint was in force;
+    :meth:`train.experiments.runner.Episode.certified`) and ``mpc_ms_mean``.
     """
     if not base.risk_samples:
         raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")
@@ -59,6 +62,10 @@ def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
             "peak_collision_probability_mean": s["peak_collision_probability_mean"],
             "pairs_above_epsilon_fraction": s["pairs_above_epsilon_fraction"],
             "peak_over_epsilon": s["peak_collision_probability_mean"] / epsilon,
+            "certified_peak_collision_probability_mean":
+                s["certified_peak_collision_probability_mean"],
+            "certified_step_collision_probability_max":
+                s["certified_step_collision_probability_max"],
             "min_separation": s["min_separation"],
             "mpc_ms_mean": s["mpc_ms_mean"],
         })
@@ -77,17 +84,20 @@ def sweep_table(result: dict[str, Any]) -> str:
         cell(r["peak_over_epsilon"], 2),
         cell(r["step_collision_probability_max"], 3),
         percent(r["pairs_above_epsilon_fraction"]),
+        cell(r["certified_peak_collision_probability_mean"], 3),
+        cell(r["certified_step_collision_probability_max"], 3),
         cell(r["min_separation"]),
     ] for r in result["rows"]]
     headers = ["method", "eps", "success", "collisions", "mean peak P", "mean peak P / eps",
-               "max step P", "pairs with peak > eps", "min separation (m)"]
+               "max step P", "pairs with peak > eps", "certified: mean peak P",
+               "certified: max step P", "min separation (m)"]
     return markdown_table(headers, rows)
 
 
 def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
-    """Left: success rate against eps. Right: mean (and max) peak per-step collision
-    probability under the beliefs against eps, with the line ``P = eps`` a valid method stays
-    under."""
+    """Left: success rate against eps. Right: mean peak per-step collision probability under
+    the beliefs against eps, over all steps and over certified steps, with the line
+    ``P = eps`` a valid method stays under while certified."""
     figure = Figure(figsize=(11.0, 4.2), layout="constrained")
     success_ax, risk_ax = figure.subplots(1, 2)
     methods = list(dict.fromkeys(r["method"] for r in result["rows"]))
@@ -98,8 +108,8 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
                         label=method)
         risk_ax.plot(eps, [r["peak_collision_probability_mean"] for r in rows], "o-",
                      color=f"C{k}", label=f"{method} mean peak")
-        risk_ax.plot(eps, [r["step_collision_probability_max"] for r in rows], "v:",
-                     color=f"C{k}", alpha=0.7, label=f"{method} max")
+        risk_ax.plot(eps, [r["certified_peak_collision_probability_mean"] for r in rows], "s--",
+                     color=f"C{k}", alpha=0.7, label=f"{method} mean peak, certified steps")
     grid = np.array([0.0, max(r["epsilon"] for r in result["rows"])])
     risk_ax.plot(grid, grid, "k--", lw=1, label="P = eps")
     success_ax.set_ylim(-0.05, 1.05)

@@ -231,8 +231,11 @@ def markdown(results: dict[str, Any]) -> str:
         f"{_driver(sweep['spec'])} (the filter's own margin, so that the constraint, not a "
         f"margin, sets how close robots come), {sweep['runs']} runs per point. *Mean peak P* "
         "= mean over runs and robot pairs of the pair's highest per-step collision "
-        "probability under the beliefs; a valid constraint keeps it at or below eps while the "
-        "filter's plans are feasible.",
+        "probability under the beliefs; *certified* = the same over the steps where neither "
+        "robot of the pair had fallen back (brake, shifted plan), i.e. where the chance "
+        "constraint was in force. A valid constraint keeps the certified peak at or below "
+        "eps (up to the one belief update between plan and measurement); once robots have "
+        "fallen back, nothing is promised.",
         "",
         f"The paper: {sweep['paper']}.",
         "",
@@ -322,26 +325,25 @@ def _findings(results: dict[str, Any]) -> list[str]:
     if theirs and ours:
         lines.append(
             f"- **Empirical risk (sweep, eps = {eps:g}).** Mean peak per-step collision "
-            f"probability under the beliefs: `thomas2021` "
-            f"{cell(theirs['peak_collision_probability_mean'], 3)} "
-            f"({cell(theirs['peak_over_epsilon'], 2)} x eps, "
-            f"{percent(theirs['pairs_above_epsilon_fraction'])} of encounters above eps, "
-            f"{percent(theirs['success_rate'])} success), `pcc_bound` "
-            f"{cell(ours['peak_collision_probability_mean'], 3)} "
-            f"({cell(ours['peak_over_epsilon'], 2)} x eps, "
-            f"{percent(ours['pairs_above_epsilon_fraction'])} above eps, "
-            f"{percent(ours['success_rate'])} success)."
+            "probability under the beliefs over certified steps (the constraint in force): "
+            f"`thomas2021` {cell(theirs['certified_peak_collision_probability_mean'], 3)}, "
+            f"`pcc_bound` {cell(ours['certified_peak_collision_probability_mean'], 3)}; over "
+            f"all steps {cell(theirs['peak_collision_probability_mean'], 3)} and "
+            f"{cell(ours['peak_collision_probability_mean'], 3)}; success "
+            f"{percent(theirs['success_rate'])} and {percent(ours['success_rate'])}."
         )
     for method in ("thomas2021", "pcc_bound"):
         mine = [r for r in rows if r["method"] == method]
         if mine:
-            above = [r["epsilon"] for r in mine if r["peak_over_epsilon"] > 1.0]
-            peaks = [r["peak_collision_probability_mean"] for r in mine]
+            certified = [r["certified_peak_collision_probability_mean"] for r in mine]
+            above = [r["epsilon"] for r, p in zip(mine, certified, strict=True)
+                     if p > r["epsilon"]]
             lines.append(
-                f"- **Sweep, `{method}`.** Mean peak P from {cell(min(peaks), 3)} to "
-                f"{cell(max(peaks), 3)} over eps {mine[0]['epsilon']:g}-{mine[-1]['epsilon']:g};"
-                f" above eps at {len(above)} of {len(mine)} thresholds"
-                f"{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''}; success "
+                f"- **Sweep, `{method}`.** Certified mean peak P from {cell(min(certified), 3)}"
+                f" to {cell(max(certified), 3)} over eps {mine[0]['epsilon']:g}-"
+                f"{mine[-1]['epsilon']:g}, above eps at {len(above)} of {len(mine)} "
+                f"thresholds{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''};"
+                " success "
                 + ", ".join(f"{percent(r['success_rate'])} at {r['epsilon']:g}" for r in mine)
                 + "."
             )

@@ -65,7 +65,9 @@ class ExperimentSpec:
         noise_scale: factor on the measurement covariance (Table 2: 1, 4, 16).
         keep_right: lateral aim offset of the goal-seeking nominal (m), so that robots meeting
             head-on pass on the same side like traffic in a roundabout (``filter`` and
-            ``nominal`` modes; 0.5 m as in ``docs/safety_filter.md``).
+            ``nominal`` modes). 0.8 m: with 0.5 m, four unicycles sometimes jam in the middle
+            of the swap (``pcc swap --keep-right 0.5 --runs 20``); unfiltered, the 0.8 m
+            nominal still collides in most swaps (``--mode nominal``).
         margin: the filter's soft robustness margin (m, extra clearance asked of every
             collision row; ``None``: the filter's default, 0.03 m). The experiments default to
             0.2 m: with 0.03 m, robots that brake at the boundary of the safe set in a jam are
@@ -84,7 +86,7 @@ class ExperimentSpec:
     horizon: int | None = None
     max_steps: int = 400
     noise_scale: float = 1.0
-    keep_right: float = 0.5
+    keep_right: float = 0.8
     margin: float | None = 0.2
     risk_samples: int = RISK_SAMPLES
     env_options: Mapping[str, Any] = field(default_factory=dict)
@@ -150,9 +152,17 @@ class Episode:
     done_step: np.ndarray  # (n,) step at which each robot was done
     mpc_ms: list[list[float]]  # per robot, per filtered step
     total_ms: list[list[float]]
-    fallbacks: np.ndarray  # (n,)
+    fallback: np.ndarray  # (steps + 1, n) bool: the action leading to that step was a fallback
     pair_risk: np.ndarray | None  # (steps + 1, pairs) belief collision probability
     pair_names: list[str]
+
+    def certified(self) -> np.ndarray:
+        """``(steps + 1, pairs)``: no robot of the pair had fallen back on the step leading
+        there, i.e. the chance constraint was in force for the pair."""
+        n, m = len(self.history.names), len(self.history.obstacle_radii)
+        first, second = pair_members(n, m)
+        fell = self.fallback[:, first] | np.where(second >= 0, self.fallback[:, second], False)
+        return ~fell
 
     def metrics(self, epsilon: float | None) -> dict[str, Any]:
         """The per-episode metrics of the module docstring (JSON-serialisable)."""
@@ -160,6 +170,7 @@ class Episode:
         distance, gap = _true_distances(h)
         trail = np.linalg.norm(np.diff(h.true_positions, axis=0), axis=2).sum(axis=0)
         collided, reached = h.collided.astype(bool), h.reached.astype(bool)
+        solves = [t for robot in self.mpc_ms for t in robot]
         row: dict[str, Any] = {
             "seed": self.seed,
             "success": bool(reached.all() and not collided.any()),
@@ -173,17 +184,22 @@ class Episode:
             "final_distance": np.linalg.norm(h.true_positions[-1] - h.goals, axis=1).tolist(),
             "duration": (self.done_step * h.dt).tolist(),
             "mpc_ms_per_robot": [_mean(t) for t in self.mpc_ms],
-            "mpc_ms_mean": _mean(sum(self.mpc_ms, [])),
-            "mpc_ms_p95": _p95(sum(self.mpc_ms, [])),
-            "total_ms_mean": _mean(sum(self.total_ms, [])),
-            "fallbacks": int(self.fallbacks.sum()),
+            "mpc_ms_mean": _mean(solves),
+            "mpc_ms_p95": _p95(solves),
+            "total_ms_mean": _mean([t for robot in self.total_ms for t in robot]),
+            "fallbacks": int(self.fallback.sum()),
         }
         if self.pair_risk is not None:
             peak = self.pair_risk.max(axis=0)
+            certified = np.where(self.certified(), self.pair_risk, 0.0).max(axis=0)
             row["pair_peak_collision_probability"] = dict(
                 zip(self.pair_names, peak.tolist(), strict=True)
             )
+            row["pair_peak_certified_collision_probability"] = dict(
+                zip(self.pair_names, certified.tolist(), strict=True)
+            )
             row["step_collision_probability_max"] = float(peak.max(initial=0.0))
+            row["certified_step_collision_probability_max"] = float(certified.max(initial=0.0))
             if epsilon is not None:
                 row["pairs_above_epsilon"] = int((peak > epsilon).sum())
         return row
@@ -193,7 +209,6 @@ class Episode:
 class ExperimentResult:
     """Aggregated metrics (``summary``, JSON) and the raw :class:`Episode` records."""
 
-    spec: ExperimentSpec
     summary: dict[str, Any]
     episodes: list[Episode]
 
@@ -233,7 +248,7 @@ def run(
         env.close()
     summary = aggregate(spec, [e.metrics(_epsilon(spec)) for e in episodes], episodes)
     summary["wall_time_s"] = time.perf_counter() - start
-    return ExperimentResult(spec, summary, episodes)
+    return ExperimentResult(summary, episodes)
 
 
 def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Episode:
@@ -245,19 +260,20 @@ def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Epis
     done_step = np.zeros(len(agents), dtype=int)
     mpc_ms: list[list[float]] = [[] for _ in agents]
     total_ms: list[list[float]] = [[] for _ in agents]
-    fallbacks = np.zeros(len(agents), dtype=int)
+    fallback = [np.zeros(len(agents), dtype=bool)]
     step = 0
     while env.agents:
         actions = policy.act(observations, env)
         observations, _, terminations, truncations, infos = env.step(actions)
         step += 1
+        fallback.append(np.zeros(len(agents), dtype=bool))
         for agent, info in infos.items():
             i = index[agent]
             record = _solve_record(info, policy, agent)
             if record is not None:
                 mpc_ms[i].append(1e3 * record["solve_time"])
                 total_ms[i].append(1e3 * record["total_time"])
-                fallbacks[i] += bool(record["fallback"])
+                fallback[-1][i] = bool(record["fallback"])
             if terminations[agent] or truncations[agent]:
                 done_step[i] = step
     history = env.unwrapped.history()
@@ -266,7 +282,8 @@ def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Epis
         pair_risk, names = belief_collision_probability(
             history, risk_samples, np.random.default_rng(seed)
         )
-    return Episode(seed, history, done_step, mpc_ms, total_ms, fallbacks, pair_risk, names)
+    return Episode(seed, history, done_step, mpc_ms, total_ms, np.array(fallback), pair_risk,
+                   names)
 
 
 def belief_collision_probability(
@@ -287,29 +304,29 @@ def belief_collision_probability(
     """
     from safety_filter.probability import collision_probability
 
-    n = len(history.names)
-    first, second = np.triu_indices(n, k=1)
+    n, m = len(history.names), len(history.obstacle_radii)
+    first, second = pair_members(n, m)
+    robots = second >= 0
     means, covs = history.belief_means, history.belief_covs
     steps = len(means)
-    m = len(history.obstacle_radii)
-    robot = np.concatenate([first, np.repeat(np.arange(n), m)])
-    mu_a = means[:, robot]
-    cov_a = covs[:, robot]
-    obstacle_means = np.tile(history.obstacle_means, (n, 1))  # robot-major: (n m, d)
-    obstacle_covs = np.tile(history.obstacle_covs, (n, 1, 1))
-    mu_b = np.concatenate(
-        [means[:, second], np.broadcast_to(obstacle_means, (steps,) + obstacle_means.shape)], 1)
-    cov_b = np.concatenate(
-        [covs[:, second], np.broadcast_to(obstacle_covs, (steps,) + obstacle_covs.shape)], 1)
-    radius_b = np.concatenate([np.full(len(first), history.robot_radius),
-                               np.tile(history.obstacle_radii, n)])
-    names = [f"{history.names[i]}-{history.names[j]}" for i, j in zip(first, second, strict=True)]
-    names += [f"{history.names[i]}-obstacle_{k}" for i in range(n) for k in range(m)]
+    obstacle = np.tile(np.arange(m), n)  # robot-major, as pair_members
+    mu_b = np.empty(means[:, first].shape)
+    cov_b = np.empty(covs[:, first].shape)
+    mu_b[:, robots], cov_b[:, robots] = means[:, second[robots]], covs[:, second[robots]]
+    mu_b[:, ~robots] = history.obstacle_means[obstacle]
+    cov_b[:, ~robots] = history.obstacle_covs[obstacle]
+    mu_a, cov_a = means[:, first], covs[:, first]
+    radius_b = np.full(len(first), history.robot_radius)
+    radius_b[~robots] = history.obstacle_radii[obstacle]
+    names = [f"{history.names[i]}-{history.names[j]}"
+             for i, j in zip(first[robots], second[robots], strict=True)]
+    names += [f"{history.names[i]}-obstacle_{k}"
+              for i, k in zip(first[~robots], obstacle, strict=True)]
 
     relative = np.linalg.norm(mu_a - mu_b, axis=-1)
     spread = np.sqrt(np.linalg.eigvalsh(cov_a + cov_b)[..., -1])
     near = relative - (history.robot_radius + radius_b) < _FAR_SIGMAS * spread
-    probability = np.zeros(relative.shape)
+    probability = np.zeros((steps, len(first)))
     if near.any():
         probability[near] = collision_probability(
             mu_a[near], cov_a[near], mu_b[near], cov_b[near], history.robot_radius,
@@ -317,6 +334,15 @@ def belief_collision_probability(
             n_samples=samples, rng=rng,
         )
     return probability, names
+
+
+def pair_members(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs of :func:`belief_collision_probability`: first robot ``(P,)`` and second robot
+    ``(P,)`` (``-1`` for an obstacle); robot pairs ``i < j`` first, then every robot with every
+    obstacle (robot-major)."""
+    first, second = np.triu_indices(n, k=1)
+    return (np.concatenate([first, np.repeat(np.arange(n), m)]),
+            np.concatenate([second, np.full(n * m, -1)]))
 
 
 def aggregate(
@@ -349,8 +375,12 @@ def aggregate(
     }
     if spec.risk_samples:
         peaks = [p for r in rows for p in r["pair_peak_collision_probability"].values()]
+        certified = [p for r in rows
+                     for p in r["pair_peak_certified_collision_probability"].values()]
         summary["step_collision_probability_max"] = float(max(peaks, default=0.0))
         summary["peak_collision_probability_mean"] = _mean(peaks)
+        summary["certified_step_collision_probability_max"] = float(max(certified, default=0.0))
+        summary["certified_peak_collision_probability_mean"] = _mean(certified)
         epsilon = _epsilon(spec)
         if epsilon is not None:
             summary["pairs_above_epsilon_fraction"] = _mean([p > epsilon for p in peaks])

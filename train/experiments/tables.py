@@ -8,8 +8,8 @@ from typing import Any
 
 
 def cell(value: Any, digits: int = 2) -> str:
-    """``value`` as table text: ``-`` for ``None``, fixed ``digits`` for reals, ``%`` rates are
-    formatted by the caller."""
+    """``value`` as table text: ``-`` for ``None``, ``yes``/``no`` for booleans, ``digits``
+    decimals for reals (rates go through :func:`percent`)."""
     if value is None:
         return "-"
     if isinstance(value, bool):
