@@ -141,11 +141,12 @@ def _spec(args: argparse.Namespace, base: Any) -> Any:
     return replace(base, **given)
 
 
-def _settings(spec: dict[str, Any]) -> str:
-    """One line with the settings of a spec (its ``describe()``), for the text output."""
-    keys = ("mode", "method", "epsilon", "horizon", "max_steps", "keep_right", "margin",
-            "risk_samples")
-    return "settings: " + ", ".join(f"{k} {spec[k]}" for k in keys if k in spec)
+def _settings(spec: dict[str, Any], swept: tuple[str, ...] = ()) -> str:
+    """One line with the settings of a spec (its ``describe()``) that the command did not
+    vary (``swept``), for the text output."""
+    keys = ("model", "n_agents", "mode", "method", "epsilon", "horizon", "max_steps",
+            "keep_right", "margin", "risk_samples")
+    return "settings: " + ", ".join(f"{k} {spec[k]}" for k in keys if k not in swept)
 
 
 def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any) -> int:
@@ -180,7 +181,7 @@ def _table2(args: argparse.Namespace) -> int:
                         tuple(args.methods or METHODS),
                         tuple(args.noise_scales or paper.TABLE2_NOISE_SCALES),
                         not args.no_progress)
-    text = f"{table2_table(result)}\n\n{_settings(result['spec'])}"
+    text = f"{table2_table(result)}\n\n{_settings(result['spec'], ('method', 'n_agents'))}"
     return _emit(args, result, text, lambda path: plot_table2(result, path))
 
 
@@ -200,7 +201,8 @@ def _sweep(args: argparse.Namespace) -> int:
         return 2
     result = run_epsilon_sweep(spec, args.runs, args.seed, tuple(args.epsilons or EPSILONS),
                                tuple(args.methods or METHODS), not args.no_progress)
-    text = f"{sweep_table(result)}\n\npaper: {result['paper']}\n{_settings(result['spec'])}"
+    text = (f"{sweep_table(result)}\n\npaper: {result['paper']}\n"
+            f"{_settings(result['spec'], ('method', 'epsilon'))}")
     return _emit(args, result, text, lambda path: plot_sweep(result, path))
 
 
