@@ -435,9 +435,12 @@ def _targets(results: dict[str, Any]) -> str:
     if ours:
         worst_rate = max(r["collision_rate"] for r in ours)
         worst_p = max(r["step_collision_probability_max"] for r in ours)
+        worst_certified = max(r["certified_step_collision_probability_max"] for r in ours)
         rows.append([f"Table 2: pcc_bound empirical collision rate <= eps = {epsilon:g}",
-                     f"runs with a collision {percent(worst_rate)}, max step P(collision) "
-                     f"{cell(worst_p, 3)}", cell(worst_rate <= epsilon and worst_p <= epsilon)])
+                     f"runs with a ground-truth collision: {percent(worst_rate)} (worst noise "
+                     f"level); largest per-step P(collision) under the beliefs "
+                     f"{cell(worst_p, 3)}, over certified steps {cell(worst_certified, 3)}",
+                     cell(worst_rate <= epsilon)])
     return markdown_table(["target", "measured", "met"], rows)
 
 

@@ -6,8 +6,9 @@ robot and obstacle (m), ``l`` the robot's path length (m), ``T`` its duration (s
 paper's values (:data:`train.experiments.paper.TABLE2`; the paper's "our method" is
 ``thomas2021``). Rows also give ground-truth ``collisions`` and ``collision_rate`` (runs with a
 collision / runs) and the largest per-step collision probability under the beliefs
-(``step_collision_probability_max``, Monte Carlo), which a valid method keeps near or below
-``epsilon``. The default spec is :data:`CROSSING`.
+(``step_collision_probability_max``, Monte Carlo; ``certified_...`` over the steps without a
+fallback), which a valid method keeps near or below ``epsilon``. The default spec is
+:data:`CROSSING`.
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ def run_table2(base: ExperimentSpec, runs: int, seed: int = 0,
             "success_rate": s["success_rate"],
             "min_separation": s["min_separation"],
             "step_collision_probability_max": s.get("step_collision_probability_max"),
+            "certified_step_collision_probability_max":
+                s.get("certified_step_collision_probability_max"),
             "mpc_ms_mean": s["mpc_ms_mean"],
             "d_std": float(np.std([r["min_distance"] for r in s["per_run"]])),
             "paper": paper.table2(method, scale),
