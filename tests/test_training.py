@@ -14,6 +14,7 @@ from train.env_spec import EnvSpec
 from train.training import TrainOptions, find_checkpoint, train
 
 TINY = {"n_copies": 2, "n_steps": 64, "batch_size": 256, "n_epochs": 2, "net_arch": [32, 32],
+        "normalize_observations": True,
         "checkpoint_freq": 1024, "env": {"max_steps": 40}}
 
 
