@@ -20,7 +20,7 @@ SWAP_KEYS = {"success_rate", "collisions", "min_separation", "mpc_ms_mean", "mpc
              "paper", "runs", "fallback_rate"}
 RUN_KEYS = {"seed", "success", "collisions", "min_separation", "path_length", "duration",
             "mpc_ms_mean", "mpc_ms_p95", "mpc_ms_per_robot", "reached", "collided",
-            "final_distance"}
+            "final_distance", "straight_distance"}
 
 
 def cli_json(capsys, *args: str) -> dict:
@@ -38,6 +38,7 @@ def check_safe_swap(result: dict, agents: int, runs: int) -> None:
     assert result["min_separation"] > 0.0
     assert len(result["mpc_ms_per_robot"]) == agents
     assert 0.0 < result["mpc_ms_mean"] <= result["mpc_ms_p95"]
+    assert 0.0 < result["mpc_cpu_ms_mean"] <= result["mpc_cpu_ms_p95"]
 
 
 def test_unicycle_swap_is_safe_and_reaches_the_goals(capsys, tmp_path):
@@ -154,8 +155,9 @@ def test_certified_steps_exclude_pairs_with_a_fallen_back_robot():
     covs = np.broadcast_to(0.01 * np.eye(2), (3, 3, 2, 2)).copy()
     fallback = np.zeros((3, 3), bool)
     fallback[1, 2] = True  # robot_2 fell back on the step leading to index 1
-    episode = Episode(0, _history(means, covs), np.ones(3, int), [[], [], []], [[], [], []],
-                      fallback, np.full((3, 6), 0.5), [])
+    empty = [[], [], []]
+    episode = Episode(0, _history(means, covs), np.ones(3, int), empty, empty, empty, fallback,
+                      np.full((3, 6), 0.5), [])
     names = ["0-1", "0-2", "1-2", "0-o", "1-o", "2-o"]
     certified = dict(zip(names, episode.certified().T.tolist(), strict=True))
     assert certified["0-1"] == [True, True, True] and certified["0-o"] == [True, True, True]

@@ -39,6 +39,7 @@ from train.experiments.tables import cell, markdown_table, percent
 
 SWAPS = (("unicycle", 2), ("unicycle", 4), ("quadrotor", 4), ("quadrotor", 6))
 SCALE = (("unicycle", 8), ("unicycle", 16), ("quadrotor", 10))
+_DETOUR = 3.0  # a path longer than this many straight-line distances is reported
 BASELINE = ("unicycle", 4)
 """The swap also run unfiltered (the nominal alone) and with the filter's own 0.03 m margin."""
 
@@ -152,7 +153,8 @@ def markdown(results: dict[str, Any]) -> str:
         "Conventions: *success* = every robot reached its goal and no two true spheres (robots "
         "of radius 0.2 m, obstacles) ever overlapped; *collisions* = robots that collided, "
         "summed over runs; *min separation* = least true surface gap (m) over all runs; "
-        "*MPC ms* = wall time of one MPC solve (QP data and QP) per robot and step; *step "
+        "*MPC ms* = wall time of one MPC solve (QP data and QP) per robot and step, *CPU ms* "
+        "= its process CPU time (insensitive to the other jobs sharing the machine); *step "
         "P(collision)* = collision probability of a pair under the robots' EKF beliefs at one "
         f"step (Monte Carlo, {RISK_SAMPLES} draws), which the chance constraint promises to "
         "keep below eps for every neighbour and planned step. Run *i* uses seed *i* in every "
@@ -213,9 +215,9 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "One robot from (0, 0) to (3, 0) past an obstacle of radius 0.2 m whose centre is "
         "N((1.5, 0), 0.01 I) (drawn at every run), at measurement noise Sigma, 4 Sigma and 16 "
-        f"Sigma; the robot runs {_driver(table2['spec'])}. d = least true centre distance "
-        "robot-obstacle (m), l = path length (m), T = time to the goal (s; the step limit if "
-        f"it never got there), means over {table2['runs']} runs; the paper's values in "
+        f"Sigma; the robot runs {_driver(table2['spec'], swept=True)}. d = least true centre "
+        "distance robot-obstacle (m), l = path length (m), T = time to the goal (s; the step "
+        f"limit if it never got there), means over {table2['runs']} runs; the paper's values in "
         "brackets (its \"our method\" is `thomas2021`). Our unicycle is faster than the "
         "paper's (0.5 m/s top speed), so compare orderings, not absolute l and T.",
         "",
@@ -228,8 +230,8 @@ def markdown(results: dict[str, Any]) -> str:
         "## Epsilon sweep",
         "",
         f"{sweep['spec']['model']} swap with {sweep['spec']['n_agents']} robots running "
-        f"{_driver(sweep['spec'])} (the filter's own margin, so that the constraint, not a "
-        f"margin, sets how close robots come), {sweep['runs']} runs per point. *Mean peak P* "
+        f"{_driver(sweep['spec'], swept=True)} (so that the constraint, not a margin, sets "
+        f"how close robots come), {sweep['runs']} runs per point. *Mean peak P* "
         "= mean over runs and robot pairs of the pair's highest per-step collision "
         "probability under the beliefs; *certified* = the same over the steps where neither "
         "robot of the pair had fallen back (brake, shifted plan), i.e. where the chance "
@@ -251,14 +253,17 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _driver(spec: dict[str, Any]) -> str:
-    """How a spec drives its robots, in words."""
+def _driver(spec: dict[str, Any], swept: bool = False) -> str:
+    """How a spec drives its robots, in words (``swept``: method and eps vary, say neither)."""
     nominal = f"the goal-seeking nominal aiming {spec['keep_right']:g} m right of its goal"
     if spec["mode"] == "nominal":
         return nominal + " without any filter"
-    margin = "its own margin" if spec["margin"] is None else f"margin {spec['margin']:g} m"
+    margin = "the filter's own margin" if spec["margin"] is None else (
+        f"margin {spec['margin']:g} m")
     horizon = "default horizon" if spec["horizon"] is None else f"horizon {spec['horizon']}"
-    what = f"`{spec['method']}`, eps {spec['epsilon']:g}, {margin}, {horizon}"
+    what = f"{margin}, {horizon}"
+    if not swept:
+        what = f"`{spec['method']}`, eps {spec['epsilon']:g}, {what}"
     if spec["mode"] == "mpc-only":
         return f"the paper's goal-tracking MPC ({what})"
     return f"{nominal} through the safety filter ({what})"
@@ -336,13 +341,14 @@ def _findings(results: dict[str, Any]) -> list[str]:
         mine = [r for r in rows if r["method"] == method]
         if mine:
             certified = [r["certified_peak_collision_probability_mean"] for r in mine]
-            above = [r["epsilon"] for r, p in zip(mine, certified, strict=True)
-                     if p > r["epsilon"]]
+            worst = [r["certified_step_collision_probability_max"] for r in mine]
+            above = [r["epsilon"] for r, p in zip(mine, worst, strict=True) if p > r["epsilon"]]
             lines.append(
-                f"- **Sweep, `{method}`.** Certified mean peak P from {cell(min(certified), 3)}"
-                f" to {cell(max(certified), 3)} over eps {mine[0]['epsilon']:g}-"
-                f"{mine[-1]['epsilon']:g}, above eps at {len(above)} of {len(mine)} "
-                f"thresholds{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''};"
+                f"- **Sweep, `{method}`.** Over eps {mine[0]['epsilon']:g}-"
+                f"{mine[-1]['epsilon']:g}: certified mean peak P {cell(min(certified), 3)}-"
+                f"{cell(max(certified), 3)}, largest certified step P {cell(min(worst), 3)}-"
+                f"{cell(max(worst), 3)}, above eps at {len(above)} of {len(mine)} thresholds"
+                f"{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''};"
                 " success "
                 + ", ".join(f"{percent(r['success_rate'])} at {r['epsilon']:g}" for r in mine)
                 + "."
@@ -363,7 +369,6 @@ def _shortfalls(results: dict[str, Any]) -> list[str]:
     lines = []
     for s in results["swaps"]:
         if s["spec"]["mode"] != "nominal" and s["success_rate"] < 1.0:
-            margin = s["spec"]["margin"]
             missed = [d for r in s["per_run"]
                       for d, reached, hit in zip(r["final_distance"], r["reached"],
                                                  r["collided"], strict=True)
@@ -372,9 +377,20 @@ def _shortfalls(results: dict[str, Any]) -> list[str]:
                      f"{cell(min(missed))}-{cell(max(missed))} m from their goals"
                      if missed else "")
             lines.append(
-                f"- {_name(s)}, margin {'of the filter' if margin is None else margin}: "
+                f"- {_name(s)}: "
                 f"{percent(s['success_rate'])} success, {s['collisions']} collisions in "
                 f"{s['runs']} runs{where}."
+            )
+        detours = [(p, d) for r in s["per_run"]
+                   for p, d in zip(r["path_length"], r["straight_distance"], strict=True)
+                   if p > _DETOUR * d]
+        if s["spec"]["mode"] != "nominal" and detours:
+            longest = max(detours)
+            lines.append(
+                f"- {_name(s)}: {len(detours)} robot-run(s) travelled more than {_DETOUR:g} x "
+                f"the straight-line distance (longest {cell(longest[0], 1)} m for a "
+                f"{cell(longest[1], 1)} m trip): erratic excursions that the success rate "
+                "does not show."
             )
     for r in results["table2"]["rows"]:
         if r["method"] == "pcc_bound" and r["success_rate"] < 1.0:
@@ -446,4 +462,9 @@ def _targets(results: dict[str, Any]) -> str:
 
 def _name(summary: dict[str, Any]) -> str:
     spec = summary["spec"]
-    return f"{spec['model']} x{spec['n_agents']} swap ({spec['mode']})"
+    if spec["mode"] == "nominal":
+        how = "no filter"
+    else:
+        how = f"{spec['mode']}, " + ("filter's own margin" if spec["margin"] is None
+                                     else f"margin {spec['margin']:g} m")
+    return f"{spec['model']} x{spec['n_agents']} swap ({how})"

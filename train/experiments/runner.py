@@ -19,11 +19,14 @@ unless said otherwise; metres, seconds):
   (centre distance minus both radii; < 0 is a collision); ``min_distance`` -- least true
   centre distance (Table 2's ``d``);
 * ``path_length`` / ``duration`` per robot -- length of its true trail and time until it was
-  done (goal, collision or the step limit; Table 2's ``l`` and ``T``); ``final_distance`` --
-  true distance from its goal at the end (below ``goal_tolerance`` = 0.1 m if it reached it);
+  done (goal, collision or the step limit; Table 2's ``l`` and ``T``); ``straight_distance``
+  and ``final_distance`` -- true distance from its goal at the start and at the end (below
+  ``goal_tolerance`` = 0.1 m if it reached it);
 * ``mpc_ms`` -- wall time of each MPC solve (``SolveInfo.solve_time``: QP data and QP) per
-  robot-step, in milliseconds; ``total_ms`` -- the whole filter call (covariance propagation
-  and constraint coefficients too); ``fallbacks`` -- robot-steps that used the fallback action;
+  robot-step, in milliseconds; ``mpc_cpu_ms`` -- its process CPU time (``solve_cpu_time``,
+  insensitive to other processes on a shared machine); ``total_ms`` -- the whole filter call
+  (covariance propagation and constraint coefficients too); ``fallbacks`` -- robot-steps that
+  used the fallback action;
 * with ``risk_samples > 0``, the *per-step collision probability under the beliefs*: for every
   recorded step and every pair (robot-robot, robot-obstacle), ``P(spheres overlap)`` for the
   robots' EKF position beliefs, estimated by Monte Carlo with ``risk_samples`` draws
@@ -151,6 +154,7 @@ class Episode:
     history: EpisodeHistory
     done_step: np.ndarray  # (n,) step at which each robot was done
     mpc_ms: list[list[float]]  # per robot, per filtered step
+    mpc_cpu_ms: list[list[float]]
     total_ms: list[list[float]]
     fallback: np.ndarray  # (steps + 1, n) bool: the action leading to that step was a fallback
     pair_risk: np.ndarray | None  # (steps + 1, pairs) belief collision probability
@@ -181,11 +185,13 @@ class Episode:
             "min_separation": float(gap.min()),
             "min_distance": float(distance.min()),
             "path_length": trail.tolist(),
+            "straight_distance": np.linalg.norm(h.true_positions[0] - h.goals, axis=1).tolist(),
             "final_distance": np.linalg.norm(h.true_positions[-1] - h.goals, axis=1).tolist(),
             "duration": (self.done_step * h.dt).tolist(),
             "mpc_ms_per_robot": [_mean(t) for t in self.mpc_ms],
             "mpc_ms_mean": _mean(solves),
             "mpc_ms_p95": _p95(solves),
+            "mpc_cpu_ms_mean": _mean([t for robot in self.mpc_cpu_ms for t in robot]),
             "total_ms_mean": _mean([t for robot in self.total_ms for t in robot]),
             "fallbacks": int(self.fallback.sum()),
         }
@@ -227,7 +233,8 @@ def run(
     ``collision_rate`` (runs with a collision / runs), ``goal_rate`` (robots that reached /
     robot-runs), ``min_separation`` (least over runs) and ``min_separation_mean``,
     ``min_distance_mean``, ``path_length_mean``, ``duration_mean`` (over robots and runs),
-    ``mpc_ms_mean`` and ``mpc_ms_p95`` (over every solve), ``mpc_ms_per_robot`` and
+    ``mpc_ms_mean`` and ``mpc_ms_p95`` (over every solve; ``mpc_cpu_ms_mean`` and
+    ``mpc_cpu_ms_p95`` the same in CPU time), ``mpc_ms_per_robot`` and
     ``mpc_ms_p95_per_robot`` (per robot over all runs), ``fallback_rate`` (per filtered
     robot-step) and, with ``risk_samples``,
     ``step_collision_probability_max`` (largest over runs, pairs and steps),
@@ -259,6 +266,7 @@ def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Epis
     index = {a: i for i, a in enumerate(agents)}
     done_step = np.zeros(len(agents), dtype=int)
     mpc_ms: list[list[float]] = [[] for _ in agents]
+    mpc_cpu_ms: list[list[float]] = [[] for _ in agents]
     total_ms: list[list[float]] = [[] for _ in agents]
     fallback = [np.zeros(len(agents), dtype=bool)]
     step = 0
@@ -272,6 +280,7 @@ def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Epis
             record = _solve_record(info, policy, agent)
             if record is not None:
                 mpc_ms[i].append(1e3 * record["solve_time"])
+                mpc_cpu_ms[i].append(1e3 * record["solve_cpu_time"])
                 total_ms[i].append(1e3 * record["total_time"])
                 fallback[-1][i] = bool(record["fallback"])
             if terminations[agent] or truncations[agent]:
@@ -282,8 +291,8 @@ def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Epis
         pair_risk, names = belief_collision_probability(
             history, risk_samples, np.random.default_rng(seed)
         )
-    return Episode(seed, history, done_step, mpc_ms, total_ms, np.array(fallback), pair_risk,
-                   names)
+    return Episode(seed, history, done_step, mpc_ms, mpc_cpu_ms, total_ms, np.array(fallback),
+                   pair_risk, names)
 
 
 def belief_collision_probability(
@@ -351,6 +360,7 @@ def aggregate(
     """The aggregates documented in :func:`run`, plus ``spec`` and ``per_run``."""
     n = spec.n_agents
     solves = [t for e in episodes for robot in e.mpc_ms for t in robot]
+    cpu = [t for e in episodes for robot in e.mpc_cpu_ms for t in robot]
     per_robot = [[t for e in episodes for t in e.mpc_ms[i]] for i in range(n)]
     filtered_steps = len(solves)
     summary: dict[str, Any] = {
@@ -367,6 +377,8 @@ def aggregate(
         "duration_mean": _mean([x for r in rows for x in r["duration"]]),
         "mpc_ms_mean": _mean(solves),
         "mpc_ms_p95": _p95(solves),
+        "mpc_cpu_ms_mean": _mean(cpu),
+        "mpc_cpu_ms_p95": _p95(cpu),
         "mpc_ms_per_robot": [_mean(t) for t in per_robot],
         "mpc_ms_p95_per_robot": [_p95(t) for t in per_robot],
         "total_ms_mean": _mean([t for e in episodes for robot in e.total_ms for t in robot]),
@@ -389,7 +401,8 @@ def aggregate(
 
 
 def _solve_record(info: Mapping[str, Any], policy: Any, agent: str) -> dict[str, Any] | None:
-    """Solve time (s), total time (s) and fallback flag of this robot-step, if it was solved.
+    """Solve wall and CPU time, total time (s) and fallback flag of this robot-step, if it was
+    solved.
 
     Filter mode: the wrapper's ``info["filter"]``; MPC-only: the policy's last solve report.
     """
@@ -399,8 +412,8 @@ def _solve_record(info: Mapping[str, Any], policy: Any, agent: str) -> dict[str,
         solve = None if last is None else last.get(agent)
         if solve is None:
             return None
-        entry = {"solve_time": solve.solve_time, "total_time": solve.total_time,
-                 "fallback": solve.fallback}
+        entry = {"solve_time": solve.solve_time, "solve_cpu_time": solve.solve_cpu_time,
+                 "total_time": solve.total_time, "fallback": solve.fallback}
     return entry
 
 

@@ -47,14 +47,15 @@ def swap_table(summaries: list[dict[str, Any]]) -> str:
             versus(cell(s["min_separation"]), cell(published.get("min_separation"))),
             versus(cell(s["mpc_ms_mean"]), cell(published.get("mpc_ms_mean"))),
             cell(s["mpc_ms_p95"]),
+            f"{cell(s['mpc_cpu_ms_mean'])} / {cell(s['mpc_cpu_ms_p95'])}",
             cell(s["path_length_mean"]),
             cell(s["duration_mean"], 1),
             percent(s["fallback_rate"]),
             cell(s.get("step_collision_probability_max"), 3),
         ])
     headers = ["robots", "driver", "runs", "success", "collisions", "min separation (m)",
-               "MPC ms mean", "MPC ms p95", "path (m)", "duration (s)", "fallback steps",
-               "max step P"]
+               "MPC ms mean", "MPC ms p95", "CPU ms mean / p95", "path (m)", "duration (s)",
+               "fallback steps", "max step P"]
     return markdown_table(headers, rows)
 
 
@@ -113,7 +114,8 @@ def plot_swap(result: ExperimentResult, path: str | Path) -> Path:
 
 
 def plot_scaling(summaries: list[dict[str, Any]], path: str | Path) -> Path:
-    """Mean and p95 MPC time per solve against the number of neighbours, one line per model."""
+    """MPC time per solve against the number of neighbours, one colour per model: wall-clock
+    mean, and CPU-time mean and p95 (CPU time is insensitive to other jobs on the machine)."""
     figure = Figure(figsize=(6.0, 4.0), layout="constrained")
     ax = figure.subplots()
     for k, model in enumerate(sorted({s["spec"]["model"] for s in summaries})):
@@ -121,9 +123,11 @@ def plot_scaling(summaries: list[dict[str, Any]], path: str | Path) -> Path:
                       key=lambda s: s["spec"]["n_agents"])
         neighbours = [s["spec"]["n_agents"] - 1 for s in rows]
         ax.plot(neighbours, [s["mpc_ms_mean"] for s in rows], "o-", color=f"C{k}",
-                label=f"{model} mean")
-        ax.plot(neighbours, [s["mpc_ms_p95"] for s in rows], "s--", color=f"C{k}", alpha=0.6,
-                label=f"{model} p95")
+                label=f"{model} wall mean")
+        ax.plot(neighbours, [s["mpc_cpu_ms_mean"] for s in rows], "^:", color=f"C{k}",
+                label=f"{model} CPU mean")
+        ax.plot(neighbours, [s["mpc_cpu_ms_p95"] for s in rows], "s--", color=f"C{k}",
+                alpha=0.6, label=f"{model} CPU p95")
     ax.set_xlabel("neighbours per robot")
     ax.set_ylabel("MPC solve time per robot and step (ms)")
     ax.grid(True, alpha=0.3)
