@@ -332,24 +332,26 @@ def _findings(results: dict[str, Any]) -> list[str]:
             f"- **Empirical risk (sweep, eps = {eps:g}).** Mean peak per-step collision "
             "probability under the beliefs over certified steps (the constraint in force): "
             f"`thomas2021` {cell(theirs['certified_peak_collision_probability_mean'], 3)}, "
-            f"`pcc_bound` {cell(ours['certified_peak_collision_probability_mean'], 3)}; over "
-            f"all steps {cell(theirs['peak_collision_probability_mean'], 3)} and "
+            f"`pcc_bound` {cell(ours['certified_peak_collision_probability_mean'], 3)} (largest "
+            f"certified step P {cell(theirs['certified_step_collision_probability_max'], 3)} "
+            f"and {cell(ours['certified_step_collision_probability_max'], 3)}); over all steps "
+            f"{cell(theirs['peak_collision_probability_mean'], 3)} and "
             f"{cell(ours['peak_collision_probability_mean'], 3)}; success "
-            f"{percent(theirs['success_rate'])} and {percent(ours['success_rate'])}."
+            f"{percent(theirs['success_rate'])} and {percent(ours['success_rate'])}. The "
+            "constraint bounds the planned step (checked in `tests/test_filter.py`); the "
+            "executed belief, one measurement update later, can sit a little closer."
         )
     for method in ("thomas2021", "pcc_bound"):
         mine = [r for r in rows if r["method"] == method]
         if mine:
             certified = [r["certified_peak_collision_probability_mean"] for r in mine]
-            worst = [r["certified_step_collision_probability_max"] for r in mine]
-            above = [r["epsilon"] for r, p in zip(mine, worst, strict=True) if p > r["epsilon"]]
+            ratios = [r["certified_step_collision_probability_max"] / r["epsilon"] for r in mine]
             lines.append(
                 f"- **Sweep, `{method}`.** Over eps {mine[0]['epsilon']:g}-"
                 f"{mine[-1]['epsilon']:g}: certified mean peak P {cell(min(certified), 3)}-"
-                f"{cell(max(certified), 3)}, largest certified step P {cell(min(worst), 3)}-"
-                f"{cell(max(worst), 3)}, above eps at {len(above)} of {len(mine)} thresholds"
-                f"{' (' + ', '.join(f'{e:g}' for e in above) + ')' if above else ''};"
-                " success "
+                f"{cell(max(certified), 3)}; largest certified step P "
+                f"{cell(min(ratios), 2)}-{cell(max(ratios), 2)} x eps, above eps at "
+                f"{sum(x > 1.0 for x in ratios)} of {len(mine)} thresholds; success "
                 + ", ".join(f"{percent(r['success_rate'])} at {r['epsilon']:g}" for r in mine)
                 + "."
             )
@@ -399,8 +401,19 @@ def _shortfalls(results: dict[str, Any]) -> list[str]:
                 f"{percent(r['success_rate'])} of runs reached the goal, {r['collisions']} "
                 "collisions."
             )
-    for r in results["epsilon_sweep"]["rows"]:
-        if r["method"] == "pcc_bound" and r["success_rate"] < 1.0:
+    ours = [r for r in results["epsilon_sweep"]["rows"] if r["method"] == "pcc_bound"]
+    over = [(r["certified_step_collision_probability_max"] / r["epsilon"], r["epsilon"])
+            for r in ours]
+    if over and max(over)[0] > 1.0:
+        ratio, epsilon = max(over)
+        lines.append(
+            f"- Epsilon sweep, `pcc_bound`: the largest per-step collision probability of the "
+            f"executed beliefs on certified steps exceeded eps at {sum(x > 1 for x, _ in over)}"
+            f" of {len(over)} thresholds, by up to {cell(ratio, 2)} x (at eps {epsilon:g}): "
+            "the guarantee covers the plan, not the next measurement update."
+        )
+    for r in ours:
+        if r["success_rate"] < 1.0:
             lines.append(
                 f"- Epsilon sweep, `pcc_bound` at eps {r['epsilon']:g}: "
                 f"{percent(r['success_rate'])} success, {r['collisions']} collisions, mean peak "

@@ -80,18 +80,26 @@ def robot_table(summary: dict[str, Any]) -> str:
 
 def plot_swap(result: ExperimentResult, path: str | Path) -> Path:
     """Trajectories of the first run with belief ellipses (unicycles: x-y; quadrotors: top and
-    side views) beside bars of the mean (and p95) MPC time per robot over all runs."""
+    side views) beside bars of the mean (and p95) MPC time per robot over all runs (no bars
+    without a filter)."""
     summary = result.summary
     history = result.episodes[0].history
     panels = 1 if history.model == "unicycle" else 2
-    figure = Figure(figsize=(5.0 * panels + 4.0, 5.4), layout="constrained")
-    left, right = figure.subfigures(1, 2, width_ratios=[5.0 * panels, 4.0])
+    solved = summary["mpc_ms_mean"] is not None
+    figure = Figure(figsize=(5.0 * panels + 4.0 * solved, 5.4), layout="constrained")
+    left, right = figure.subfigures(1, 2, width_ratios=[5.0 * panels, 4.0]) if solved else (
+        figure, None)
     spec = summary["spec"]
     run = summary["per_run"][0]
     outcome = "success" if run["success"] else f"{run['collisions']} collision(s)"
     draw_episode(left, history, ellipse_every=10,
                  title=f"{history.model} swap, seed {run['seed']}: {outcome}, "
                  f"min separation {run['min_separation']:.2f} m")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if right is None:
+        figure.savefig(path, dpi=110)
+        return path
     ax = right.subplots()
     means = np.array([np.nan if m is None else m for m in summary["mpc_ms_per_robot"]])
     p95 = np.array([np.nan if m is None else m for m in summary["mpc_ms_p95_per_robot"]])
@@ -105,10 +113,8 @@ def plot_swap(result: ExperimentResult, path: str | Path) -> Path:
     ax.set_xticks(robots, [str(i) for i in robots])
     ax.set_xlabel("robot")
     ax.set_ylabel("MPC solve time (ms)")
-    ax.set_title(f"{summary['runs']} run(s), {spec['method'] or 'no filter'}")
+    ax.set_title(f"{summary['runs']} run(s), {spec['method']}")
     ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)
     return path
 
