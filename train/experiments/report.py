@@ -1,11 +1,12 @@
 """``pcc report``: rerun every experiment with fixed seeds and write ``results.md``.
 
 :func:`build_report` runs the swaps the paper shows (unicycles 2 and 4, quadrotors 4 and 6, with
-``pcc_bound`` at eps = 0.1) plus an unfiltered baseline, the swaps beyond the paper (unicycles 8
-and 16, quadrotors 10), Table 2 and the epsilon sweep, and writes ``OUT/results.json`` (every
-number), ``OUT/figures/*.png`` and ``OUT/results.md``. :func:`render_report` rewrites the
-markdown and the JSON-derived figures from ``results.json`` alone, so every number in the
-markdown comes from the run that wrote the JSON; nothing is typed by hand.
+``pcc_bound`` at eps = 0.1) plus the 4-unicycle swap unfiltered and with the filter's own margin,
+the swaps beyond the paper (unicycles 8 and 16, quadrotors 10), Table 2, the epsilon sweep and
+the constraint-boundary table (:mod:`train.experiments.boundary`), and writes
+``OUT/results.json`` (every number), ``OUT/figures/*.png`` and ``OUT/results.md``.
+:func:`render_report` rewrites the markdown and the JSON-derived figures from ``results.json``
+alone, so every measured number in the markdown comes from the run that wrote the JSON.
 
 The JSON records the command's plan, the git commit and the machine (CPU model and count,
 Python, CasADi and numpy versions) -- nothing else about the environment.
