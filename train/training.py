@@ -95,7 +95,9 @@ def train(options: TrainOptions) -> dict[str, Any]:
             CheckpointCallback(max(config.checkpoint_freq // venv.num_envs, 1),
                                str(out / "checkpoints"), name_prefix="ppo"),
             stats,
-            ProgressBar(options.timesteps, disable=not options.progress),
+            ProgressBar(start_timesteps + _whole_rollouts(options.timesteps - start_timesteps,
+                                                          config.n_steps * venv.num_envs),
+                        disable=not options.progress),
         ])
         start = time.perf_counter()
         try:
@@ -197,6 +199,11 @@ def _moving_average(history: list[dict[str, Any]], key: str,
             value = sum(w * r[key] for w, r in zip(weights, recent, strict=True)) / sum(weights)
             points.append((row["timesteps"], value))
     return points
+
+
+def _whole_rollouts(timesteps: int, rollout: int) -> int:
+    """``timesteps`` (>= 0) rounded up to whole rollouts, where SB3's ``learn`` stops."""
+    return -(-max(timesteps, 0) // rollout) * rollout
 
 
 def _read_history(path: Path) -> list[dict[str, Any]]:
