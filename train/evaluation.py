@@ -161,7 +161,7 @@ def plot_comparison(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = ("goal_rate", "collision_rate", "intervention_rate")
+    keys = ("goal_rate", "collision_rate", "intervention_rate")  # collision: per episode
     x = np.arange(len(rows))
     width = 0.8 / len(keys)
     fig, ax = plt.subplots(figsize=(8, 3.6), constrained_layout=True)
@@ -170,9 +170,9 @@ def plot_comparison(rows: list[dict[str, Any]], path: Path) -> None:
         bars = ax.bar(x + (j - 1) * width, values, width, label=key.replace("_", " "))
         ax.bar_label(bars, fmt="%.2f", fontsize=7)
     ax.set_xticks(x, [row["label"] for row in rows])
-    ax.set_ylim(0, 1.1)
+    ax.set_ylim(0, 1.25)
     ax.set_ylabel("fraction")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper center", ncol=len(keys), fontsize=8)
     episodes = rows[0]["episodes"] if rows else 0
     ax.set_title(f"{episodes} seeded episodes per configuration")
     fig.savefig(path, dpi=120)
