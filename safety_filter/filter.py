@@ -57,6 +57,8 @@ DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
 FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "hover"}
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
+_STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see _turn_away)
+_ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away"
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,11 @@ class SolveInfo:
         plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
         fallback: whether a fallback action was applied.
         fallback_reason: why (``"solver failed: ..."`` or ``"slack ..."``), else ``None``.
-        fallback_action: ``"shifted_plan"``, ``"brake"`` or ``"hover"``, else ``None``.
+        fallback_action: ``"shifted_plan"``, ``"brake"``, ``"turn_away"`` or ``"hover"``, else
+            ``None``.
+        turned_away: the unicycle recovery of :meth:`SafetyFilter._turn_away` replaced the
+            plan (with or without a fallback): the robot turns in place, away from the
+            neighbours whose margin it is inside.
     """
 
     status: str
@@ -99,6 +105,7 @@ class SolveInfo:
     fallback: bool
     fallback_reason: str | None
     fallback_action: str | None
+    turned_away: bool
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as a plain dict (arrays not copied), as the wrappers put it in ``infos``."""
@@ -121,10 +128,13 @@ class SafetyFilter:
             the horizon (default: zero, i.e. the covariance is only transported).
         max_neighbours: neighbour slots of the MPC (default: the number seen at the first call;
             more neighbours later rebuild it once, cached).
-        margin: robustness margin (m): the MPC plans every collision row with this extra
-            clearance (softly), so that the next belief update, which moves the mean by a few
-            centimetres, rarely makes the problem infeasible. Only a violation of the chance
-            constraint itself (not of the margin) counts as slack.
+        margin: robustness margin (m, default 0.2): the MPC plans every collision row with
+            this extra clearance (softly, it gives way before the chance constraint does), so
+            that robots do not sit at the chance-constraint boundary for many steps, where the
+            per-step risk ``epsilon`` accumulates, and so that the next belief update, which
+            moves the mean by a few centimetres, rarely makes the problem infeasible. Only a
+            violation of the chance constraint itself (not of the margin) counts as slack.
+            ``docs/safety_filter.md`` has the measurements behind the default.
         slack_tolerance: largest slack (m) still counted as zero.
     """
 
@@ -138,7 +148,7 @@ class SafetyFilter:
         robot_radius: float = 0.2,
         process_cov: np.ndarray | None = None,
         max_neighbours: int | None = None,
-        margin: float = 0.03,
+        margin: float = 0.2,
         slack_tolerance: float = 1e-5,
     ):
         if not (isinstance(epsilon, (int, float, np.floating)) and 0.0 < epsilon < 1.0):
@@ -278,6 +288,14 @@ class SafetyFilter:
         else:
             states, inputs, action = self._fallback(mean, collision)
             self._jacobians = None
+        escape = None
+        if action in (None, "brake"):
+            escape = self._turn_away(mean, states, inputs, collision, braking=action is not None)
+        if escape is not None:
+            states, inputs = escape
+            self._jacobians = None
+            if action is not None:
+                action = "turn_away"
         self._plan_states, self._plan_inputs = states, inputs
 
         n_active = len(names)
@@ -309,6 +327,7 @@ class SafetyFilter:
             fallback=reason is not None,
             fallback_reason=reason,
             fallback_action=action,
+            turned_away=escape is not None,
         )
         return u_safe, info
 
@@ -411,6 +430,61 @@ class SafetyFilter:
                 return states, inputs, "shifted_plan"
         inputs = np.tile(self.model.fallback_input, (self.horizon, 1))
         return self._rollout(mean, inputs), inputs, FALLBACK_ACTIONS[self.model.name]
+
+    def _turn_away(
+        self,
+        mean: np.ndarray,
+        states: np.ndarray,
+        inputs: np.ndarray,
+        collision: CollisionParameters,
+        braking: bool,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Unicycle recovery: turn in place away from the neighbours it is stuck against.
+
+        A unicycle cannot reverse, and at rest its linearisation cannot see that turning first
+        and driving afterwards moves it away (positions do not depend on the heading at
+        ``v = 0``). A robot held at rest inside the margin of a neighbour would therefore sit
+        there while process noise and belief updates ratchet it closer (every step it is let
+        out, the nominal drives it back to the boundary). When the plan's first speed is below
+        ``_STUCK_SPEED`` and its first planned position is inside the margin of some
+        neighbour, this returns the plan that stands still and turns, at full rate, to the
+        heading nearest the current one that points within ``_ESCAPE_CONE`` of the direction
+        away from those neighbours (weighted by how deep inside the margin the robot is).
+        Turning in place does not move the robot, so it is exactly as safe as braking: it
+        replaces the ``"brake"`` fallback unconditionally, and an MPC plan (``braking`` false)
+        only if standing still satisfies every chance constraint of this step. ``None`` for
+        other models, a robot already facing away, outside every margin, or when it does not
+        replace the MPC plan.
+        """
+        model = self.model
+        if model.name != "unicycle" or inputs[0, 0] > _STUCK_SPEED:
+            return None
+        d = model.position_dim
+        depth = -collision.values(states[1:2, :d])[0]  # (M,) m inside the margin, > 0
+        inside = depth > 0.0
+        if not inside.any():
+            return None
+        away = mean[:d] - collision.centres[0, inside]
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
+        push = depth[inside] @ away
+        if np.linalg.norm(push) < 1e-9:
+            return None
+        offset = wrap_angle(np.arctan2(push[1], push[0]) - mean[2])  # away minus heading
+        if abs(offset) <= _ESCAPE_CONE:
+            return None
+        turn = offset - np.sign(offset) * _ESCAPE_CONE  # to the edge of the cone
+        rate = model.u_high[1] if turn > 0 else model.u_low[1]
+        steps_full, rest = divmod(abs(turn), abs(rate) * model.dt)
+        omegas = np.zeros(self.horizon)
+        n_full = min(int(steps_full), self.horizon)
+        omegas[:n_full] = rate
+        if n_full < self.horizon:
+            omegas[n_full] = np.sign(rate) * rest / model.dt
+        new_inputs = np.column_stack([np.zeros(self.horizon), omegas])
+        new_states = self._rollout(mean, new_inputs)
+        if not braking and collision.values(new_states[1:, :d]).min() + self.margin < 0.0:
+            return None
+        return new_states, new_inputs
 
     def _checked_belief(self, belief: Any) -> tuple[np.ndarray, np.ndarray]:
         nx = self.model.state_dim

@@ -100,17 +100,73 @@ def test_goal_seeking_through_the_crossing_obstacle_never_collides(seed):
     assert corrected and not base.history().collided.any()
 
 
-def test_infeasible_problem_falls_back_to_brake(safety_filter):
-    # a neighbour right on top of the robot: no plan can satisfy the chance constraint
+@pytest.mark.parametrize(
+    ("heading", "action", "omega"),
+    [
+        (0.0, "turn_away", 1.5),  # facing the neighbour: "away" = +pi, turn left
+        (-0.1, "turn_away", -1.5),  # leaning right: the shorter turn is to the right
+        (0.1, "turn_away", 1.5),
+        (np.pi, "brake", 0.0),  # already facing away: plain brake
+        (np.pi - 1.0, "brake", 0.0),  # within 60 deg of "away"
+    ],
+)
+def test_infeasible_problem_brakes_and_turns_away(safety_filter, heading, action, omega):
+    # a neighbour right on top of the robot (in front at heading 0): no plan can satisfy the
+    # chance constraint; the robot stops and, unless it already faces away, turns in place
     u, info = safety_filter.certify_action(
-        _belief(), np.array([0.5, 0.2]), [_static("r", [0.1, 0])]
+        _belief(theta=heading), np.array([0.5, 0.2]), [_static("r", [0.1, 0])]
     )
     assert info.fallback and info.status == "fallback"
-    assert info.fallback_action == "brake" and info.fallback_reason.startswith("slack")
+    assert info.fallback_action == action and info.fallback_reason.startswith("slack")
+    assert info.turned_away == (action == "turn_away")
     assert info.max_slack > 0
-    np.testing.assert_array_equal(u, [0.0, 0.0])
+    np.testing.assert_allclose(u, [0.0, omega], atol=1e-12)
     assert np.all(np.isfinite(info.plan_means)) and np.all(np.isfinite(info.plan_covs))
-    np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)  # braking keeps it in place
+    np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)  # it stays in place
+    if action == "turn_away":  # full-rate turn towards "away" (heading pi) for the horizon
+        headings = info.plan_states[:, 2]
+        np.testing.assert_allclose(np.diff(headings), omega * 0.1, atol=1e-12)
+
+
+def test_turn_away_stops_at_the_edge_of_the_escape_cone(safety_filter):
+    # facing 90 deg off "away": the plan turns 30 deg (to 60 deg off) and then stands still
+    u, info = safety_filter.certify_action(
+        _belief(theta=-np.pi / 2), np.array([0.5, 0.0]), [_static("r", [0.1, 0])]
+    )
+    assert info.fallback_action == "turn_away"
+    headings = info.plan_states[:, 2]
+    np.testing.assert_allclose(headings[-1], -np.pi / 2 - np.pi / 6, atol=1e-12)
+    assert np.all(np.diff(headings) <= 0) and abs(u[1]) == pytest.approx(1.5)
+
+
+def test_robot_at_rest_inside_the_margin_turns_away_without_a_fallback():
+    """The ratchet case: at rest, facing an obstacle inside the margin but within eps, with
+    a nominal that pushes straight on. The MPC alone holds it there (turning has no
+    first-order effect at rest); the filter turns it in place instead, a plain 'ok' step,
+    until it no longer faces the obstacle; then the nominal drives it on (tangentially)."""
+    safety_filter = SafetyFilter(unicycle(), epsilon=0.1, margin=0.2)
+    neighbours = [_static("obstacle_0", [0.68, 0.0])]  # surface gap 0.28 m, inside 0.2 + g
+    belief = _belief()
+    u, info = safety_filter.certify_action(belief, np.zeros(2), neighbours)  # at rest
+    turns = 0
+    while info.turned_away and turns < 20:  # pushed straight at the obstacle every step
+        assert info.status == "ok" and not info.fallback and info.fallback_action is None
+        assert u[0] == 0.0 and 0.0 < u[1] <= 1.5
+        np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)
+        belief = Belief(info.plan_states[1], belief.cov)
+        u, info = safety_filter.certify_action(belief, np.array([0.5, 0.0]), neighbours)
+        turns += 1
+    # it turned left (pi is "away", wrapped positive), at full rate, until the MPC could drive
+    # it on (tangentially, before the 60 deg escape cone was reached)
+    assert 0 < turns < 14 and belief.mean[2] == pytest.approx(turns * 0.15, abs=1e-9)
+    assert info.status == "ok" and u[0] > 0.1
+    step = info.plan_states[1, :2] - belief.mean[:2]
+    assert step @ np.array([-1.0, 0.0]) >= 0.0  # not towards the obstacle
+    p = collision_probability(
+        np.zeros(2), 0.002 * np.eye(2), np.array([0.68, 0.0]), 0.01 * np.eye(2), 0.2, 0.2,
+        method="exact",
+    )
+    assert p <= 0.1
 
 
 def test_solver_failure_uses_the_shifted_previous_plan_when_safe(safety_filter, monkeypatch):
@@ -175,13 +231,17 @@ def test_unknown_method_lists_the_valid_ones():
 
 def _swap_probabilities(method: str, seeds, model="unicycle", n_agents=4) -> tuple[float, int]:
     """Max over zero-slack solves, planned steps and neighbours of the exact collision
-    probability (beliefs used in the solve) along closed-loop swaps; and the solve count."""
+    probability (beliefs used in the solve) along closed-loop swaps (filter margin 0.03 m);
+    and the solve count."""
     worst, solves = 0.0, 0
     for seed in seeds:
         env = pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario="swap")
         observations, _ = env.reset(seed=seed)
         base = env.unwrapped
-        filters = {a: SafetyFilter.for_env(env, epsilon=0.1, method=method) for a in env.agents}
+        filters = {  # a small margin: the constraint, not the margin, sets the clearance
+            a: SafetyFilter.for_env(env, epsilon=0.1, method=method, margin=0.03)
+            for a in env.agents
+        }
         policy = GoalSeeking(keep_right=0.5)
         while env.agents:
             nominal = policy.act(observations, env)

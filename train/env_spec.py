@@ -26,6 +26,8 @@ class EnvSpec:
             replaces every agent's action by the certified one inside ``step``.
         epsilon: the filter's collision-probability bound per neighbour.
         method: the filter's constraint method (``safety_filter.constraints``).
+        margin: the filter's soft robustness margin (m); ``None`` = the filter's default
+            (``safety_filter.filter.SafetyFilter``, 0.2 m).
     """
 
     model: str = "unicycle"
@@ -35,6 +37,7 @@ class EnvSpec:
     filter: bool = False
     epsilon: float = 0.1
     method: str = "pcc_bound"
+    margin: float | None = None
 
     def make(self) -> ParallelEnv:
         """A fresh env (raises ``ValueError`` naming the field on a bad configuration)."""
@@ -45,7 +48,8 @@ class EnvSpec:
         if self.filter:
             from safety_filter.wrappers import SafetyFilterWrapper
 
-            env = SafetyFilterWrapper(env, epsilon=self.epsilon, method=self.method)
+            options = {} if self.margin is None else {"margin": self.margin}
+            env = SafetyFilterWrapper(env, epsilon=self.epsilon, method=self.method, **options)
         return env
 
     def replace(self, **changes: Any) -> EnvSpec:

@@ -81,7 +81,8 @@ def make_policy(name_or_path: str | Path, spec: EnvSpec) -> Policy:
     if name_or_path == "mpc_only":
         from agents.mpc_only import MPCOnly
 
-        return MPCOnly(epsilon=spec.epsilon, method=spec.method)
+        options = {} if spec.margin is None else {"margin": spec.margin}
+        return MPCOnly(epsilon=spec.epsilon, method=spec.method, **options)
     from agents.ppo import PPOPolicy
 
     return PPOPolicy(name_or_path)
@@ -187,6 +188,7 @@ def _label(policy: str | Path, filtered: bool) -> str:
 def _describe(policy: str | Path, spec: EnvSpec, episodes: int, seed: int) -> dict[str, Any]:
     return {"policy": str(policy), "filter": spec.filter,
             "epsilon": spec.epsilon if spec.filter else None,
-            "method": spec.method if spec.filter else None, "seed": seed,
+            "method": spec.method if spec.filter else None,
+            "margin": spec.margin if spec.filter else None, "seed": seed,
             "env": {k: v for k, v in spec.to_dict().items()
-                    if k not in ("filter", "epsilon", "method")}}
+                    if k not in ("filter", "epsilon", "method", "margin")}}

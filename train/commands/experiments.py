@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction,
         description="Seeded swaps at eps from 0.01 to 0.3 for thomas2021 and pcc_bound: "
         "success rate and the per-step collision probability under the robots' beliefs "
         "(Monte Carlo) against eps. Unset options take train.experiments.epsilon_sweep.SWEEP "
-        "(4 unicycles, the filter's own 0.03 m margin).")
+        "(4 unicycles, a small 0.03 m filter margin).")
     sweep.add_argument("--runs", type=int, default=5, help="runs per point (default 5)")
     sweep.add_argument("--epsilons", nargs="+", type=float, default=None,
                        help="thresholds (default 0.01 0.02 0.05 0.1 0.15 0.2 0.25 0.3)")
@@ -113,7 +113,7 @@ def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
     parser.add_argument("--keep-right", type=float,
                         help="lateral aim offset of the goal-seeking nominal (m)")
     parser.add_argument("--margin", type=float,
-                        help="the filter's soft robustness margin (m; the filter's own is 0.03)")
+                        help="the filter's soft robustness margin (m; the filter's default is 0.2)")
     parser.add_argument("--risk-samples", type=int,
                         help="Monte Carlo draws per pair-step of the collision probability "
                         f"under the beliefs (0 = off; default {RISK_SAMPLES})")

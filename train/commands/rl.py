@@ -77,6 +77,8 @@ def _add_env_arguments(parser: argparse.ArgumentParser, defaults: bool,
                         help="filter collision-probability bound (default 0.1)")
     parser.add_argument("--method", default="pcc_bound" if defaults else None,
                         help="filter constraint method (default pcc_bound)")
+    parser.add_argument("--margin", type=float, default=None,
+                        help="filter soft robustness margin in m (default: the filter's, 0.2)")
 
 
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,7 +90,7 @@ def _env_spec(args: argparse.Namespace, base: Any) -> Any:
     """``base`` (an EnvSpec) with every env option given on the command line."""
     changes = {"model": args.model, "n_agents": args.agents, "scenario": args.scenario,
                "filter": getattr(args, "filter", None), "epsilon": args.epsilon,
-               "method": args.method}
+               "method": args.method, "margin": args.margin}
     return base.replace(**{k: v for k, v in changes.items() if v is not None})
 
 

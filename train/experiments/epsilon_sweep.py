@@ -24,9 +24,11 @@ from train.experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
 METHODS = ("thomas2021", "pcc_bound")
-SWEEP = ExperimentSpec(margin=None)
-"""The default sweep spec: 4-unicycle swaps with the filter's own margin (0.03 m), so that the
-constraint, not the experiments' 0.2 m margin, sets how close robots come."""
+SMALL_MARGIN = 0.03
+"""m: the filter margin of the sweep and of the report's margin ablation, small enough that the
+chance constraint, not the margin, sets how close robots come."""
+SWEEP = ExperimentSpec(margin=SMALL_MARGIN)
+"""The default sweep spec: 4-unicycle swaps with the small margin above."""
 
 
 def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,

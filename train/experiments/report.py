@@ -1,7 +1,7 @@
 """``pcc report``: rerun every experiment with fixed seeds and write ``results.md``.
 
 :func:`build_report` runs the swaps the paper shows (unicycles 2 and 4, quadrotors 4 and 6, with
-``pcc_bound`` at eps = 0.1) plus the 4-unicycle swap unfiltered and with the filter's own margin,
+``pcc_bound`` at eps = 0.1) plus the 4-unicycle swap unfiltered and with a small 0.03 m margin,
 the swaps beyond the paper (unicycles 8 and 16, quadrotors 10), Table 2, the epsilon sweep and
 the constraint-boundary table (:mod:`train.experiments.boundary`), and writes
 ``OUT/results.json`` (every number), ``OUT/figures/*.png`` and ``OUT/results.md``.
@@ -28,6 +28,7 @@ from train.experiments import RISK_SAMPLES, paper
 from train.experiments.boundary import boundary_rows
 from train.experiments.epsilon_sweep import (
     EPSILONS,
+    SMALL_MARGIN,
     SWEEP,
     plot_sweep,
     run_epsilon_sweep,
@@ -42,7 +43,7 @@ SWAPS = (("unicycle", 2), ("unicycle", 4), ("quadrotor", 4), ("quadrotor", 6))
 SCALE = (("unicycle", 8), ("unicycle", 16), ("quadrotor", 10))
 _DETOUR = 3.0  # a path longer than this many straight-line distances is reported
 BASELINE = ("unicycle", 4)
-"""The swap also run unfiltered (the nominal alone) and with the filter's own 0.03 m margin."""
+"""The swap also run unfiltered (the nominal alone) and with a small 0.03 m filter margin."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,8 @@ def build_report(out: str | Path, plan: ReportPlan = ReportPlan(),
     swaps = [("paper", replace(plan.swap, model=m, n_agents=k), plan.runs) for m, k in plan.swaps]
     swaps += [("baseline", replace(plan.swap, model=model, n_agents=n, mode="nominal"),
                plan.runs),
-              ("ablation", replace(plan.swap, model=model, n_agents=n, margin=None), plan.runs)]
+              ("ablation", replace(plan.swap, model=model, n_agents=n, margin=SMALL_MARGIN),
+               plan.runs)]
     swaps += [("scale", replace(plan.swap, model=m, n_agents=k), plan.scale_runs)
               for m, k in plan.scale]
     bar = tqdm(total=len(swaps) + 2, desc="report", unit="experiment", disable=not progress,
@@ -186,8 +188,8 @@ def markdown(results: dict[str, Any]) -> str:
         "(quadrotors alternate between 1 m and 2 m altitude and end on the other layer); "
         f"each robot runs {_driver(plan['swap'])} and treats the others as moving obstacles "
         "through their communicated plans. The `no filter` row is the same nominal without "
-        "the filter; the row with the filter's own margin (0.03 m) shows why the "
-        "experiments use a 0.2 m margin: robots that meet in the middle brake at the edge of "
+        "the filter; the row with a small margin (0.03 m) shows why the "
+        "filter's margin defaults to 0.2 m: robots that meet in the middle brake at the edge of "
         "the safe set and process noise (1 cm per step, even at rest) pushes them into each "
         "other.",
         "",
