@@ -68,13 +68,12 @@ class ExperimentSpec:
         noise_scale: factor on the measurement covariance (Table 2: 1, 4, 16).
         keep_right: lateral aim offset of the goal-seeking nominal (m), so that robots meeting
             head-on pass on the same side like traffic in a roundabout (``filter`` and
-            ``nominal`` modes). 0.8 m: with 0.5 m, four unicycles sometimes jam in the middle
-            of the swap (``pcc swap --keep-right 0.5 --runs 20``); unfiltered, the 0.8 m
-            nominal still collides in most swaps (``--mode nominal``).
+            ``nominal`` modes); unfiltered, the 0.8 m nominal still collides in most swaps
+            (``--mode nominal``).
         margin: the filter's soft robustness margin (m, extra clearance asked of every
-            collision row; ``None``: the filter's default, 0.03 m). The experiments default to
-            0.2 m: with 0.03 m, robots that brake at the boundary of the safe set in a jam are
-            pushed into each other by process noise (measured in ``docs/results.md``).
+            collision row; ``None``: the filter's default, also 0.2 m). With 0.03 m, robots
+            that brake at the boundary of the safe set in a jam are pushed into each other by
+            process noise (the report's margin ablation, ``docs/results.md``).
         risk_samples: Monte Carlo draws per pair-step of the belief collision probability
             (0: not measured).
         env_options: further :class:`pcc_envs.config.EnvConfig` fields.
