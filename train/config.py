@@ -52,6 +52,16 @@ class TrainConfig:
         proximity_weight: training-only shaping penalty per step at contact with another robot
             or obstacle (:mod:`train.shaping`); 0 turns it off.
         proximity_distance: clearance (m) below which the shaping penalty starts.
+        imitation_rounds: DAgger rounds of the MPC-only expert before PPO
+            (:mod:`train.imitation`); 0 = start PPO from scratch.
+        imitation_episodes: expert-labelled episodes per round.
+        imitation_beta: round ``r`` executes the clone's action with probability
+            ``1 - imitation_beta ** r`` per robot-step (round 0: the expert's).
+        bc_epochs: behaviour-cloning passes over all data after each round.
+        bc_batch_size, bc_learning_rate: minibatch and Adam step size of the cloning.
+        bc_coef: weight of the behaviour-cloning steps on the demonstrations that follow each
+            PPO update (:class:`train.masked_ppo.MaskedPPO`); 0 = none.
+        bc_aux_batches: minibatches of those steps per PPO update.
         env: extra :class:`pcc_envs.config.EnvConfig` fields for the training env (e.g.
             ``{"max_steps": 300}``); ``model``, ``n_agents``, ``scenario`` come from the CLI.
     """
@@ -77,12 +87,22 @@ class TrainConfig:
     checkpoint_freq: int
     proximity_weight: float
     proximity_distance: float
+    imitation_rounds: int = 0
+    imitation_episodes: int = 60
+    imitation_beta: float = 0.5
+    bc_epochs: int = 30
+    bc_batch_size: int = 256
+    bc_learning_rate: float = 1e-3
+    bc_coef: float = 0.0
+    bc_aux_batches: int = 0
     env: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("n_copies", "n_steps", "batch_size", "n_epochs", "torch_threads",
-                     "checkpoint_freq"):
+                     "checkpoint_freq", "imitation_episodes", "bc_epochs", "bc_batch_size"):
             _positive_int(name, getattr(self, name))
+        for name in ("imitation_rounds", "bc_aux_batches"):
+            _non_negative_int(name, getattr(self, name))
         for name in ("subprocess", "normalize_observations"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: must be true or false, got {getattr(self, name)!r}")
@@ -91,7 +111,9 @@ class TrainConfig:
         _real("proximity_distance", self.proximity_distance, low=0.0, low_open=True)
         for name in ("ent_coef", "vf_coef", "proximity_weight"):
             _real(name, getattr(self, name), low=0.0)
-        for name in ("gamma", "gae_lambda"):
+        _real("bc_learning_rate", self.bc_learning_rate, low=0.0, low_open=True)
+        _real("bc_coef", self.bc_coef, low=0.0)
+        for name in ("gamma", "gae_lambda", "imitation_beta"):
             _real(name, getattr(self, name), low=0.0, high=1.0)
         if self.target_kl is not None:
             _real("target_kl", self.target_kl, low=0.0, low_open=True)
@@ -147,13 +169,14 @@ def default_values() -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> TrainConfig:
-    """The defaults, updated by the JSON file ``path`` (any subset of keys), then ``overrides``.
+    """The defaults, updated by the JSON file ``path`` (any subset of keys; a name of
+    :func:`packaged_configs` also works), then ``overrides``.
 
     Raises:
         ValueError: naming the key, for an unknown key or an invalid value.
     """
     values = default_values()
-    updates = dict(json.loads(Path(path).read_text())) if path is not None else {}
+    updates = dict(json.loads(_config_text(path))) if path is not None else {}
     updates.update(overrides)
     known = {f.name for f in fields(TrainConfig)}
     for key in updates:
@@ -166,6 +189,28 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> TrainConfig
 def _positive_int(name: str, value: object) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+def packaged_configs() -> list[str]:
+    """Names of the configuration files shipped in ``train/configs`` (without ``.json``)."""
+    return sorted(p.name[:-5] for p in resources.files("train").joinpath("configs").iterdir()
+                  if p.name.endswith(".json"))
+
+
+def _config_text(path: str | Path) -> str:
+    """The file ``path``, or else the packaged ``train/configs/<path>.json`` (e.g.
+    ``ppo_imitation``)."""
+    if Path(path).is_file():
+        return Path(path).read_text()
+    name = str(path)
+    if name in packaged_configs():
+        return resources.files("train").joinpath(f"configs/{name}.json").read_text()
+    raise FileNotFoundError(f"no configuration file {path} (packaged: {packaged_configs()})")
+
+
+def _non_negative_int(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
 
 
 def _real(name: str, value: object, low: float = -math.inf, high: float = math.inf,

@@ -10,6 +10,12 @@ the agent's last real step has ``done=True``.
 The saved zip is a plain SB3 PPO file (the buffer class is not stored), loadable with
 ``stable_baselines3.PPO.load``; ``MaskedPPO.load`` restores the masking for further training.
 With a VecEnv that has no ``acting_mask`` every transition counts, as in PPO.
+
+Behaviour-cloning regularisation: after :meth:`MaskedPPO.set_demonstrations` every PPO update
+is followed by ``batches`` Adam steps (the policy's optimiser and learning rate) on
+``coef * mean((mu(o) - a_expert)^2)`` over random minibatches of the demonstrations, which keeps
+a policy cloned from an expert (:mod:`train.imitation`) near it while PPO fine-tunes it. The
+demonstrations are not saved with the model.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable, Generator
 
 import numpy as np
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -71,12 +78,45 @@ class MaskedRolloutBuffer(RolloutBuffer):
 class MaskedPPO(PPO):
     """:class:`stable_baselines3.PPO` whose updates ignore padded transitions (see module)."""
 
+    demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
+    bc_coef: float = 0.0
+    bc_batches: int = 0
+    bc_batch_size: int = 256
+
     def _setup_model(self) -> None:
         self.rollout_buffer_class = MaskedRolloutBuffer
         super()._setup_model()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "rollout_buffer_class"]
+        return [*super()._excluded_save_params(), "rollout_buffer_class", "demonstrations",
+                "_bc_rng"]
+
+    def set_demonstrations(self, observations: np.ndarray, actions: np.ndarray, coef: float,
+                           batches: int, batch_size: int, seed: int) -> None:
+        """Follow every PPO update by ``batches`` cloning steps (module docstring)."""
+        self.demonstrations = (torch.as_tensor(observations, dtype=torch.float32),
+                               torch.as_tensor(actions, dtype=torch.float32))
+        self.bc_coef, self.bc_batches, self.bc_batch_size = float(coef), int(batches), batch_size
+        self._bc_rng = np.random.default_rng(seed)
+
+    def _behaviour_cloning_steps(self) -> None:
+        if self.demonstrations is None or self.bc_coef <= 0 or self.bc_batches <= 0:
+            return
+        observations, actions = self.demonstrations
+        self.policy.set_training_mode(True)
+        losses = []
+        for _ in range(self.bc_batches):
+            idx = torch.as_tensor(self._bc_rng.integers(0, len(observations),
+                                                        self.bc_batch_size))
+            mean = self.policy.get_distribution(observations[idx]).distribution.mean
+            loss = torch.mean((mean - actions[idx]) ** 2)
+            self.policy.optimizer.zero_grad()
+            (self.bc_coef * loss).backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            losses.append(loss.item())
+        self.policy.set_training_mode(False)
+        self.logger.record("train/bc_loss", float(np.mean(losses)))
 
     def collect_rollouts(self, env: VecEnv, callback: BaseCallback,
                          rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
@@ -95,6 +135,7 @@ class MaskedPPO(PPO):
         :class:`~agents.ppo.RunningObservationNorm` extractor from this rollout's real
         transitions (so they stay fixed during a rollout and its update)."""
         super().train()
+        self._behaviour_cloning_steps()
         extractor = self.policy.features_extractor
         buffer = self.rollout_buffer
         if isinstance(extractor, RunningObservationNorm) and isinstance(buffer,

@@ -83,12 +83,14 @@ def train(options: TrainOptions) -> dict[str, Any]:
             model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
                               tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
             history: list[dict[str, Any]] = []
+            imitation = _imitate(model, spec, config, options.seed, out)
         else:
             model = MaskedPPO.load(checkpoint, env=venv, device="cpu",
                                    tensorboard_log=str(out / "tb"))
             venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
             history = [row for row in _read_history(out / "history.json")
                        if row["timesteps"] <= model.num_timesteps]
+            imitation = _previous_imitation(model, config, options.seed, out)
         start_timesteps = model.num_timesteps
         stats = RolloutStats(out / "history.json", history)
         callbacks = CallbackList([
@@ -120,6 +122,8 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "session_timesteps": model.num_timesteps - start_timesteps,
         "resumed_from": str(checkpoint) if checkpoint else None,
         "wall_time_s": wall,
+        "imitation": imitation,
+        "total_wall_time_s": wall + (imitation["wall_time_s"] if imitation else 0.0),
         "env_steps": venv.env_steps,
         "agent_steps": venv.agent_steps,
         "env_steps_per_s": venv.env_steps / wall,
@@ -140,6 +144,52 @@ def training_env(spec: EnvSpec, proximity_weight: float, proximity_distance: flo
 
         env = ProximityPenalty(env, proximity_weight, proximity_distance)
     return env
+
+
+def _imitate(model: Any, spec: EnvSpec, config: TrainConfig, seed: int,
+             out: Path) -> dict[str, Any] | None:
+    """DAgger of MPC-only into ``model`` (:mod:`train.imitation`) when
+    ``config.imitation_rounds > 0``; saves ``imitation.zip`` (the clone) and
+    ``demonstrations.npz``, and sets up the cloning steps of ``config.bc_coef``."""
+    if config.imitation_rounds == 0:
+        return None
+    import numpy as np
+
+    from agents.mpc_only import MPCOnly
+    from train import imitation
+
+    env = training_env(spec.replace(filter=False), config.proximity_weight,
+                       config.proximity_distance)
+    margin = {} if spec.margin is None else {"margin": spec.margin}
+    try:
+        data, record = imitation.imitate(
+            model.policy, env, MPCOnly(epsilon=spec.epsilon, method=spec.method, **margin),
+            config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
+            config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma,
+            seed)
+    finally:
+        env.close()
+    model.save(out / "imitation.zip")
+    np.savez_compressed(out / "demonstrations.npz", observations=data.observations,
+                        actions=data.actions, returns=data.returns)
+    model.set_demonstrations(data.observations, data.actions, config.bc_coef,
+                             config.bc_aux_batches, config.bc_batch_size, seed)
+    return record
+
+
+def _previous_imitation(model: Any, config: TrainConfig, seed: int,
+                        out: Path) -> dict[str, Any] | None:
+    """On resume: the run's earlier imitation record, and its demonstrations for bc_coef."""
+    previous = out / "training.json"
+    record = json.loads(previous.read_text()).get("imitation") if previous.exists() else None
+    demos = out / "demonstrations.npz"
+    if demos.exists():
+        import numpy as np
+
+        with np.load(demos) as data:
+            model.set_demonstrations(data["observations"], data["actions"], config.bc_coef,
+                                     config.bc_aux_batches, config.bc_batch_size, seed)
+    return record
 
 
 def find_checkpoint(path: Path) -> Path:

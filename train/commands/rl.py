@@ -29,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction,
     train.add_argument("--out", type=Path, default=Path("runs/ppo"),
                        help="run directory (default runs/ppo)")
     train.add_argument("--config", type=Path, help="JSON file overriding train/configs/"
-                       "ppo_default.json keys")
+                       "ppo_default.json keys, or the name of a packaged one (ppo_imitation: "
+                       "DAgger of MPC-only, then PPO)")
     train.add_argument("--resume", type=Path, help="checkpoint zip or run directory to continue")
     train.add_argument("--copies", type=int, help="env copies (overrides the config n_copies)")
     train.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
@@ -110,6 +111,10 @@ def _train(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         final = summary["final_rollout"]
+        if summary["imitation"]:
+            record = summary["imitation"]
+            print(f"imitation: {len(record['rounds'])} DAgger rounds, {record['samples']} "
+                  f"expert-labelled robot-steps in {record['wall_time_s']:.0f} s")
         print(f"{summary['timesteps']} timesteps in {summary['wall_time_s']:.0f} s "
               f"(filter {'on' if options.env.filter else 'off'}): "
               f"{summary['env_steps_per_s']:.0f} env-steps/s, "
@@ -117,7 +122,8 @@ def _train(args: argparse.Namespace) -> int:
         if final:
             print(f"last rollout: goal rate {final['goal_rate']:.2f}, collision rate "
                   f"{final['collision_rate']:.2f} over {final['agent_episodes']} agent episodes")
-        print(f"wrote {Path(args.out) / 'model.zip'}")
+        print(f"total wall time {summary['total_wall_time_s']:.0f} s; "
+              f"wrote {Path(args.out) / 'model.zip'}")
     return 0
 
 

@@ -1,0 +1,160 @@
+"""``train.imitation``: DAgger collection, behaviour cloning, cloning steps in PPO, pcc train."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.logger import configure
+
+from agents.goal_seeking import GoalSeeking
+from agents.mpc_only import MPCOnly
+from train import imitation
+from train.cli import main
+from train.config import load_config
+from train.env_spec import EnvSpec
+from train.masked_ppo import MaskedPPO
+from train.vec_env import ParallelVecEnv
+
+SHORT = EnvSpec(options={"max_steps": 25})
+
+
+def fresh_model(seed: int = 0) -> MaskedPPO:
+    config = load_config(net_arch=[64, 64], n_steps=64, batch_size=64)
+    return MaskedPPO("MlpPolicy", ParallelVecEnv([SHORT.make]), seed=seed, device="cpu",
+                     **config.ppo_kwargs())
+
+
+def assert_labels(data: imitation.Demonstrations, observations: dict, expected: dict) -> None:
+    """Every robot's row at ``observations`` is labelled with its ``expected`` action."""
+    for agent, obs in observations.items():
+        rows = np.flatnonzero(np.all(data.observations == obs, axis=1))
+        assert len(rows) == 1, agent
+        np.testing.assert_allclose(data.actions[rows[0]], np.clip(expected[agent], -1, 1),
+                                   atol=1e-5)
+
+
+def test_collect_labels_every_live_robot_step_and_is_seeded():
+    env = SHORT.make()
+    first = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
+    again = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
+    assert 2 * 4 <= len(first) <= 2 * 4 * 25  # every robot, at most max_steps each
+    assert first.observations.shape == (len(first), env.observation_space("robot_0").shape[0])
+    assert first.actions.shape == (len(first), 2) and np.all(np.abs(first.actions) <= 1)
+    np.testing.assert_array_equal(first.observations, again.observations)
+    np.testing.assert_array_equal(first.actions, again.actions)
+    assert first.stats[0]["samples"] == len(first) and first.stats[0]["episodes"] == 2
+    # the labels are the expert's actions at the recorded observations
+    env.reset(seed=imitation.imitation_seed(5, 0, 0))
+    obs, _ = env.reset(seed=imitation.imitation_seed(5, 0, 0))
+    assert_labels(first, obs, GoalSeeking().act(obs, env))
+
+
+def test_returns_are_discounted_sums_of_the_rewards():
+    env = SHORT.make()
+    gamma = 0.9
+    data = imitation.collect(env, GoalSeeking(), episodes=1, seed=0, gamma=gamma)
+    # replay: the same episode, one robot's rewards
+    obs, _ = env.reset(seed=imitation.imitation_seed(0, 0, 0))
+    rewards = []
+    while env.agents:
+        obs, r, *_ = env.step(GoalSeeking().act({a: obs[a] for a in env.agents}, env))
+        if "robot_0" in r:
+            rewards.append(r["robot_0"])
+    expected = sum(gamma**k * reward for k, reward in enumerate(rewards))
+    assert data.returns[0] == pytest.approx(expected, rel=1e-5)
+
+
+def test_dagger_round_executes_the_learner_but_records_expert_labels():
+    env = SHORT.make()
+
+    def stand_still(observations: np.ndarray) -> np.ndarray:
+        return np.tile([-1.0, 0.0], (len(observations), 1))  # v = v_min = 0
+
+    data = imitation.collect(env, GoalSeeking(), episodes=1, seed=1, round_index=1,
+                             learner=stand_still, learner_probability=1.0)
+    assert len(data) == 4 * 25  # nobody moves: every robot times out
+    assert data.stats[0]["goal_rate"] == 0.0
+    positions = data.observations[:25, :2]  # robot_0's trajectory: its belief moves by noise
+    assert np.max(np.linalg.norm(positions - positions[0], axis=1)) < 0.5  # driving: ~1.2 m
+    assert np.mean(data.actions[:, 0]) > 0  # the expert would drive
+
+
+def test_behaviour_cloning_fits_the_expert_on_its_data():
+    env = SHORT.make()
+    data = imitation.collect(env, GoalSeeking(), episodes=6, seed=2)
+    model = fresh_model()
+    before = imitation.action_error(model.policy, data)
+    losses = imitation.behaviour_clone(model.policy, data, epochs=60, batch_size=128,
+                                       learning_rate=3e-3, seed=0)
+    after = imitation.action_error(model.policy, data)
+    assert losses[-1] < 0.2 * losses[0]
+    assert after < 0.02 < before
+    with torch.no_grad():
+        values = model.policy.predict_values(torch.as_tensor(data.observations)).numpy().ravel()
+    assert np.corrcoef(values, data.returns)[0, 1] > 0.8  # the critic learnt the returns
+
+
+def test_cloning_steps_after_each_ppo_update_pull_the_policy_to_the_demonstrations():
+    data = imitation.collect(SHORT.make(), GoalSeeking(), episodes=3, seed=3)
+    model = fresh_model()
+    model.set_logger(configure(None, []))
+    before = imitation.action_error(model.policy, data)
+    model.set_demonstrations(data.observations, data.actions, coef=1.0, batches=200,
+                             batch_size=128, seed=0)
+    model._behaviour_cloning_steps()
+    assert imitation.action_error(model.policy, data) < 0.3 * before
+    unchanged = fresh_model()
+    unchanged.set_logger(configure(None, []))
+    unchanged.set_demonstrations(data.observations, data.actions, coef=0.0, batches=200,
+                                 batch_size=128, seed=0)
+    unchanged._behaviour_cloning_steps()  # coef 0: a no-op
+    assert imitation.action_error(unchanged.policy, data) == pytest.approx(before)
+
+
+def test_pcc_train_with_imitation_clones_mpc_only_then_fine_tunes(tmp_path):
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps({
+        "n_copies": 1, "n_steps": 64, "batch_size": 128, "n_epochs": 1, "net_arch": [32, 32],
+        "imitation_rounds": 2, "imitation_episodes": 1, "bc_epochs": 20, "bc_coef": 1.0,
+        "bc_aux_batches": 2, "env": {"max_steps": 15}}))
+    out = tmp_path / "run"
+    assert main(["train", "--timesteps", "256", "--seed", "4", "--out", str(out), "--config",
+                 str(config), "--no-progress"]) == 0
+    summary = json.loads((out / "training.json").read_text())
+    record = summary["imitation"]
+    assert [r["round"] for r in record["rounds"]] == [0, 1]
+    assert [r["learner_probability"] for r in record["rounds"]] == [0.0, 0.5]
+    assert record["samples"] == sum(r["samples"] for r in record["rounds"]) > 0
+    assert summary["total_wall_time_s"] == pytest.approx(summary["wall_time_s"]
+                                                         + record["wall_time_s"])
+    with np.load(out / "demonstrations.npz") as saved:
+        assert len(saved["observations"]) == record["samples"]
+        actions, observations = saved["actions"], saved["observations"]
+    assert np.all(np.abs(actions) <= 1)
+    # round 0's labels are MPC-only's actions in the same seeded episode
+    env = EnvSpec(options={"max_steps": 15}).make()
+    obs, _ = env.reset(seed=imitation.imitation_seed(4, 0, 0))
+    expert = MPCOnly()
+    assert_labels(imitation.Demonstrations(observations, actions, np.zeros(len(actions))), obs,
+                  expert.act(obs, env))
+    assert (out / "imitation.zip").is_file() and (out / "model.zip").is_file()
+
+
+def test_imitation_keys_are_validated():
+    assert load_config().imitation_rounds == 0  # the plain default trains PPO from scratch
+    with pytest.raises(ValueError, match="^imitation_rounds:"):
+        load_config(imitation_rounds=-1)
+    with pytest.raises(ValueError, match="^imitation_beta:"):
+        load_config(imitation_beta=1.5)
+    with pytest.raises(ValueError, match="^bc_coef:"):
+        load_config(bc_coef=-0.1)
+
+
+def test_packaged_imitation_config_is_found_by_name(tmp_path):
+    config = load_config("ppo_imitation")
+    assert config.imitation_rounds > 0 and config.bc_coef > 0
+    with pytest.raises(FileNotFoundError, match="ppo_imitation"):
+        load_config(tmp_path / "missing.json")

@@ -1,0 +1,219 @@
+"""Imitation of the MPC-only expert before PPO: DAgger data collection and behaviour cloning.
+
+PPO alone learns to drive to the goal but not to give way (see ``docs/training.md``). The
+chance-constrained MPC tracking the goal itself (:class:`agents.mpc_only.MPCOnly`) avoids
+collisions far better, but costs a few ms per robot-step. ``pcc train`` with
+``imitation_episodes > 0`` therefore starts PPO from a clone of it:
+
+1. **Collection.** :func:`collect` runs seeded episodes of the training env (shaping included)
+   in which the expert labels every live robot at every step with the action it would take.
+   Round 0 executes the expert's actions; DAgger round ``r >= 1`` executes the current
+   clone's deterministic action instead with probability ``1 - beta ** r`` per robot-step, so
+   the data covers the states the clone itself reaches (Ross et al., 2011). The expert plans
+   every robot and publishes the plans, as in MPC-only, whichever action is executed.
+2. **Cloning.** :func:`behaviour_clone` fits the actor's Gaussian mean to the expert actions
+   (mean squared error, in ``[-1, 1]`` action units) on all data collected so far, and the
+   critic to the discounted Monte-Carlo returns of the collected episodes (the training
+   reward, ``gamma`` of the PPO configuration), so PPO's first advantages are not noise.
+3. **Fine-tuning.** PPO then trains from the cloned network. With ``bc_coef > 0``
+   :class:`train.masked_ppo.MaskedPPO` keeps a behaviour-cloning term on the demonstrations in
+   its loss (see there), so the first noisy policy-gradient updates do not erase the clone.
+
+Everything is seeded: episode ``i`` of round ``r`` is reset with
+``imitation_seed(seed, r, i)`` (far from evaluation's seeds 1000..), the DAgger coin flips and
+the minibatch order come from ``numpy`` generators seeded with ``seed``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+_SEED_BASE = 10_000_000
+
+
+def imitation_seed(seed: int, round_index: int, episode: int) -> int:
+    """Reset seed of demonstration episode ``episode`` of DAgger round ``round_index``."""
+    return _SEED_BASE + 100_000 * seed + 10_000 * round_index + episode
+
+
+@dataclass
+class Demonstrations:
+    """Expert-labelled robot-steps.
+
+    Attributes:
+        observations: ``(n, obs_dim)`` float32, the robot's observation.
+        actions: ``(n, act_dim)`` float32, the expert's action there (clipped to ``[-1, 1]``).
+        returns: ``(n,)`` float32, discounted return of the executed episode from that step.
+        stats: per-round collection figures (steps, episodes, goal rate, wall time).
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    returns: np.ndarray
+    stats: list[dict[str, Any]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    def extend(self, other: Demonstrations) -> Demonstrations:
+        return Demonstrations(np.concatenate([self.observations, other.observations]),
+                              np.concatenate([self.actions, other.actions]),
+                              np.concatenate([self.returns, other.returns]),
+                              [*self.stats, *other.stats])
+
+
+Actor = Callable[[np.ndarray], np.ndarray]
+"""Deterministic learner: observations ``(n, obs_dim)`` -> actions ``(n, act_dim)``."""
+
+
+def collect(env: Any, expert: Any, episodes: int, seed: int, round_index: int = 0,
+            learner: Actor | None = None, learner_probability: float = 0.0,
+            gamma: float = 0.99) -> Demonstrations:
+    """Expert labels of every live robot-step of ``episodes`` seeded episodes of ``env``.
+
+    Args:
+        env: a ``pcc_envs`` ParallelEnv (or wrapper); the expert gets it for ``act``.
+        expert: a :class:`agents.policy.Policy` (e.g. :class:`agents.mpc_only.MPCOnly`).
+        episodes, seed, round_index: episode ``i`` is reset with
+            ``imitation_seed(seed, round_index, i)``.
+        learner: the current clone, or ``None`` (execute the expert).
+        learner_probability: chance per robot-step that the learner's action is executed.
+        gamma: discount of the recorded returns.
+    """
+    rng = np.random.default_rng([seed, round_index])
+    observations, actions, returns = [], [], []
+    goals = agent_episodes = 0
+    start = time.perf_counter()
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=imitation_seed(seed, round_index, episode))
+        expert.reset(seed=imitation_seed(seed, round_index, episode))
+        trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+        while env.agents:
+            agents = list(env.agents)  # ``obs`` also holds the robots that just finished
+            obs = {a: obs[a] for a in agents}
+            labels = expert.act(obs, env)
+            executed = {a: np.clip(np.asarray(labels[a], dtype=np.float32), -1.0, 1.0)
+                        for a in agents}
+            if learner is not None and learner_probability > 0:
+                batch = np.stack([np.asarray(obs[a], dtype=np.float32) for a in agents])
+                own = learner(batch)
+                for k, agent in enumerate(agents):
+                    if rng.random() < learner_probability:
+                        executed[agent] = np.clip(own[k], -1.0, 1.0).astype(np.float32)
+            next_obs, rewards, _, _, infos = env.step(executed)
+            for agent in agents:
+                trajectories.setdefault(agent, []).append(
+                    (np.asarray(obs[agent], dtype=np.float32),
+                     np.clip(np.asarray(labels[agent], dtype=np.float32), -1.0, 1.0),
+                     float(rewards[agent])))
+                if agent not in env.agents:
+                    agent_episodes += 1
+                    goals += bool(infos[agent].get("goal_reached"))
+            obs = next_obs
+        for steps in trajectories.values():
+            ret, backwards = 0.0, []
+            for _, _, reward in reversed(steps):
+                ret = reward + gamma * ret
+                backwards.append(ret)
+            observations.extend(step[0] for step in steps)
+            actions.extend(step[1] for step in steps)
+            returns.extend(reversed(backwards))
+    stats = {"round": round_index, "episodes": episodes, "samples": len(observations),
+             "learner_probability": learner_probability,
+             "goal_rate": goals / max(agent_episodes, 1),
+             "wall_time_s": time.perf_counter() - start}
+    return Demonstrations(np.array(observations, dtype=np.float32).reshape(len(observations), -1),
+                          np.array(actions, dtype=np.float32).reshape(len(actions), -1),
+                          np.array(returns, dtype=np.float32), [stats])
+
+
+def behaviour_clone(policy: Any, data: Demonstrations, epochs: int, batch_size: int,
+                    learning_rate: float, seed: int, value: bool = True) -> list[float]:
+    """Fit an SB3 ``ActorCriticPolicy``'s action mean to ``data.actions`` (and its value to
+    ``data.returns`` when ``value``); returns the actor's mean squared error after each epoch.
+
+    Only the actor (``mlp_extractor.policy_net``, ``action_net``) and, with ``value``, the
+    critic (``mlp_extractor.value_net``, ``value_net``) are trained, each with its own Adam;
+    the Gaussian's ``log_std`` is left alone.
+    """
+    rng = np.random.default_rng(seed)
+    x = torch.as_tensor(data.observations)
+    y = torch.as_tensor(data.actions)
+    g = torch.as_tensor(data.returns).unsqueeze(1)
+    actor = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    critic = [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
+    actor_opt = torch.optim.Adam(actor, lr=learning_rate)
+    critic_opt = torch.optim.Adam(critic, lr=learning_rate)
+    policy.set_training_mode(True)
+    history = []
+    for _ in range(epochs):
+        order = torch.as_tensor(rng.permutation(len(x)))
+        total = 0.0
+        for start in range(0, len(x), batch_size):
+            idx = order[start:start + batch_size]
+            features = policy.extract_features(x[idx])
+            pi_latent, vf_latent = policy.mlp_extractor(features)
+            loss = torch.mean((policy.action_net(pi_latent) - y[idx]) ** 2)
+            actor_opt.zero_grad()
+            loss.backward(retain_graph=value)
+            actor_opt.step()
+            total += loss.item() * len(idx)
+            if value:
+                value_loss = torch.mean((policy.value_net(vf_latent) - g[idx]) ** 2)
+                critic_opt.zero_grad()
+                value_loss.backward()
+                critic_opt.step()
+        history.append(total / len(x))
+    policy.set_training_mode(False)
+    return history
+
+
+def action_error(policy: Any, data: Demonstrations) -> float:
+    """Mean squared error of the deterministic (clipped) action against the expert's."""
+    with torch.no_grad():
+        mean = policy.get_distribution(torch.as_tensor(data.observations)).distribution.mean
+    return float(np.mean((np.clip(mean.numpy(), -1, 1) - data.actions) ** 2))
+
+
+def deterministic_actor(policy: Any) -> Actor:
+    """The policy's clipped Gaussian mean as a numpy function (the DAgger learner)."""
+
+    def act(observations: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            mean = policy.get_distribution(torch.as_tensor(observations)).distribution.mean
+        return np.clip(mean.numpy(), -1.0, 1.0)
+
+    return act
+
+
+def imitate(policy: Any, env: Any, expert: Any, rounds: int, episodes: int, beta: float,
+            epochs: int, batch_size: int, learning_rate: float, gamma: float,
+            seed: int) -> tuple[Demonstrations, dict[str, Any]]:
+    """``rounds`` DAgger rounds (collection then cloning, module docstring) into ``policy``.
+
+    Returns all demonstrations and a JSON-ready record: per round the collection figures,
+    the cloning loss after the first and last epoch, and the wall time.
+    """
+    data: Demonstrations | None = None
+    record: dict[str, Any] = {"rounds": []}
+    start = time.perf_counter()
+    for r in range(rounds):
+        learner = deterministic_actor(policy) if r > 0 else None
+        new = collect(env, expert, episodes, seed, r, learner,
+                      1.0 - beta ** r if r > 0 else 0.0, gamma)
+        data = new if data is None else data.extend(new)
+        losses = behaviour_clone(policy, data, epochs, batch_size, learning_rate,
+                                 seed=seed * 1000 + r)
+        record["rounds"].append({**new.stats[0], "total_samples": len(data),
+                                 "bc_loss_first_epoch": losses[0],
+                                 "bc_loss_last_epoch": losses[-1]})
+    assert data is not None
+    record["samples"] = len(data)
+    record["wall_time_s"] = time.perf_counter() - start
+    return data, record
