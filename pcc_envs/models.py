@@ -26,10 +26,32 @@ Models:
   rates (rad/s); ``p' = v``, ``q' = 0.5 q (x) (0, w)``, ``v' = R(q) (0, 0, T) - (0, 0, g)``.
   Integrated with RK4 over ``substeps`` sub-intervals, the quaternion renormalised at the end.
   Bounds ``T in [2, 20]``, ``|w_x|, |w_y| <= 3``, ``|w_z| <= 1``.
+
+State limits (``model.state_limits``, a :class:`StateLimits`): operating limits that the MPC
+(:mod:`safety_filter.mpc`) plans within, softly (one slack per planned step, exact penalty);
+the simulator does not enforce them. The unicycle has none. The quadrotor's (options of
+:func:`quadrotor`, e.g. ``parallel_env(model="quadrotor", model_options={"tilt_max": 0.6})``;
+``None`` switches one off):
+
+* ``tilt_max`` (rad, default 0.698 = 40 deg): angle between the body z axis and world z,
+  ``cos(tilt) = 1 - 2 (q_x^2 + q_y^2)``, i.e. ``q_x^2 + q_y^2 <= sin^2(tilt_max / 2)``, written
+  as the octagon ``|cos(a) q_x + sin(a) q_y| <= sin(tilt_max / 2)``, ``a = 0, 45, 90, 135 deg``
+  (linear in ``q``, so it holds exactly on the QP's planned states from any linearisation
+  point; exact in those 8 directions, up to 8 % larger in ``sin(tilt/2)`` in between: 43.5 deg
+  for the default); rows scaled by 2 so they read as radians of tilt (``2 sin(t/2) ~ t``);
+* ``z_min`` (m, default 0.3) and ``z_max`` (m, default ``None``): altitude band
+  ``z_min <= p_z <= z_max`` (there is no ground plane);
+* ``speed_max`` (m/s, default 4.0): ``sqrt(|v|^2 + 0.1^2) <= sqrt(speed_max^2 + 0.1^2)``
+  (m/s; convex and smooth at rest). The QP sees its linearisation at the warm start, the
+  half-space ``|v| <= speed_max`` along the warm start's velocity direction: exact when that
+  direction holds, vacuous at rest, so a plan may exceed it by second-order terms until the
+  next solve. The nominal controllers cruise at about 2 m/s; 4 m/s bounds run-aways without
+  being active in ordinary encounters (at 3 m/s it was, and cost 10 % more QP iterations).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -79,6 +101,62 @@ class _BatchEvaluator:
 
 
 @dataclass(frozen=True, eq=False)
+class StateLimits:
+    """Soft operating limits on the state: ``lower <= rows(x) <= upper`` componentwise.
+
+    Attributes:
+        names: one label per row (e.g. ``"tilt_0"``, ``"z_min"``).
+        rows: ``casadi.Function`` ``x (nx,) -> (L,)``; each row is scaled to a physical unit
+            (rad, m or m/s) so that one slack can be shared and its value read as a distance.
+        lower / upper: ``(L,)`` bounds, ``-inf`` / ``inf`` where a row is one-sided.
+        values: the configured limits by option name (e.g. ``{"tilt_max": 0.698, ...}``), for
+            reports; units as documented by the model (``None``: switched off).
+        attitude_rows: indices of the rows whose large violation means the state is far
+            outside the region where the model's linearisation is useful (quadrotor: the tilt
+            rows); the MPC re-linearises a warm start that violates them
+            (``ChanceConstrainedMPC(relinearise_above=...)``).
+    """
+
+    names: tuple[str, ...]
+    rows: ca.Function
+    lower: np.ndarray
+    upper: np.ndarray
+    values: dict[str, float | None]
+    attitude_rows: tuple[int, ...] = ()
+    _evaluators: _EvaluatorCache = field(default_factory=lambda: _EvaluatorCache(), repr=False)
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def evaluate(self, states: np.ndarray) -> np.ndarray:
+        """The rows at states ``(n, nx)``: ``(n, L)``."""
+        states = np.atleast_2d(np.asarray(states, dtype=float))
+        n = len(states)
+        if n not in self._evaluators:
+            self._evaluators[n] = _BatchEvaluator(self.rows, n)
+        return self._evaluators[n](states)[0]
+
+    def violations(self, states: np.ndarray) -> np.ndarray:
+        """Violation of every row at states ``(n, nx)``: ``(n, L)`` (row units, >= 0)."""
+        values = self.evaluate(states)
+        return np.maximum(np.maximum(self.lower - values, values - self.upper), 0.0)
+
+    def violation(self, states: np.ndarray) -> np.ndarray:
+        """Largest row violation of each state ``(n, nx) -> (n,)`` (row units, >= 0)."""
+        return self.violations(states).max(axis=1)
+
+
+def tilt_angle(states: np.ndarray) -> np.ndarray:
+    """Quadrotor tilt (rad): angle between body z and world z, of states ``(..., 10)``."""
+    q = np.asarray(states)[..., 3:7]
+    cos_tilt = (q[..., 0] ** 2 + q[..., 3] ** 2 - q[..., 1] ** 2 - q[..., 2] ** 2) / np.sum(
+        q**2, axis=-1
+    )
+    return np.arccos(np.clip(cos_tilt, -1.0, 1.0))
+
+
+@dataclass(frozen=True, eq=False)
 class RobotModel:
     """A discrete-time robot model ``x_next = f(x, u)`` with CasADi and numpy faces.
 
@@ -93,6 +171,8 @@ class RobotModel:
         angle_indices: state components that are angles (wrapped to (-pi, pi] in innovations).
         fallback_input: the documented safe input (unicycle: brake ``(0, 0)``; quadrotor: hover
             ``(g, 0, 0, 0)``).
+        state_limits: soft operating limits the MPC plans within (:class:`StateLimits`), or
+            ``None`` (unicycle).
     """
 
     name: str
@@ -108,6 +188,7 @@ class RobotModel:
     fallback_input: np.ndarray
     _jacobians: ca.Function = field(repr=False)
     _transition: ca.Function = field(repr=False)
+    state_limits: StateLimits | None = None
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
 
     @property
@@ -233,6 +314,12 @@ def _body_z_axis(q: ca.SX) -> ca.SX:
     return ca.vertcat(2 * (w * y + x * z), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
 
 
+DEFAULT_TILT_MAX = math.radians(40.0)  # rad
+DEFAULT_Z_MIN = 0.3  # m
+DEFAULT_SPEED_MAX = 4.0  # m/s
+_SPEED_SMOOTHING = 0.1  # m/s
+
+
 def quadrotor(
     dt: float = 0.1,
     substeps: int = 2,
@@ -240,8 +327,16 @@ def quadrotor(
     thrust_max: float = 20.0,
     rate_xy_max: float = 3.0,
     rate_z_max: float = 1.0,
+    tilt_max: float | None = DEFAULT_TILT_MAX,
+    z_min: float | None = DEFAULT_Z_MIN,
+    z_max: float | None = None,
+    speed_max: float | None = DEFAULT_SPEED_MAX,
 ) -> RobotModel:
-    """The RPG-MPC quadrotor, RK4 with ``substeps`` sub-intervals per ``dt``."""
+    """The RPG-MPC quadrotor, RK4 with ``substeps`` sub-intervals per ``dt``.
+
+    ``tilt_max`` (rad, in ``(0, pi/2)``), ``z_min`` (m, finite) and ``speed_max`` (m/s, > 0) are
+    the soft state limits of the module docstring; ``None`` switches a limit off.
+    """
     if not dt > 0:
         raise ValueError(f"quadrotor: dt must be > 0 s, got {dt}")
     if int(substeps) != substeps or substeps < 1:
@@ -253,6 +348,7 @@ def quadrotor(
         )
     if not (rate_xy_max > 0 and rate_z_max > 0):
         raise ValueError("quadrotor: body-rate bounds must be > 0")
+    limits = _quadrotor_limits(tilt_max, z_min, z_max, speed_max)
     x = ca.SX.sym("x", 10)
     u = ca.SX.sym("u", 4)
 
@@ -286,7 +382,63 @@ def quadrotor(
         measurement_indices=(0, 1, 2, 3, 4, 5, 6),
         angle_indices=(),
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
+        state_limits=limits,
     )
+
+
+def _real_option(name: str, value: object) -> float:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value)):
+        raise ValueError(f"quadrotor: {name} must be a finite number or None, got {value!r}")
+    return float(value)
+
+
+def _smooth_norm(v: ca.SX, smoothing: float) -> ca.SX:
+    """``sqrt(|v|^2 + smoothing^2)``: convex, smooth at 0, ``~|v|`` away from 0."""
+    return ca.sqrt(ca.sumsqr(v) + smoothing**2)
+
+
+def _quadrotor_limits(
+    tilt_max: float | None, z_min: float | None, z_max: float | None, speed_max: float | None
+) -> StateLimits | None:
+    """The quadrotor's :class:`StateLimits` (module docstring), validated."""
+    x = ca.SX.sym("x", 10)
+    names, rows, lower, upper, values = [], [], [], [], {}
+    if tilt_max is not None:
+        tilt_max = _real_option("tilt_max", tilt_max)
+        if not 0.0 < tilt_max < math.pi / 2:
+            raise ValueError(f"quadrotor: tilt_max must be in (0, pi/2) rad, got {tilt_max}")
+        bound = 2.0 * math.sin(tilt_max / 2)  # sqrt(q_x^2 + q_y^2) = sin(tilt / 2)
+        for k, angle in enumerate((0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4)):
+            names.append(f"tilt_{45 * k}")
+            rows.append(2.0 * (math.cos(angle) * x[4] + math.sin(angle) * x[5]))
+            lower.append(-bound)
+            upper.append(bound)
+        values["tilt_max"] = tilt_max
+    if z_min is not None or z_max is not None:
+        low = -math.inf if z_min is None else _real_option("z_min", z_min)
+        high = math.inf if z_max is None else _real_option("z_max", z_max)
+        if not low < high:
+            raise ValueError(f"quadrotor: need z_min < z_max, got {z_min}, {z_max}")
+        names.append("altitude")
+        rows.append(x[2])
+        lower.append(low)
+        upper.append(high)
+        values.update({"z_min": z_min, "z_max": z_max})
+    if speed_max is not None:
+        speed_max = _real_option("speed_max", speed_max)
+        if not speed_max > 0:
+            raise ValueError(f"quadrotor: speed_max must be > 0 m/s, got {speed_max}")
+        names.append("speed_max")
+        rows.append(_smooth_norm(x[7:10], _SPEED_SMOOTHING))
+        lower.append(-math.inf)
+        upper.append(math.hypot(speed_max, _SPEED_SMOOTHING))
+        values["speed_max"] = speed_max
+    if not names:
+        return None
+    function = ca.Function("quadrotor_state_limits", [x], [ca.vertcat(*rows)], ["x"], ["rows"])
+    attitude = tuple(i for i, name in enumerate(names) if name.startswith("tilt"))
+    return StateLimits(tuple(names), function, np.array(lower), np.array(upper), values, attitude)
 
 
 def make_model(name: str, **options) -> RobotModel:

@@ -7,6 +7,12 @@ Optimisation (one robot, one control step; ``N`` steps of ``dt`` seconds, multip
         + sum_{k=1..N} rho_1 s_k + rho_2 s_k^2
     s.t.  x_0 = x_init,   x_{k+1} = f(x_k, u_k),   u_low <= u_k <= u_high,   s_k >= 0,
           g_kj(p_k - m_kj) + s_k >= 0          for every neighbour slot j and step k = 1..N,
+          lower_i - sigma_k <= h_i(x_k) <= upper_i + sigma_k,   sigma_k >= 0   (state limits),
+
+plus ``tau_1 sigma_k + tau_2 sigma_k^2`` (``limit_weights``) in the cost, where the model has
+``model.state_limits`` (:class:`pcc_envs.models.StateLimits`; the quadrotor's tilt, altitude
+and speed limits; the unicycle has none and its problem is exactly the one without these
+terms),
 
 with ``p_k = x_k[:d]`` the robot position, ``m_kj`` the neighbour's predicted mean and
 ``g(d) = d^T Q d + c^T d - b`` the chance constraint of :mod:`safety_filter.constraints`, whose
@@ -18,7 +24,10 @@ uses differ only in parameter values (:func:`filter_cost`: ``ur_0 = u_nominal``;
 ``rho_1`` plus a small ``rho_2`` for strict convexity); the slacks are extra stage controls so
 the problem keeps its optimal-control stage structure, ``w = [x_0, (u_0, s_1), x_1,
 (u_1, s_2), ..., x_N]``, and the rows of step ``k + 1`` are written through ``f(x_k, u_k)``
-(equal to ``x_{k+1}`` at any feasible point) so that every row involves one stage only. The
+(equal to ``x_{k+1}`` at any feasible point) so that every row involves one stage only; the
+state-limit rows of a step share a second slack ``sigma_k``, also a stage control, so that an
+operating limit never counts as a collision-constraint violation (the filter falls back only on
+the collision slack) and a state that already violates a limit keeps the QP feasible. The
 cost has no cross-stage terms for the same reason (HPIPM needs a stage-wise cost): the plan is
 regularised towards the reference input instead of by input differences.
 
@@ -32,6 +41,11 @@ Solvers (``solver=``):
   true chance constraint at every planned position.
 * ``"ipopt"`` -- the same nonlinear program solved to convergence by IPOPT (exact Hessian,
   warm-started, default options otherwise); the baseline of ``pcc bench mpc``.
+
+A warm start that tumbles (tilt rows violated by more than ``relinearise_above``, e.g. the
+filter's cold start, which holds the nominal body rates for the whole horizon) is replaced, as
+the linearisation point only, by the rollout of :func:`pcc_envs.scripted.level_out_inputs`
+(``MPCSolution.relinearised``).
 
 Measured choice (``pcc bench mpc``; figures and method in ``docs/safety_filter.md``): RTI with
 HPIPM is the default. Median solve per robot per step: unicycle (N = 10, 3 neighbours) 0.32 ms,
@@ -53,6 +67,7 @@ import casadi as ca
 import numpy as np
 
 from pcc_envs.models import RobotModel
+from pcc_envs.scripted import level_out_inputs
 from safety_filter.constraints import casadi_constraint
 
 SOLVERS = ("hpipm", "piqp", "ipopt")
@@ -124,6 +139,11 @@ class MPCSolution:
         states: planned states ``(N + 1, nx)`` (``states[0] = x_init``).
         inputs: planned inputs ``(N, nu)``.
         slacks: collision slack of steps ``1..N`` ``(N,)`` (constraint units, >= 0).
+        limit_slacks: state-limit slack of steps ``1..N`` ``(N,)`` (row units of
+            ``model.state_limits``: rad, m or m/s; >= 0); zeros for a model without limits.
+        relinearised: the warm start violated the state limits by more than
+            ``ChanceConstrainedMPC.relinearise_above`` and was replaced by the level-out
+            rollout (see :class:`ChanceConstrainedMPC`).
         multipliers: multipliers of the collision rows ``(N, M)`` (>= 0; > 0 = active).
         success: the solver reported success and returned finite numbers.
         status: the solver's return status.
@@ -144,6 +164,8 @@ class MPCSolution:
     solve_time: float
     cpu_time: float
     jacobians: np.ndarray
+    limit_slacks: np.ndarray
+    relinearised: bool
 
 
 @dataclass(frozen=True)
@@ -154,6 +176,8 @@ class _Layout:
     inputs: np.ndarray  # (N, nu)
     slacks: np.ndarray  # (N,)
     collision_rows: np.ndarray  # (N, M) indices into the constraint vector
+    limit_slacks: np.ndarray | None  # (N,) indices into w (None: the model has no limits)
+    limit_rows: np.ndarray | None  # (N, L') one-sided limit rows in the constraint vector
     n_w: int
     n_g: int
 
@@ -227,6 +251,19 @@ class ChanceConstrainedMPC:
         max_neighbours: neighbour slots ``M`` (unused slots are switched off by parameters).
         solver: one of :data:`SOLVERS`.
         slack_weights: ``(rho_1, rho_2)`` of the slack penalty ``rho_1 s + rho_2 s^2``.
+        limit_weights: ``(rho_1, rho_2)`` of the state-limit slack penalty (models with
+            ``state_limits`` only). Default ``(1e2, 1e1)``: below the collision penalty, so
+            when both cannot hold the plan gives way on the operating limit, and far above the
+            filter cost's sensitivity, so a limit that can hold does (exact penalty).
+        relinearise_above: models with ``state_limits`` only: when the warm start's states
+            violate an attitude row (``state_limits.attitude_rows``, the quadrotor's tilt) by
+            more than this (row units, about rad: default 0.5, i.e. a tilt near 70 deg for the
+            default 40 deg limit), the QP is linearised instead along the rollout of
+            :func:`pcc_envs.scripted.level_out_inputs` from ``x_init`` (level out and stop).
+            A linearisation along a tumbling trajectory (e.g. a cold start that holds a
+            nominal body rate for the whole horizon) gives plans that are meaningless for the
+            nonlinear model. ``None`` switches this off. The collision rows stay valid for
+            any linearisation point (they are convex).
 
     The CasADi functions are built once per ``(model, horizon, max_neighbours, solver)`` and
     shared by every instance. Copies and pickles carry the arguments and rebuild (cached).
@@ -239,6 +276,8 @@ class ChanceConstrainedMPC:
         max_neighbours: int,
         solver: str = "hpipm",
         slack_weights: tuple[float, float] = (1e3, 1e1),
+        limit_weights: tuple[float, float] = (1e2, 1e1),
+        relinearise_above: float | None = 0.5,
     ):
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
@@ -246,13 +285,19 @@ class ChanceConstrainedMPC:
             raise ValueError(f"horizon must be a positive integer, got {horizon}")
         if int(max_neighbours) != max_neighbours or max_neighbours < 1:
             raise ValueError(f"max_neighbours must be a positive integer, got {max_neighbours}")
-        if not (slack_weights[0] > 0 and slack_weights[1] > 0):
-            raise ValueError(f"slack_weights must be positive, got {slack_weights}")
+        for name, weights in (("slack_weights", slack_weights), ("limit_weights", limit_weights)):
+            if not (len(weights) == 2 and weights[0] > 0 and weights[1] > 0):
+                raise ValueError(f"{name} must be two positive numbers, got {weights}")
         self.model = model
         self.horizon = int(horizon)
         self.max_neighbours = int(max_neighbours)
         self.solver = solver
         self.slack_weights = (float(slack_weights[0]), float(slack_weights[1]))
+        self.limit_weights = (float(limit_weights[0]), float(limit_weights[1]))
+        if relinearise_above is not None and not relinearise_above >= 0:
+            raise ValueError(f"relinearise_above must be >= 0 or None, got {relinearise_above}")
+        self.relinearise_above = None if relinearise_above is None else float(relinearise_above)
+        self._limits = model.state_limits
         self._problem = _build(model, self.horizon, self.max_neighbours, solver)
         layout = self._problem.layout
         self._lbx = np.full(layout.n_w, -np.inf)
@@ -260,6 +305,8 @@ class ChanceConstrainedMPC:
         self._lbx[layout.inputs] = model.u_low
         self._ubx[layout.inputs] = model.u_high
         self._lbx[layout.slacks] = 0.0
+        if layout.limit_slacks is not None:
+            self._lbx[layout.limit_slacks] = 0.0
 
     def __getstate__(self) -> dict:
         return {
@@ -268,6 +315,8 @@ class ChanceConstrainedMPC:
             "max_neighbours": self.max_neighbours,
             "solver": self.solver,
             "slack_weights": self.slack_weights,
+            "limit_weights": self.limit_weights,
+            "relinearise_above": self.relinearise_above,
         }
 
     def __setstate__(self, state: dict) -> None:
@@ -291,17 +340,31 @@ class ChanceConstrainedMPC:
                 cost.x_ref.ravel(),
                 cost.x_weight.ravel(),
                 self.slack_weights,
+                self.limit_weights if self._limits is not None else (),
                 collision.centres.ravel(),
                 collision.quadratic.ravel(),
                 collision.linear.ravel(),
                 collision.offset.ravel(),
             ]
         )
+        guess_states, guess_inputs = problem.guess_states, problem.guess_inputs
+        relinearised = False
+        if layout.limit_slacks is not None:
+            violations = self._limits.violations(guess_states[1:])  # (N, L)
+            attitude = list(self._limits.attitude_rows)
+            limit = self.relinearise_above
+            if limit is not None and attitude and violations[:, attitude].max() > limit:
+                guess_states, guess_inputs = self._level_out_rollout(x_init)
+                violations = self._limits.violations(guess_states[1:])
+                relinearised = True
+            violation = violations.max(axis=1)
         w0 = np.zeros(layout.n_w)
-        w0[layout.states] = problem.guess_states
-        w0[layout.inputs] = problem.guess_inputs
-        guess_positions = problem.guess_states[1:, : self.model.position_dim]
+        w0[layout.states] = guess_states
+        w0[layout.inputs] = guess_inputs
+        guess_positions = guess_states[1:, : self.model.position_dim]
         w0[layout.slacks] = np.maximum(0.0, -collision.values(guess_positions).min(axis=1))
+        if layout.limit_slacks is not None:
+            w0[layout.limit_slacks] = violation
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[layout.states[0]] = ubx[layout.states[0]] = x_init
         try:
@@ -325,7 +388,23 @@ class ChanceConstrainedMPC:
             solve_time=time.perf_counter() - start,
             cpu_time=time.process_time() - start_cpu,
             jacobians=jac,
+            limit_slacks=(
+                np.zeros(self.horizon)
+                if layout.limit_slacks is None
+                else np.maximum(w[layout.limit_slacks], 0.0)
+            ),
+            relinearised=relinearised,
         )
+
+    def _level_out_rollout(self, x_init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(N + 1, nx)`` and inputs ``(N, nu)`` of the level-out law from ``x_init``."""
+        states = np.empty((self.horizon + 1, self.model.state_dim))
+        inputs = np.empty((self.horizon, self.model.input_dim))
+        states[0] = x_init
+        for k in range(self.horizon):
+            inputs[k] = level_out_inputs(self.model, states[k : k + 1])[0]
+            states[k + 1] = self.model.step(states[k], inputs[k])
+        return states, inputs
 
 
 @dataclass(frozen=True)
@@ -409,6 +488,17 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     """Build the NLP of the module docstring (SX, stage-ordered) and its solver."""
     nx, nu, d = model.state_dim, model.input_dim, model.position_dim
     n, m = horizon, max_neighbours
+    limits = model.state_limits
+    # one-sided limit rows: (row index, sign, bound) with sign * h_i(x) + slack >= sign * bound
+    one_sided = []
+    if limits is not None:
+        for i in range(limits.size):
+            if np.isfinite(limits.lower[i]):
+                one_sided.append((i, 1.0, float(limits.lower[i])))
+            if np.isfinite(limits.upper[i]):
+                one_sided.append((i, -1.0, -float(limits.upper[i])))
+    n_l = len(one_sided)
+    has_limits = n_l > 0
 
     # parameters, in the packing order of ChanceConstrainedMPC.solve (C order, row-major)
     sizes = {
@@ -418,6 +508,7 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
         "x_ref": n * nx,
         "x_weight": n * nx,
         "slack_weights": 2,
+        "limit_weights": 2 if has_limits else 0,
         "centres": n * m * d,
         "quadratic": n * m * d * d,
         "linear": n * m * d,
@@ -436,12 +527,16 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     xs = [ca.SX.sym(f"x_{k}", nx) for k in range(n + 1)]
     us = [ca.SX.sym(f"u_{k}", nu) for k in range(n)]
     ss = [ca.SX.sym(f"s_{k + 1}") for k in range(n)]  # ss[k] is the slack of step k + 1
+    ls = [ca.SX.sym(f"sigma_{k + 1}") for k in range(n)] if has_limits else []  # limit slacks
 
     w_parts, g_parts = [], []
     state_idx, input_idx, slack_idx, row_idx = [], [], [], []
+    limit_slack_idx, limit_row_idx, limit_bounds = [], [], []
     n_w = n_g = 0
     cost = 0
     rho_1, rho_2 = part["slack_weights"][0], part["slack_weights"][1]
+    if has_limits:
+        tau_1, tau_2 = part["limit_weights"][0], part["limit_weights"][1]
     for k in range(n + 1):
         state_idx.append(np.arange(n_w, n_w + nx))
         w_parts.append(xs[k])
@@ -460,6 +555,11 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
         n_w += nu + 1
         du = us[k] - column("u_ref", nu, k)
         cost += ca.dot(column("u_weight", nu, k) * du, du) + rho_1 * ss[k] + rho_2 * ss[k] ** 2
+        if has_limits:
+            limit_slack_idx.append(n_w)
+            w_parts.append(ls[k])
+            n_w += 1
+            cost += tau_1 * ls[k] + tau_2 * ls[k] ** 2
         x_next = model.f(xs[k], us[k])
         g_parts.append(x_next - xs[k + 1])
         n_g += nx
@@ -473,6 +573,13 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
         row_idx.append(np.arange(n_g, n_g + m))
         g_parts.append(ca.vertcat(*rows))
         n_g += m
+        if has_limits:
+            # the state limits of step k + 1, also written through f(x_k, u_k), one shared slack
+            h = limits.rows(x_next)
+            g_parts.append(ca.vertcat(*[sign * h[i] + ls[k] for i, sign, _ in one_sided]))
+            limit_row_idx.append(np.arange(n_g, n_g + n_l))
+            limit_bounds.append([bound for _, _, bound in one_sided])
+            n_g += n_l
 
     w = ca.vertcat(*w_parts)
     g = ca.vertcat(*g_parts)
@@ -481,12 +588,17 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
         inputs=np.array(input_idx),
         slacks=np.array(slack_idx),
         collision_rows=np.array(row_idx),
+        limit_slacks=np.array(limit_slack_idx) if has_limits else None,
+        limit_rows=np.array(limit_row_idx) if has_limits else None,
         n_w=n_w,
         n_g=n_g,
     )
     lbg = np.zeros(n_g)
     ubg = np.zeros(n_g)
     ubg[layout.collision_rows] = np.inf
+    if has_limits:
+        lbg[layout.limit_rows] = np.array(limit_bounds)
+        ubg[layout.limit_rows] = np.inf
     jac = ca.jacobian(g, w)
     gap_rows = np.concatenate([np.arange(r[0] - nx, r[0]) for r in layout.collision_rows])
     # A_k = d gap_k / d x_k, stacked side by side: (nx, N * nx)
@@ -512,7 +624,8 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     )
     options = {**_QP_OPTIONS[solver], "error_on_fail": False}
     if solver == "hpipm":
-        options.update(N=n, nx=[nx] * (n + 1), nu=[nu + 1] * n + [0], ng=[m] * n + [0])
+        n_c = nu + 1 + int(has_limits)  # stage controls: inputs, collision (and limit) slack
+        options.update(N=n, nx=[nx] * (n + 1), nu=[n_c] * n + [0], ng=[m + n_l] * n + [0])
     qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
     w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
     lbx_in, ubx_in = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)

@@ -51,8 +51,13 @@ def _problem(model, horizon, cost, collision, x0=None, u_guess=None) -> MPCProbl
     return MPCProblem(x0, _rollout(model, x0, inputs), inputs, cost, collision)
 
 
+def _free_quadrotor():
+    """The quadrotor without state limits."""
+    return quadrotor(tilt_max=None, z_min=None, speed_max=None)
+
+
 @pytest.mark.parametrize("solver", SOLVERS)
-@pytest.mark.parametrize("make_model, horizon", [(unicycle, 10), (quadrotor, 20)])
+@pytest.mark.parametrize("make_model, horizon", [(unicycle, 10), (_free_quadrotor, 20)])
 def test_unconstrained_filter_returns_nominal(solver, make_model, horizon):
     model = make_model()
     u_nominal = model.u_low + np.linspace(0.3, 0.7, model.input_dim) * (model.u_high - model.u_low)
