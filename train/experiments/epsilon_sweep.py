@@ -10,16 +10,14 @@ eps, so failures come from its constraint, not from eps.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
-from tqdm.auto import tqdm
 
 from train.experiments import paper
-from train.experiments.runner import ExperimentSpec, run
+from train.experiments.runner import ExperimentSpec, run_grid
 from train.experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
@@ -48,12 +46,11 @@ def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
     """
     if not base.risk_samples:
         raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")
-    cells = [(m, float(e)) for m in methods for e in epsilons]
+    cells = [{"method": m, "epsilon": float(e)} for m in methods for e in epsilons]
     rows = []
-    for method, epsilon in tqdm(cells, desc="epsilon-sweep", unit="cell", disable=not progress,
-                                dynamic_ncols=True):
-        spec = replace(base, method=method, epsilon=epsilon)
-        s = run(spec, runs, seed, progress, label=f"{method} eps={epsilon:g}").summary
+    summaries = run_grid(base, cells, runs, seed, progress, desc="epsilon-sweep")
+    for changes, s in zip(cells, summaries, strict=True):
+        method, epsilon = changes["method"], changes["epsilon"]
         rows.append({
             "method": method,
             "epsilon": epsilon,

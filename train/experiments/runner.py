@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -255,6 +255,27 @@ def run(
     summary = aggregate(spec, [e.metrics(_epsilon(spec)) for e in episodes], episodes)
     summary["wall_time_s"] = time.perf_counter() - start
     return ExperimentResult(summary, episodes)
+
+
+def run_grid(
+    base: ExperimentSpec,
+    cells: list[dict[str, Any]],
+    runs: int,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "grid",
+) -> list[dict[str, Any]]:
+    """:func:`run` summaries of ``base`` with each cell's fields replaced, in order.
+
+    Every cell runs the same seeds (``seed .. seed + runs - 1``); one progress bar over cells.
+    """
+    summaries = []
+    for changes in tqdm(cells, desc=desc, unit="cell", disable=not progress,
+                        dynamic_ncols=True):
+        label = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{v}"
+                         for k, v in changes.items())
+        summaries.append(run(replace(base, **changes), runs, seed, progress, label).summary)
+    return summaries
 
 
 def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Episode:

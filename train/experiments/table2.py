@@ -13,16 +13,14 @@ fallback), which a valid method keeps near or below ``epsilon``. The default spe
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
-from tqdm.auto import tqdm
 
 from train.experiments import paper
-from train.experiments.runner import ExperimentSpec, run
+from train.experiments.runner import ExperimentSpec, run_grid
 from train.experiments.tables import cell, markdown_table, percent, versus
 
 METHODS = ("bounding_volume", "thomas2021", "pcc_bound")
@@ -45,12 +43,11 @@ def run_table2(base: ExperimentSpec, runs: int, seed: int = 0,
     ``pcc_bound``'s ``l`` and ``T`` are below ``bounding_volume``'s (the paper's claim for its
     method), when both were run.
     """
-    cells = [(m, float(s)) for s in noise_scales for m in methods]
+    cells = [{"method": m, "noise_scale": float(s)} for s in noise_scales for m in methods]
     rows = []
-    for method, scale in tqdm(cells, desc="table2", unit="cell", disable=not progress,
-                              dynamic_ncols=True):
-        spec = replace(base, method=method, noise_scale=scale)
-        s = run(spec, runs, seed, progress, label=f"{method} {scale:g} Sigma").summary
+    summaries = run_grid(base, cells, runs, seed, progress, desc="table2")
+    for changes, s in zip(cells, summaries, strict=True):
+        method, scale = changes["method"], changes["noise_scale"]
         rows.append({
             "method": method,
             "noise_scale": scale,
