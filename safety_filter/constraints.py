@@ -31,6 +31,13 @@ Forms (``S = cov_robot + cov_obstacle``, ``r = radius_robot + radius_obstacle``,
   NOT valid (a geometric margin, not a probability bound).
 
 Every valid method's region ``g(d) >= 0`` implies ``P_exact(collision) <= epsilon``.
+
+One call serves a whole filter step (every planned step x neighbour), so the batch is small
+(30-200 pairs) and the cost is numpy's per-operation overhead: 2x2 eigen-decompositions in
+closed form, a fast accept of exactly symmetric positive definite covariances (validation's
+eigenvalues otherwise), a component-first half-space optimiser, the ncx2 table as one cubic
+per interval. ``pcc bench constraints`` times it against the implementation before these
+changes (same numbers to ~1e-14, tested to 1e-10).
 """
 
 from __future__ import annotations
@@ -84,11 +91,6 @@ class ConstraintCoefficients:
         )
 
 
-def _always(dim: int, batch: int, sign: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(0, 0, -sign)`` coefficients: ``g = sign`` everywhere (``+1`` holds, ``-1`` cannot)."""
-    return np.zeros((batch, dim, dim)), np.zeros((batch, dim)), np.full(batch, -sign)
-
-
 def _select(mask: np.ndarray, first: tuple, second: tuple) -> tuple:
     """Per pair, the coefficients ``first`` where ``mask`` else ``second``."""
     return tuple(
@@ -97,14 +99,20 @@ def _select(mask: np.ndarray, first: tuple, second: tuple) -> tuple:
     )
 
 
-def _quadratic_form(matrix: np.ndarray, kappa: np.ndarray) -> tuple:
-    """``d^T matrix d >= kappa`` normalised to offset 1; ``kappa <= 0`` always holds."""
+def _quadratic_form(matrix: np.ndarray, kappa: np.ndarray, possible: np.ndarray | None = None
+                    ) -> tuple:
+    """``d^T matrix d >= kappa`` normalised to offset 1; ``kappa <= 0`` always holds, and
+    where ``possible`` is False the constraint can never hold (``(0, 0, 1)``)."""
     batch, dim = matrix.shape[0], matrix.shape[-1]
     positive = kappa > 0
+    if possible is not None:
+        positive &= possible
     with np.errstate(divide="ignore", invalid="ignore"):
         scaled = matrix / np.where(positive, kappa, 1.0)[:, None, None]
-    form = (scaled, np.zeros((batch, dim)), np.ones(batch))
-    return _select(positive, form, _always(dim, batch, 1.0))
+    offset = np.where(positive, 1.0, -1.0)  # -1: always holds
+    if possible is not None:
+        offset[~possible] = 1.0
+    return np.where(positive[:, None, None], scaled, 0.0), np.zeros((batch, dim)), offset
 
 
 _KAPPA_NODES = 600
@@ -141,6 +149,39 @@ def _kappa_table(dim: int, epsilon: float) -> tuple[np.ndarray, np.ndarray, np.n
     return t, kappa / scale, x * (slope / scale - kappa * dscale / scale**2)
 
 
+@functools.lru_cache(maxsize=64)
+def _kappa_polynomials(dim: int, epsilon: float) -> tuple[float, float, np.ndarray, float]:
+    """:func:`_kappa_table` as one cubic per interval: ``(t_0, 1 / step, coefficients
+    (nodes - 1, 4) in powers of the position s in the interval, |z| + 1)``."""
+    t, q, dq = _kappa_table(dim, epsilon)
+    step = t[1] - t[0]
+    q0, q1, m0, m1 = q[:-1], q[1:], step * dq[:-1], step * dq[1:]
+    coefficients = np.stack([q0, m0, 3 * (q1 - q0) - 2 * m0 - m1, 2 * (q0 - q1) + m0 + m1], -1)
+    return t[0], 1.0 / step, coefficients, abs(special.ndtri(1.0 - epsilon)) + 1.0
+
+
+def _interpolated_kappa(threshold: np.ndarray, dim: int, epsilon: float) -> np.ndarray:
+    """The table's ``kappa`` (meaningful where the central chi-square exceeds ``epsilon``)."""
+    t0, inverse_step, coefficients, shift = _kappa_polynomials(dim, epsilon)
+    position = (np.log(threshold) - t0) * inverse_step
+    i = np.minimum(np.maximum(position, 0.0), len(coefficients) - 1).astype(int)
+    s = position - i
+    c = coefficients[i].T
+    value = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
+    return np.maximum(value * (np.sqrt(threshold) + shift) ** 2, 0.0)
+
+
+def _above_central_quantile(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
+    """``F_chi2(threshold; dim) > epsilon`` for one ``epsilon``: against the quantile, with
+    ``scipy.special.chndtr`` only within 1e-9 of it (the two agree far closer than that)."""
+    quantile = special.chdtri(dim, 1.0 - float(epsilon.flat[0]))
+    needed = threshold > quantile * (1.0 + 1e-9)
+    close = (threshold >= quantile * (1.0 - 1e-9)) & ~needed
+    if close.any():
+        needed[close] = special.chndtr(threshold[close], dim, 0.0) > float(epsilon.flat[0])
+    return needed
+
+
 def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
     """``kappa`` with ``F_ncx2(threshold; dim, kappa) = epsilon``, 0 where the central
     chi-square already gives ``F(threshold; dim, 0) <= epsilon`` (the constraint always holds).
@@ -150,40 +191,37 @@ def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> 
     (2 (R + z))`` (``R = sqrt(threshold)``, ``z = Phi^-1(1 - eps)``; CDF error O(1/R^2));
     ``scipy.special.chndtrinc`` for per-pair ``epsilon``.
     """
-    threshold, epsilon = np.broadcast_arrays(np.asarray(threshold, float), epsilon)
-    kappa = np.zeros(threshold.shape)
-    needed = special.chndtr(threshold, dim, 0.0) > epsilon
+    threshold, epsilon = np.asarray(threshold, float), np.asarray(epsilon, float)
+    shape = np.broadcast_shapes(threshold.shape, epsilon.shape)
+    threshold = np.broadcast_to(threshold, shape)
+    uniform = not epsilon.ndim or (epsilon == epsilon.flat[0]).all()
+    needed = _above_central_quantile(threshold, dim, epsilon) if uniform else (
+        special.chndtr(threshold, dim, 0.0) > epsilon)
     if not needed.any():
-        return kappa
-    if not np.all(epsilon == epsilon.flat[0]):
-        kappa[needed] = special.chndtrinc(threshold[needed], dim, epsilon[needed])
+        return np.zeros(shape)
+    if not uniform:
+        kappa = np.zeros(shape)
+        kappa[needed] = special.chndtrinc(threshold[needed], dim,
+                                          np.broadcast_to(epsilon, shape)[needed])
         return kappa
     eps = float(epsilon.flat[0])
-    far = needed & (threshold > _KAPPA_ASYMPTOTIC)
-    shifted = np.sqrt(threshold[far]) + special.ndtri(1.0 - eps)
-    kappa[far] = (shifted - 0.5 * (dim - 1) / shifted) ** 2
-    near = needed & ~far
-    t_nodes, q, dq = _kappa_table(dim, eps)
-    step = t_nodes[1] - t_nodes[0]
-    t = np.log(threshold[near])
-    i = np.clip(((t - t_nodes[0]) / step).astype(int), 0, len(t_nodes) - 2)
-    s = (t - t_nodes[i]) / step
-    value = ((1 + 2 * s) * (1 - s) ** 2 * q[i] + s * (1 - s) ** 2 * step * dq[i]
-             + s * s * (3 - 2 * s) * q[i + 1] + s * s * (s - 1) * step * dq[i + 1])
-    kappa[near] = np.maximum(value * _kappa_scale(threshold[near], eps), 0.0)
-    return kappa
+    with np.errstate(divide="ignore", invalid="ignore"):  # garbage where not needed
+        kappa = _interpolated_kappa(threshold, dim, eps)
+    far = threshold > _KAPPA_ASYMPTOTIC
+    if far.any():
+        shifted = np.sqrt(threshold) + special.ndtri(1.0 - eps)
+        kappa = np.where(far, (shifted - 0.5 * (dim - 1) / shifted) ** 2, kappa)
+    return np.where(needed, kappa, 0.0)
 
 
 def _ncx2_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
     threshold = probability.ncx2_threshold(pairs)
-    finite = np.isfinite(threshold)
-    threshold = np.where(finite, threshold, 1.0)
-    kappa = ncx2_noncentrality(threshold, pairs.dim, epsilon)
+    finite = np.isfinite(threshold)  # singular S: the bound is 1, the constraint never holds
+    kappa = ncx2_noncentrality(np.where(finite, threshold, 1.0), pairs.dim, epsilon)
     with np.errstate(divide="ignore"):
         inverse_eig = np.where(pairs.eigval > 0, 1.0 / pairs.eigval, 0.0)
-    inverse = np.einsum("bij,bj,bkj->bik", pairs.eigvec, inverse_eig, pairs.eigvec)
-    form = _quadratic_form(inverse, kappa)
-    return _select(finite, form, _always(pairs.dim, len(threshold), -1.0))
+    inverse = (pairs.eigvec * inverse_eig[:, None, :]) @ pairs.eigvec.transpose(0, 2, 1)
+    return _quadratic_form(inverse, kappa, finite)
 
 
 def _linear_form(pairs: probability.Pairs, direction: np.ndarray, epsilon: np.ndarray) -> tuple:
@@ -220,6 +258,86 @@ def _bounding_volume_form(pairs: probability.Pairs, k_sigma: float) -> tuple:
                                                   pairs.radius, k_sigma)
     inverse, singular = probability.ellipsoid_quadratic(shape)
     return _quadratic_form(inverse, np.where(singular, 0.0, 1.0))
+
+
+def _flat_batch(**arrays: tuple[np.ndarray, int]) -> tuple[tuple[int, ...], list[np.ndarray]]:
+    """:func:`~safety_filter.validation.broadcast_batch` (same errors), then each array
+    flattened to ``(B,) + core shape``; scalars (0-d) stay scalars for numpy to broadcast."""
+    shapes = [a.shape[:a.ndim - core] for a, core in arrays.values()]
+    try:
+        batch = np.broadcast_shapes(*shapes)
+    except ValueError:
+        broadcast_batch(**arrays)  # raises the error that lists every batch shape
+        raise
+    flat = []
+    for (array, core), shape in zip(arrays.values(), shapes, strict=True):
+        if array.ndim == 0:
+            flat.append(array)
+            continue
+        if shape != batch:
+            array = np.broadcast_to(array, batch + array.shape[array.ndim - core:])
+        flat.append(array.reshape((-1,) + array.shape[len(batch):]))
+    return batch, flat
+
+
+def _eigh2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Eigenvalues ``small <= big`` of ``[[a, b], [b, c]]`` and ``(cos, sin)`` of the angle of
+    the big one's eigenvector: the formulas of :func:`~safety_filter.validation.symmetric_eigh`
+    (the small eigenvalue from the determinant, accurate near singular) on component arrays."""
+    half_gap = np.hypot(0.5 * (a - c), b)
+    big = 0.5 * (a + c) + half_gap
+    with np.errstate(divide="ignore", invalid="ignore"):
+        small = np.where(big > 0, (a * c - b * b) / big, 0.5 * (a + c) - half_gap)
+    angle = 0.5 * np.arctan2(2.0 * b, a - c)
+    return small, big, np.cos(angle), np.sin(angle)
+
+
+def _positive_definite(matrix: np.ndarray) -> bool:
+    """Whether every symmetric ``(..., d, d)`` matrix has a floating-point Cholesky (LDL^T)
+    factorisation with positive pivots (unrolled for d = 2, 3)."""
+    a00, a01, a11 = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l10 = a01 / a00
+        p1 = a11 - l10 * a01
+        positive = (a00 > 0) & (p1 > 0)
+        if matrix.shape[-1] == 3:
+            a02, a12, a22 = matrix[..., 0, 2], matrix[..., 1, 2], matrix[..., 2, 2]
+            l20 = a02 / a00
+            l21 = (a12 - l20 * a01) / p1
+            positive &= a22 - l20 * a02 - l21 * l21 * p1 > 0
+    return bool(positive.all())
+
+
+def _covariance(name: str, value: Any, dim: int) -> np.ndarray:
+    """:func:`~safety_filter.validation.check_covariance` with a fast accept.
+
+    A finite, exactly symmetric array of ``(dim, dim)`` matrices that all have a Cholesky
+    factorisation in floating point is positive semi-definite to ``O(eps ||C||)`` (Cholesky is
+    backward stable), far inside the check's tolerance (``1e-9`` of the largest entry), and
+    is what the check returns; it is returned without the check's eigenvalues. Anything else
+    (singular or zero covariances included) goes through the check itself (same errors).
+    """
+    if isinstance(value, np.ndarray) and value.ndim >= 2 and value.shape[-2:] == (dim, dim):
+        array = value.astype(float, copy=False)
+        if (array.size and np.isfinite(array).all() and (array == np.swapaxes(array, -1, -2)).all()
+                and _positive_definite(array)):
+            return array
+    return check_covariance(name, value, dim)
+
+
+def _symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric eigen-decomposition ``(values (B, d) ascending, vectors (B, d, d))``: the
+    closed form :func:`_eigh2` in 2-D (the numbers of ``validation.symmetric_eigh``, without
+    its stacking), LAPACK in 3-D (a closed-form 3x3 solver measured no faster on 100-200
+    matrices: it takes ~200 small-array operations)."""
+    if matrix.shape[-1] == 3:
+        return np.linalg.eigh(matrix)
+    small, big, cos, sin = _eigh2(matrix[:, 0, 0], matrix[:, 0, 1], matrix[:, 1, 1])
+    values = np.empty((len(small), 2))
+    vectors = np.empty((len(small), 2, 2))
+    values[:, 0], values[:, 1] = small, big
+    vectors[:, 0, 0], vectors[:, 1, 0], vectors[:, 0, 1], vectors[:, 1, 1] = -sin, cos, cos, sin
+    return values, vectors
 
 
 _FORMS = {
@@ -260,11 +378,11 @@ def constraint_coefficients(
     check_method(method, CONSTRAINT_METHODS)
     d_ref = check_points("d_ref", d_ref)
     dim = d_ref.shape[-1]
-    cov_robot = check_covariance("cov_robot", cov_robot, dim)
-    cov_obstacle = check_covariance(
+    cov_robot = _covariance("cov_robot", cov_robot, dim)
+    cov_obstacle = _covariance(
         "cov_obstacle", np.zeros((dim, dim)) if cov_obstacle is None else cov_obstacle, dim
     )
-    batch, arrays = broadcast_batch(
+    batch, (d_ref, covx, covs, rx, rs, eps) = _flat_batch(
         d_ref=(d_ref, 1),
         cov_robot=(cov_robot, 2),
         cov_obstacle=(cov_obstacle, 2),
@@ -272,9 +390,11 @@ def constraint_coefficients(
         radius_obstacle=(check_radius("radius_obstacle", radius_obstacle), 0),
         epsilon=(np.asarray(check_epsilon(epsilon)), 0),
     )
-    d_ref, covx, covs, rx, rs, eps = (a.reshape((-1,) + a.shape[len(batch):]) for a in arrays)
-    pairs = probability.relative_pairs(d_ref, covx + covs, rx + rs, batch, d_ref, covx,
-                                       np.zeros_like(d_ref), covs)
+    radius = rx + rs
+    if radius.shape != (len(d_ref),):
+        radius = np.full(len(d_ref), radius)
+    pairs = probability.relative_pairs(d_ref, covx + covs, radius, batch, d_ref, covx,
+                                       np.zeros_like(d_ref), covs, eigh=_symmetric_eigh)
     if method == "bounding_volume":
         form = _bounding_volume_form(pairs, k_sigma)
     else:

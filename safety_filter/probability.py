@@ -128,10 +128,12 @@ def relative_pairs(
     cov_robot: np.ndarray | None = None,
     mu_obstacle: np.ndarray | None = None,
     cov_obstacle: np.ndarray | None = None,
+    eigh: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = symmetric_eigh,
 ) -> Pairs:
     """:class:`Pairs` from already validated flat relative quantities ``(B, d)``, ``(B, d, d)``,
-    ``(B,)``; the robot/obstacle split defaults to a deterministic obstacle at the origin."""
-    eigval, eigvec = symmetric_eigh(cov)
+    ``(B,)``; the robot/obstacle split defaults to a deterministic obstacle at the origin.
+    ``eigh`` is the symmetric eigen-decomposition (ascending eigenvalues, eigenvector columns)."""
+    eigval, eigvec = eigh(cov)
     scale = np.maximum(eigval[:, -1], radius**2)
     eigval = np.where(eigval > _ZERO_EIGENVALUE_RTOL * scale[:, None], eigval, 0.0)
     return Pairs(
@@ -185,28 +187,39 @@ def halfspace_probability(
     return _ratio_cdf(radius - centre, std)
 
 
+def _row_sum(rows: np.ndarray) -> np.ndarray:
+    """``rows[0] + rows[1] + ...``: the sum over a short first axis (the order of ``sum``),
+    without a reduction's per-call overhead."""
+    total = rows[0]
+    for row in rows[1:]:
+        total = total + row
+    return total
+
+
 def _secular_root(
     m2: np.ndarray, eigval: np.ndarray, beta: np.ndarray, target: np.ndarray, c: np.ndarray
 ) -> np.ndarray:
     """Root ``c`` of ``sum_i m2_i / (beta + c l_i)^2 = target^2``, starting left of it.
 
+    ``m2``, ``eigval`` are component-first ``(d, B)``; ``beta``, ``target``, ``c`` ``(B,)``.
     ``1 / ||x(c)||`` with ``x_i = m_i / (beta + c l_i)`` is concave and increasing in ``c``
     (it is the More-Sorensen secular function of ``(diag(beta / l) + c)^-1 (m / l)``), so Newton
     steps on ``1/||x|| - 1/target`` from a start with ``||x|| >= target`` increase
     monotonically to the root (or to +inf if there is none; the callers handle that).
     """
-    beta, inverse_target = beta[:, None], 1.0 / target
+    inverse_target = 1.0 / target
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for _ in range(_NEWTON_MAX_STEPS):
-            inverse = 1.0 / (beta + c[:, None] * eigval)
+        for iteration in range(_NEWTON_MAX_STEPS):
+            inverse = 1.0 / (beta + c * eigval)
             x2 = m2 * inverse * inverse
-            norm2 = x2.sum(-1)
+            norm2 = _row_sum(x2)
             inverse_norm = 1.0 / np.sqrt(norm2)
-            slope = (x2 * eigval * inverse).sum(-1) * inverse_norm / norm2
+            slope = _row_sum(x2 * eigval * inverse) * inverse_norm / norm2
             step = (inverse_target - inverse_norm) / slope
-            step[~(np.isfinite(step) & (slope > 0))] = 0.0
+            step = np.where(np.isfinite(step) & (slope > 0), step, 0.0)
             c = c + step
-            if np.all(np.abs(step) <= 1e-12 * (1.0 + np.abs(c))):
+            # (the first step is a full one except for exact starts: test from the second on)
+            if iteration and (np.abs(step) <= 1e-12 * (1.0 + np.abs(c))).all():
                 break
     return c
 
@@ -218,33 +231,38 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 def _halfspace_candidates(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """Candidate directions ``(B, 5, d)`` (eigenbasis) for the optimal half-space.
+    """Candidate directions ``(d, 5, B)`` (eigenbasis) for the optimal half-space.
 
-    The maximiser of ``(a^T m - r) / sqrt(a^T L a)`` over unit ``a`` satisfies
-    ``m = (r I + c L) a`` (Lagrange), i.e. ``a_i = m_i / (r + c l_i)`` with ``||a|| = 1`` and
-    ``c > -r / l_max``: a secular equation solved by monotone Newton steps. The other
-    candidates cover its degenerate cases: the Zhu direction ``m / ||m||``, the top
-    eigenvector (coincident means), the "hard case" where ``m`` has no component along the top
-    eigenvector (``c = -r / l_max``), and the null-space direction of a singular ``S``.
-    Candidates may be NaN where undefined.
+    Component-first: ``m``, ``eigval`` are ``(d, B)``, ``radius`` ``(B,)``. The maximiser of
+    ``(a^T m - r) / sqrt(a^T L a)`` over unit ``a`` satisfies ``m = (r I + c L) a``
+    (Lagrange), i.e. ``a_i = m_i / (r + c l_i)`` with ``||a|| = 1`` and ``c > -r / l_max``: a
+    secular equation solved by monotone Newton steps. The other candidates cover its
+    degenerate cases: the Zhu direction ``m / ||m||``, the top eigenvector (coincident means),
+    the "hard case" where ``m`` has no component along the top eigenvector
+    (``c = -r / l_max``), and the null-space direction of a singular ``S``. Candidates may be
+    NaN where undefined.
     """
-    dim = m.shape[-1]
+    candidates = np.zeros((len(m), 5, m.shape[1]))
     m2 = m * m
-    top = eigval[:, -1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        start = np.where(eigval > 0, (np.abs(m) - radius[:, None]) / eigval, -np.inf).max(-1)
-        lower = -radius / top
-    start = np.where(np.isfinite(start), np.maximum(start, lower), 0.0)
-    c = _secular_root(m2, eigval, radius, np.ones_like(radius), start)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        newton = _unit(m / (radius[:, None] + c[:, None] * eigval))
-        perp = m[:, :-1] / (radius[:, None] + lower[:, None] * eigval[:, :-1])
-    hard = np.concatenate(
-        [perp, np.sqrt(np.maximum(1.0 - (perp**2).sum(-1, keepdims=True), 0.0))], -1
-    )
-    top_vector = np.broadcast_to(np.eye(dim)[-1], m.shape)
-    null = _unit(np.where(eigval > 0, 0.0, m))
-    return np.stack([newton, _unit(m), top_vector, _unit(hard), null], 1)
+        start = np.where(eigval > 0, (np.abs(m) - radius) / eigval, -np.inf).max(0)
+        # Jensen (1/(r + c l)^2 is convex in l): with the Rayleigh quotient l_bar = m^T L m /
+        # |m|^2, ||x((|m| - r) / l_bar)|| >= 1 too (a start closer to the root; exact for
+        # isotropic S); where l_bar = 0 or m = 0 it is not defined and not used
+        norm2 = _row_sum(m2)
+        jensen = (np.sqrt(norm2) - radius) * norm2 / _row_sum(m2 * eigval)
+        start = np.maximum(start, np.where(np.isfinite(jensen), jensen, -np.inf))
+        lower = -radius / eigval[-1]
+        start = np.where(np.isfinite(start), np.maximum(start, lower), 0.0)
+        c = _secular_root(m2, eigval, radius, np.ones_like(radius), start)
+        candidates[:, 0] = m / (radius + c * eigval)
+        candidates[:, 1] = m
+        candidates[-1, 2] = 1.0
+        perp = m[:-1] / (radius + lower * eigval[:-1])
+        candidates[:-1, 3] = perp
+        candidates[-1, 3] = np.sqrt(np.maximum(1.0 - _row_sum(perp**2), 0.0))
+        candidates[:, 4] = np.where(eigval > 0, 0.0, m)
+        return candidates / np.sqrt(_row_sum(candidates * candidates))
 
 
 def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
@@ -255,12 +273,16 @@ def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
     bound is the exact half-space probability of the returned direction, so it is a valid
     upper bound even where the optimiser is not exact.
     """
-    candidates = _halfspace_candidates(pairs.m, pairs.eigval, pairs.radius)
-    values = halfspace_probability(candidates, pairs.m, pairs.eigval, pairs.radius)
-    values[np.isnan(candidates).any(-1)] = np.inf
-    best = values.argmin(-1)
-    rows = np.arange(len(best))
-    return pairs.to_world(candidates[rows, best]), values[rows, best]
+    m, eigval = pairs.m.T, pairs.eigval.T
+    candidates = _halfspace_candidates(m, eigval, pairs.radius)
+    # halfspace_probability of every candidate, component-first
+    std = np.sqrt(_row_sum(candidates * candidates * eigval[:, None]))
+    centre = _row_sum(candidates * m[:, None])
+    values = _ratio_cdf(pairs.radius - centre, std)
+    values[np.isnan(centre)] = np.inf  # an undefined (NaN) candidate
+    best = values.argmin(0)
+    columns = np.arange(len(best))
+    return pairs.to_world(candidates[:, best, columns].T), values[best, columns]
 
 
 def zhu_direction(pairs: Pairs) -> np.ndarray:
@@ -502,7 +524,7 @@ def _park2018(pairs: Pairs) -> np.ndarray:
     dim, m, eigval, radius = pairs.dim, pairs.m, pairs.eigval, pairs.radius
     outside = (m**2).sum(-1) > radius**2
     # closest point in the Mahalanobis metric: w_i = m_i / (1 + nu l_i), ||w|| = r, nu >= 0
-    nu = _secular_root(m**2, eigval, np.ones_like(radius), np.maximum(radius, 1e-300),
+    nu = _secular_root((m**2).T, eigval.T, np.ones_like(radius), np.maximum(radius, 1e-300),
                        np.zeros_like(radius))
     point = np.where(outside[:, None], m / (1.0 + nu[:, None] * eigval), m)
     singular = eigval[:, 0] == 0

@@ -277,3 +277,81 @@ def test_ncx2_noncentrality_solves_the_cdf_equation(dim, eps):
     mixed = ncx2_noncentrality(np.concatenate([[10.0], moderate]), dim, per_pair)
     np.testing.assert_allclose(mixed[1:], ncx2_noncentrality(moderate, dim, eps), rtol=1e-7,
                                atol=1e-9)
+
+
+def equivalence_cases(seed, n, dim):
+    """Seeded inputs over the regimes of the filter and the edge cases: near and far pairs,
+    anisotropic (ratio up to 100), isotropic and exactly diagonal, singular and zero
+    covariances, coincident means, tiny radii (the ncx2 constraint always holds)."""
+    d_ref, cov_robot, cov_obstacle, radius = random_setup(seed, n, dim)
+    rng = np.random.default_rng(seed + 100)
+    d_ref *= np.exp(rng.uniform(np.log(0.3), np.log(30.0), size=(n, 1)))  # near to far
+    tenth = n // 10
+    cov_robot[:tenth] = np.eye(dim) * rng.uniform(0.001, 0.05, size=(tenth, 1, 1))  # isotropic
+    cov_obstacle[:tenth] = 0.0
+    singular = np.diag([0.04] + [0.0] * (dim - 1))
+    cov_robot[tenth:2 * tenth], cov_obstacle[tenth:2 * tenth] = singular, 0.0
+    cov_robot[2 * tenth:3 * tenth] = np.diag(rng.uniform(0.001, 0.1, size=dim))  # diagonal
+    d_ref[3 * tenth:3 * tenth + 5] = 0.0  # coincident means
+    radius[4 * tenth:4 * tenth + 5] = 1e-3
+    sym = (cov_robot + np.swapaxes(cov_robot, -1, -2)) / 2
+    return d_ref, sym, cov_obstacle, radius
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("method", CONSTRAINT_METHODS)
+@pytest.mark.parametrize("eps", [1e-4, 0.1, 0.9, "per-pair"])
+def test_coefficients_equal_the_pre_speed_up_reference(dim, method, eps):
+    """The vectorised closed-form implementation gives the numbers of the implementation
+    before the speed-up (kept as ``reference_coefficients`` in the bench module)."""
+    from train.commands.constraints_bench import filter_like_inputs, reference_coefficients
+
+    d_ref, cov_robot, cov_obstacle, radius = equivalence_cases(60 + dim, 400, dim)
+    if eps == "per-pair":
+        eps = np.random.default_rng(dim).uniform(0.01, 0.3, size=len(radius))
+    cases = [(d_ref, cov_robot, cov_obstacle, 0.5 * radius, 0.5 * radius, eps),
+             (d_ref, cov_robot, None, 0.2, 0.5 * radius, eps),  # deterministic obstacle
+             (d_ref + 1e-9 * cov_robot[..., 0], cov_robot * (1 + 1e-12), cov_obstacle,
+              0.5 * radius, 0.5 * radius, eps)]
+    if not isinstance(eps, np.ndarray):
+        shape = {2: (10, 15), 3: (20, 9)}[dim]
+        cases.append(filter_like_inputs(*shape, dim, seed=dim)[:-1] + (eps,))
+    for args in cases:
+        new = constraint_coefficients(method, *args)
+        old = reference_coefficients(method, *args)
+        for name in ("quadratic", "linear", "offset"):
+            a, b = getattr(new, name), getattr(old, name)
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_covariance_fast_accept_matches_the_check(dim):
+    """Exactly symmetric positive definite input is accepted as is; slightly asymmetric,
+    singular and zero covariances take validation's path with the same result."""
+    from safety_filter.constraints import _covariance
+    from safety_filter.validation import check_covariance
+
+    _, cov, _, _ = random_setup(70 + dim, 50, dim)
+    cov = (cov + np.swapaxes(cov, -1, -2)) / 2
+    asymmetric = cov.copy()
+    asymmetric[:, 0, 1] *= 1 + 1e-12
+    for value in (cov, asymmetric, np.zeros((4, dim, dim)), np.diag([0.04] + [0.0] * (dim - 1)),
+                  cov.tolist()):
+        np.testing.assert_array_equal(_covariance("c", value, dim),
+                                      check_covariance("c", value, dim))
+    bad = cov.copy()
+    bad[3] *= -1
+    with pytest.raises(ValueError, match=r"c\[3\] is not positive semi-definite"):
+        _covariance("c", bad, dim)
+
+
+def test_constraints_bench_reports_every_shape():
+    from train.commands.constraints_bench import SHAPES, bench_result
+
+    result = bench_result(repeats=2, methods=["pcc_bound"])
+    assert len(result["rows"]) == sum(len(shapes) for shapes in SHAPES.values())
+    for row in result["rows"]:
+        assert row["method"] == "pcc_bound" and row["pairs"] == row["horizon"] * row["neighbours"]
+        assert row["max_relative_difference"] <= 1e-10
+        assert row["speedup_median"] > 0
