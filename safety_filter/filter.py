@@ -343,11 +343,14 @@ class SafetyFilter:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Shifted previous plan (``x_0`` = belief mean) and the Jacobians along it.
 
-        Without a previous plan: the rollout of ``cold_input`` from the mean.
+        Without a previous plan: the rollout of ``cold_input`` from the mean, or of the model's
+        fallback input for a model with state limits (a quadrotor holding a nominal body rate
+        for the whole horizon would flip, and the first linearisation would follow it).
         """
         model = self.model
         if self._plan_states is None:
-            inputs = np.tile(model.clip_input(cold_input), (self.horizon, 1))
+            cold = cold_input if model.state_limits is None else model.fallback_input
+            inputs = np.tile(model.clip_input(cold), (self.horizon, 1))
             states = self._rollout(mean, inputs)
             return states, inputs, model.jacobians_batch(states[:-1], inputs)[0]
         prev_states, prev_inputs = self._plan_states, self._plan_inputs

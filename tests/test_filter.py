@@ -289,10 +289,10 @@ def test_pcc_bound_keeps_its_promise_and_thomas2021_does_not():
 
 @pytest.mark.slow
 def test_pcc_bound_validity_quadrotor():
-    worst, solves = _swap_probabilities("pcc_bound", seeds=[0], model="quadrotor", n_agents=3)
+    worst, solves = _swap_probabilities("pcc_bound", seeds=[0, 1], model="quadrotor", n_agents=3)
     assert solves > 100
     assert worst <= 0.1 + 1e-3, worst
-    paper, _ = _swap_probabilities("thomas2021", seeds=[0], model="quadrotor", n_agents=3)
+    paper, _ = _swap_probabilities("thomas2021", seeds=[0, 1], model="quadrotor", n_agents=3)
     print(
         f"\nquadrotor max exact P / eps over {solves} zero-slack plans: "
         f"pcc_bound {worst / 0.1:.2f}, thomas2021 {paper / 0.1:.2f}"
