@@ -24,8 +24,10 @@ Fallback (never raised, never NaN): when the solver fails or the plan needs a sl
 
 1. ``"shifted_plan"`` -- the previous plan shifted by one step (its last input repeated), if its
    rollout from the current belief mean satisfies every chance constraint of this step;
-2. ``"brake"`` (unicycle, ``v = omega = 0``) or ``"hover"`` (quadrotor, thrust ``g``, zero body
-   rates) -- ``model.fallback_input``.
+2. stop: ``"brake"`` (unicycle, ``v = omega = 0``; ``"turn_away"`` instead when it is stuck
+   facing a neighbour, :meth:`SafetyFilter._turn_away`) or ``"level_out"`` (quadrotor: the
+   closed-loop :func:`pcc_envs.scripted.level_out_inputs`, which decelerates to rest and turns
+   body z back to vertical; plain hover would keep the velocity and the tilt it has).
 
 Every call reports a :class:`SolveInfo`; the plan it reports (and that the wrappers publish to
 the other robots) is the one the robot follows.
@@ -42,6 +44,7 @@ import numpy as np
 
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
+from pcc_envs.scripted import level_out_inputs
 from safety_filter.constraints import CONSTRAINT_METHODS, constraint_coefficients
 from safety_filter.mpc import (
     SOLVERS,
@@ -54,7 +57,7 @@ from safety_filter.mpc import (
 )
 
 DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
-FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "hover"}
+FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "level_out"}
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see _turn_away)
@@ -82,7 +85,7 @@ class SolveInfo:
         plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
         fallback: whether a fallback action was applied.
         fallback_reason: why (``"solver failed: ..."`` or ``"slack ..."``), else ``None``.
-        fallback_action: ``"shifted_plan"``, ``"brake"``, ``"turn_away"`` or ``"hover"``, else
+        fallback_action: ``"shifted_plan"``, ``"brake"``, ``"turn_away"`` or ``"level_out"``, else
             ``None``.
         turned_away: the unicycle recovery of :meth:`SafetyFilter._turn_away` replaced the
             plan (with or without a fallback): the robot turns in place, away from the
@@ -424,15 +427,18 @@ class SafetyFilter:
     def _fallback(
         self, mean: np.ndarray, collision: CollisionParameters
     ) -> tuple[np.ndarray, np.ndarray, str]:
-        """The shifted previous plan if its rollout is safe, else brake / hover."""
+        """The shifted previous plan if its rollout is safe, else stop (brake / level out)."""
         d = self.model.position_dim
         if self._plan_inputs is not None:
             inputs = np.vstack([self._plan_inputs[1:], self._plan_inputs[-1:]])
             states = self._rollout(mean, inputs)
             if collision.values(states[1:, :d]).min() + self.margin >= 0.0:
                 return states, inputs, "shifted_plan"
-        inputs = np.tile(self.model.fallback_input, (self.horizon, 1))
-        return self._rollout(mean, inputs), inputs, FALLBACK_ACTIONS[self.model.name]
+        states, inputs = [mean], []
+        for _ in range(self.horizon):  # closed loop: the level-out law depends on the state
+            inputs.append(level_out_inputs(self.model, states[-1][None])[0])
+            states.append(self.model.step(states[-1], inputs[-1]))
+        return np.array(states), np.array(inputs), FALLBACK_ACTIONS[self.model.name]
 
     def _turn_away(
         self,

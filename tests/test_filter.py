@@ -7,7 +7,7 @@ import pytest
 
 import pcc_envs
 from agents.goal_seeking import GoalSeeking
-from pcc_envs.models import unicycle
+from pcc_envs.models import quadrotor, unicycle
 from pcc_envs.predictions import Belief, Neighbour
 from safety_filter.constraints import CONSTRAINT_METHODS
 from safety_filter.filter import SafetyFilter
@@ -126,6 +126,26 @@ def test_infeasible_problem_brakes_and_turns_away(safety_filter, heading, action
     if action == "turn_away":  # full-rate turn towards "away" (heading pi) for the horizon
         headings = info.plan_states[:, 2]
         np.testing.assert_allclose(np.diff(headings), omega * 0.1, atol=1e-12)
+
+
+def test_infeasible_quadrotor_levels_out_and_stops():
+    # tilted 30 deg about x, flying at 1 m/s along y, a neighbour on top of it: no plan is
+    # safe; the fallback decelerates and levels out (hover would keep tilt and velocity)
+    model = quadrotor()
+    half = np.deg2rad(30.0) / 2
+    mean = np.array([0, 0, 1.5, np.cos(half), np.sin(half), 0, 0, 0, 1.0, 0])
+    belief = Belief(mean, 1e-3 * np.eye(10))
+    safety_filter = SafetyFilter(model, epsilon=0.1)
+    neighbour = Neighbour("r", "obstacle", 0.2, np.tile([0.05, 0.0, 1.5], (21, 1)),
+                          np.tile(0.01 * np.eye(3), (21, 1, 1)))
+    u, info = safety_filter.certify_action(belief, model.fallback_input, [neighbour])
+    assert info.fallback and info.fallback_action == "level_out"
+    assert np.all(np.isfinite(u)) and np.all(u >= model.u_low) and np.all(u <= model.u_high)
+    states = info.plan_states
+    speed = np.linalg.norm(states[:, 7:10], axis=1)
+    tilt = 2 * np.arcsin(np.clip(np.linalg.norm(states[:, 4:6], axis=1), 0, 1))
+    assert speed[-1] < 0.2 * speed[0] and tilt[-1] < np.deg2rad(3.0)
+    assert abs(states[-1, 2] - 1.5) < 0.2  # it does not drop out of the sky
 
 
 def test_turn_away_stops_at_the_edge_of_the_escape_cone(safety_filter):
