@@ -13,8 +13,10 @@ machine load affects both alike. Per model:
   OS gave to other processes (on a shared machine the wall-time tail is mostly preemption);
 * ``ipopt_median_ms`` / ``ipopt_p95_ms`` and ``speedup_vs_ipopt`` (ratio of wall medians);
 * ``success_rate`` -- solves with solver success and zero slack (no fallback);
+* ``turned_away_rate`` -- solves whose plan the unicycle turn-away recovery replaced;
 * ``input_gap_median`` / ``input_gap_p95`` -- ``|u_0(RTI) - u_0(IPOPT)|_inf`` in action units
-  (the env's ``[-1, 1]`` box) over solves where both succeed: what one RTI step gives away;
+  (the env's ``[-1, 1]`` box) over solves where both succeed and the QP's plan was applied
+  (not turned away): what one RTI step gives away;
 * ``filter_median_ms`` / ``filter_p95_ms`` -- the whole ``certify_action`` (covariance
   propagation and constraint coefficients included);
 * episode outcome (steps, goals reached, collisions).
@@ -87,7 +89,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
     )
     policy = GoalSeeking(keep_right=0.5)
     ipopt: ChanceConstrainedMPC | None = None
-    times, cpu, totals, ipopt_times, ok, ipopt_ok, gaps = [], [], [], [], [], [], []
+    times, cpu, totals, ipopt_times, ok, ipopt_ok, gaps, turned = ([] for _ in range(8))
     steps = reached = collided = 0
     progress = tqdm(desc=f"bench mpc {model}", unit="step", leave=False)
     for episode in range(episodes):
@@ -115,7 +117,8 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
                     and solution.slacks.max()
                     <= safety_filter.margin + safety_filter.slack_tolerance
                 )
-                if ok[-1] and ipopt_ok[-1]:
+                turned.append(bool(report["turned_away"]))
+                if ok[-1] and ipopt_ok[-1] and not turned[-1]:  # the QP's own first input
                     span = ipopt.model.u_high - ipopt.model.u_low
                     gap = 2 * (report["plan_inputs"][0] - solution.inputs[0]) / span
                     gaps.append(float(np.abs(gap).max()))
@@ -141,6 +144,7 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
         "speedup_vs_ipopt": float(np.median(ipopt_ms) / np.median(ms)),
         "success_rate": float(np.mean(ok)),
         "ipopt_success_rate": float(np.mean(ipopt_ok)),
+        "turned_away_rate": float(np.mean(turned)),
         "input_gap_median": float(np.median(gaps)),
         "input_gap_p95": float(np.percentile(gaps, 95)),
         "filter_median_ms": float(np.median(filter_ms)),
