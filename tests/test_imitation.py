@@ -158,3 +158,20 @@ def test_packaged_imitation_config_is_found_by_name(tmp_path):
     assert config.imitation_rounds > 0 and config.bc_coef > 0
     with pytest.raises(FileNotFoundError, match="ppo_imitation"):
         load_config(tmp_path / "missing.json")
+
+
+def test_same_seed_same_clone(tmp_path):
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps({
+        "n_copies": 1, "n_steps": 64, "batch_size": 64, "n_epochs": 1, "net_arch": [16],
+        "imitation_rounds": 2, "imitation_episodes": 1, "bc_epochs": 3,
+        "env": {"max_steps": 10}}))
+    weights = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        main(["train", "--timesteps", "64", "--seed", "7", "--out", str(out), "--config",
+              str(config), "--no-progress"])
+        model = MaskedPPO.load(out / "imitation.zip", device="cpu")
+        weights.append(torch.cat([p.detach().flatten() for p in model.policy.parameters()]))
+    assert torch.equal(weights[0], weights[1])
+    assert json.loads((tmp_path / "a" / "training.json").read_text())["imitation"]["samples"] > 0
