@@ -8,8 +8,10 @@ control step, the MPC of :mod:`safety_filter.mpc` with the filter cost
     P(robot sphere and neighbour sphere overlap at step k) <= epsilon
 
 for the Gaussian beliefs used in the solve (robot: EKF covariance propagated along the previous
-plan; neighbour: its communicated plan or prediction). ``epsilon`` is a per-step, per-neighbour
-bound, not a bound over the whole horizon.
+plan; neighbour: its communicated plan or prediction). By default ``epsilon`` is a per-step,
+per-neighbour bound, not a bound over the whole horizon; ``risk_allocation="horizon"`` splits
+it over the ``N`` planned steps (``epsilon / N`` each), which bounds the probability of an
+overlap with that neighbour anywhere in the plan by ``epsilon`` (union bound).
 
 Beliefs over the horizon ("last loop", as in the paper): the robot's covariance is propagated by
 the EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` with the Jacobians ``A_k`` of the previous
@@ -58,6 +60,9 @@ from safety_filter.mpc import (
 
 DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
 FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "level_out"}
+RISK_ALLOCATIONS = ("step", "horizon")
+"""What ``epsilon`` bounds: ``"step"`` -- one planned step (the paper's reading); ``"horizon"``
+-- any of the ``N`` planned steps, by Boole's inequality: every step gets ``epsilon / N``."""
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see _turn_away)
@@ -121,7 +126,8 @@ class SafetyFilter:
     Args:
         model: the robot model (``pcc_envs.models``).
         epsilon: maximum allowed probability, in ``(0, 1)``, that the robot and one neighbour
-            overlap at one planned step.
+            overlap at one planned step (``risk_allocation="step"``) or at any planned step
+            (``"horizon"``).
         method: constraint method, one of ``safety_filter.constraints.CONSTRAINT_METHODS``.
         horizon: planning steps ``N`` (default: unicycle 10, quadrotor 20, i.e. 1 s and 2 s at
             ``dt = 0.1`` s).
@@ -139,6 +145,12 @@ class SafetyFilter:
             violation of the chance constraint itself (not of the margin) counts as slack.
             ``docs/safety_filter.md`` has the measurements behind the default.
         slack_tolerance: largest slack (m) still counted as zero.
+        risk_allocation: one of :data:`RISK_ALLOCATIONS`. ``"horizon"`` plans every step at
+            ``epsilon / N``, so that ``P(overlap with that neighbour at some step 1..N) <=
+            sum_k P_k <= epsilon`` for the beliefs of the solve (a valid, conservative union
+            bound; the steps' events are strongly correlated, so the true horizon risk is
+            usually far below ``epsilon``). The effective per-step bound is
+            :attr:`step_epsilon`.
     """
 
     def __init__(
@@ -153,12 +165,17 @@ class SafetyFilter:
         max_neighbours: int | None = None,
         margin: float = 0.2,
         slack_tolerance: float = 1e-5,
+        risk_allocation: str = "step",
     ):
         if not (isinstance(epsilon, (int, float, np.floating)) and 0.0 < epsilon < 1.0):
             raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
         if method not in CONSTRAINT_METHODS:
             raise ValueError(
                 f"unknown method {method!r}; valid methods: {', '.join(CONSTRAINT_METHODS)}"
+            )
+        if risk_allocation not in RISK_ALLOCATIONS:
+            raise ValueError(
+                f"unknown risk_allocation {risk_allocation!r}; valid: {', '.join(RISK_ALLOCATIONS)}"
             )
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
@@ -176,6 +193,7 @@ class SafetyFilter:
             raise ValueError(f"process_cov must be a finite ({nx}, {nx}) matrix")
         self.model = model
         self.epsilon = float(epsilon)
+        self.risk_allocation = risk_allocation
         self.method = method
         self.horizon = DEFAULT_HORIZONS[model.name] if horizon is None else int(horizon)
         self.solver = solver
@@ -183,6 +201,9 @@ class SafetyFilter:
         self.process_cov = process_cov
         self.margin = float(margin)
         self.slack_tolerance = float(slack_tolerance)
+        self.step_epsilon = (
+            self.epsilon if risk_allocation == "step" else self.epsilon / self.horizon
+        )
         self._mpc: ChanceConstrainedMPC | None = None
         if max_neighbours is not None:
             self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, solver)
@@ -414,7 +435,7 @@ class SafetyFilter:
                 cov_obstacle,
                 self.robot_radius,
                 np.broadcast_to(radii, (n, k)),
-                self.epsilon,
+                self.step_epsilon,
             )
             q, c, b = coefficients.quadratic, coefficients.linear, coefficients.offset
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c

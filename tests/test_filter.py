@@ -128,6 +128,41 @@ def test_infeasible_problem_brakes_and_turns_away(safety_filter, heading, action
         np.testing.assert_allclose(np.diff(headings), omega * 0.1, atol=1e-12)
 
 
+@pytest.mark.parametrize("allocation", ["step", "horizon"])
+def test_risk_allocation_bounds_each_step_or_the_whole_plan(allocation):
+    """Driving past an uncertain obstacle at the edge of the safe set: every zero-slack plan
+    keeps each step's exact P <= eps ("step") or the sum over the N steps <= eps ("horizon",
+    each step <= eps / N), and "horizon" keeps the robot farther away."""
+    eps = 0.1
+    safety_filter = SafetyFilter(unicycle(), epsilon=eps, margin=0.0,
+                                 risk_allocation=allocation)
+    assert safety_filter.step_epsilon == pytest.approx(eps if allocation == "step" else eps / N)
+    obstacle = _static("obstacle_0", [1.5, 0.25], variance=0.01)
+    belief, worst_step, worst_sum, closest = _belief(variance=0.004), 0.0, 0.0, np.inf
+    for _ in range(40):
+        u, info = safety_filter.certify_action(belief, np.array([0.5, 0.0]), [obstacle])
+        if info.status == "ok" and not info.turned_away:
+            p = collision_probability(
+                info.plan_means[1:], info.plan_covs[1:], obstacle.means[1:],
+                obstacle.covs[1:], 0.2, 0.2, method="exact",
+            )
+            worst_step, worst_sum = max(worst_step, p.max()), max(worst_sum, p.sum())
+        belief = Belief(info.plan_states[1], belief.cov)
+        closest = min(closest, np.linalg.norm(belief.mean[:2] - [1.5, 0.25]))
+    assert worst_step <= safety_filter.step_epsilon + 1e-3
+    if allocation == "horizon":
+        assert worst_sum <= eps + 1e-3 and closest > 0.62
+    else:
+        assert worst_step > 0.5 * eps and worst_sum > eps  # the per-step bound is active
+    print(f"\n{allocation}: max step P {worst_step:.4f}, max plan sum {worst_sum:.4f}, "
+          f"closest {closest:.3f} m")
+
+
+def test_unknown_risk_allocation_is_rejected():
+    with pytest.raises(ValueError, match="step, horizon"):
+        SafetyFilter(unicycle(), risk_allocation="episode")
+
+
 def test_infeasible_quadrotor_levels_out_and_stops():
     # tilted 30 deg about x, flying at 1 m/s along y, a neighbour on top of it: no plan is
     # safe; the fallback decelerates and levels out (hover would keep tilt and velocity)

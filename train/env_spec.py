@@ -28,6 +28,8 @@ class EnvSpec:
         method: the filter's constraint method (``safety_filter.constraints``).
         margin: the filter's soft robustness margin (m); ``None`` = the filter's default
             (``safety_filter.filter.SafetyFilter``, 0.2 m).
+        risk_allocation: what ``epsilon`` bounds, ``"step"`` or ``"horizon"``
+            (``safety_filter.filter.RISK_ALLOCATIONS``).
     """
 
     model: str = "unicycle"
@@ -38,6 +40,7 @@ class EnvSpec:
     epsilon: float = 0.1
     method: str = "pcc_bound"
     margin: float | None = None
+    risk_allocation: str = "step"
 
     def make(self) -> ParallelEnv:
         """A fresh env (raises ``ValueError`` naming the field on a bad configuration)."""
@@ -49,7 +52,8 @@ class EnvSpec:
             from safety_filter.wrappers import SafetyFilterWrapper
 
             options = {} if self.margin is None else {"margin": self.margin}
-            env = SafetyFilterWrapper(env, epsilon=self.epsilon, method=self.method, **options)
+            env = SafetyFilterWrapper(env, epsilon=self.epsilon, method=self.method,
+                                      risk_allocation=self.risk_allocation, **options)
         return env
 
     def replace(self, **changes: Any) -> EnvSpec:

@@ -82,7 +82,8 @@ def make_policy(name_or_path: str | Path, spec: EnvSpec) -> Policy:
         from agents.mpc_only import MPCOnly
 
         options = {} if spec.margin is None else {"margin": spec.margin}
-        return MPCOnly(epsilon=spec.epsilon, method=spec.method, **options)
+        return MPCOnly(epsilon=spec.epsilon, method=spec.method,
+                       risk_allocation=spec.risk_allocation, **options)
     from agents.ppo import PPOPolicy
 
     return PPOPolicy(name_or_path)
@@ -189,6 +190,7 @@ def _describe(policy: str | Path, spec: EnvSpec, episodes: int, seed: int) -> di
     return {"policy": str(policy), "filter": spec.filter,
             "epsilon": spec.epsilon if spec.filter else None,
             "method": spec.method if spec.filter else None,
-            "margin": spec.margin if spec.filter else None, "seed": seed,
+            "margin": spec.margin if spec.filter else None,
+            "risk_allocation": spec.risk_allocation if spec.filter else None, "seed": seed,
             "env": {k: v for k, v in spec.to_dict().items()
-                    if k not in ("filter", "epsilon", "method", "margin")}}
+                    if k not in ("filter", "epsilon", "method", "margin", "risk_allocation")}}

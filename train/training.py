@@ -163,7 +163,9 @@ def _imitate(model: Any, spec: EnvSpec, config: TrainConfig, seed: int,
     margin = {} if spec.margin is None else {"margin": spec.margin}
     try:
         data, record = imitation.imitate(
-            model.policy, env, MPCOnly(epsilon=spec.epsilon, method=spec.method, **margin),
+            model.policy, env,
+            MPCOnly(epsilon=spec.epsilon, method=spec.method,
+                    risk_allocation=spec.risk_allocation, **margin),
             config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
             config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma,
             seed)

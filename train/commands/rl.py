@@ -80,6 +80,9 @@ def _add_env_arguments(parser: argparse.ArgumentParser, defaults: bool,
                         help="filter constraint method (default pcc_bound)")
     parser.add_argument("--margin", type=float, default=None,
                         help="filter soft robustness margin in m (default: the filter's, 0.2)")
+    parser.add_argument("--risk-allocation", choices=("step", "horizon"), default=None,
+                        help="what --epsilon bounds: one planned step (default) or any step of "
+                        "the plan (eps / N per step)")
 
 
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,7 +94,8 @@ def _env_spec(args: argparse.Namespace, base: Any) -> Any:
     """``base`` (an EnvSpec) with every env option given on the command line."""
     changes = {"model": args.model, "n_agents": args.agents, "scenario": args.scenario,
                "filter": getattr(args, "filter", None), "epsilon": args.epsilon,
-               "method": args.method, "margin": args.margin}
+               "method": args.method, "margin": args.margin,
+               "risk_allocation": args.risk_allocation}
     return base.replace(**{k: v for k, v in changes.items() if v is not None})
 
 
