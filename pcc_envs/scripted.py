@@ -19,12 +19,11 @@ bounds.
   Why: the loop acts on the EKF mean, whose velocity is not measured; with the default noise
   its error is about 0.08 m/s per axis, so the plain loop's ``1.8 v`` term injects
   ~0.14 m/s^2 of slowly varying acceleration noise, more than the ``1.0 e`` restoring force at
-  the 0.1 m goal tolerance (0.1 m/s^2). A lone quadrotor holding its goal with the plain loop
-  was within 0.1 m of it (true position) on 14 % of the steps (rms error 0.21 m; 6 seeds,
-  1200 steps), and in one 6-quadrotor swap a robot hovered 0.1-0.35 m from its goal for 340
-  steps without touching the tolerance; with the near-goal gains and the faster attitude loop
-  (10 s^-1 instead of 5), 39 % of the steps (rms 0.135 m). Higher position gains were unstable
-  with the attitude loop.
+  the 0.1 m goal tolerance (0.1 m/s^2): in one 6-quadrotor swap of the plain loop a robot
+  hovered 0.1-0.35 m from its goal until the time-out (``pcc swap --model quadrotor --agents 6
+  --runs 20`` at commit ``c0cdc7e``: 95 % success; with these gains and the faster attitude
+  loop, 10 s^-1 instead of 5: 100 %). Higher position gains were unstable with the attitude
+  loop.
 
 :func:`level_out_inputs` (quadrotor): the same attitude and thrust law with the position term
 switched off, ``a = -1.8 v``: it levels the body, cancels the velocity and holds altitude (a
@@ -69,6 +68,21 @@ def level_out_inputs(model: RobotModel, means: np.ndarray) -> np.ndarray:
     if model.name == "unicycle":
         return np.tile(model.fallback_input, (len(means), 1))
     return _thrust_and_rates(model, means, -_KD * means[:, 7:10])
+
+
+def level_out_rollout(
+    model: RobotModel, x0: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """States ``(horizon + 1, nx)`` and inputs ``(horizon, nu)`` of :func:`level_out_inputs`
+    applied in closed loop from ``x0`` (the law depends on the state, so it is re-evaluated
+    every step)."""
+    states = np.empty((horizon + 1, model.state_dim))
+    inputs = np.empty((horizon, model.input_dim))
+    states[0] = x0
+    for k in range(horizon):
+        inputs[k] = level_out_inputs(model, states[k : k + 1])[0]
+        states[k + 1] = model.step(states[k], inputs[k])
+    return states, inputs
 
 
 def _thrust_and_rates(model: RobotModel, means: np.ndarray, accel: np.ndarray) -> np.ndarray:

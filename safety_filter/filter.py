@@ -46,7 +46,7 @@ import numpy as np
 
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
-from pcc_envs.scripted import level_out_inputs
+from pcc_envs.scripted import level_out_rollout
 from safety_filter.constraints import CONSTRAINT_METHODS, constraint_coefficients
 from safety_filter.mpc import (
     SOLVERS,
@@ -455,11 +455,8 @@ class SafetyFilter:
             states = self._rollout(mean, inputs)
             if collision.values(states[1:, :d]).min() + self.margin >= 0.0:
                 return states, inputs, "shifted_plan"
-        states, inputs = [mean], []
-        for _ in range(self.horizon):  # closed loop: the level-out law depends on the state
-            inputs.append(level_out_inputs(self.model, states[-1][None])[0])
-            states.append(self.model.step(states[-1], inputs[-1]))
-        return np.array(states), np.array(inputs), FALLBACK_ACTIONS[self.model.name]
+        states, inputs = level_out_rollout(self.model, mean, self.horizon)
+        return states, inputs, FALLBACK_ACTIONS[self.model.name]
 
     def _turn_away(
         self,

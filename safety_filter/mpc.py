@@ -42,19 +42,20 @@ Solvers (``solver=``):
 * ``"ipopt"`` -- the same nonlinear program solved to convergence by IPOPT (exact Hessian,
   warm-started, default options otherwise); the baseline of ``pcc bench mpc``.
 
-A warm start that tumbles (tilt rows violated by more than ``relinearise_above``, e.g. the
-filter's cold start, which holds the nominal body rates for the whole horizon) is replaced, as
-the linearisation point only, by the rollout of :func:`pcc_envs.scripted.level_out_inputs`
+A warm start that tumbles (tilt rows violated by more than ``relinearise_above``, e.g. a
+previous plan that holds a large body rate) is replaced, as the linearisation point only, by
+the closed-loop rollout :func:`pcc_envs.scripted.level_out_rollout`
 (``MPCSolution.relinearised``).
 
 Measured choice (``pcc bench mpc``; figures and method in ``docs/safety_filter.md``): RTI with
-HPIPM is the default. Median solve per robot per step: unicycle (N = 10, 3 neighbours) 0.32 ms,
-quadrotor (N = 20, 5 neighbours) 1.79 ms, against 4.1 ms and 49 ms for IPOPT on the same
-problems; PIQP is as fast on the unicycle and 1.6x slower on the quadrotor. HPIPM options that
-matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit), ``mode = speed``
-with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The RTI function is
-called through CasADi's zero-copy buffers. C code generation of the QP data would save another
-0.6 ms on the quadrotor but costs 20-50 s of gcc per problem size; it is not used.
+HPIPM is the default. Median solve per robot per step: unicycle (N = 10, 3 neighbours) 0.37 ms,
+quadrotor (N = 20, 5 neighbours, state limits) 2.84 ms, against 4.9 ms and 85 ms for IPOPT on
+the same problems; PIQP is as fast on the unicycle and 1.5x slower on the quadrotor. HPIPM
+options that matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit),
+``mode = speed`` with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The
+RTI function is called through CasADi's zero-copy buffers. C code generation of the QP data
+would save another 0.6 ms on the quadrotor but costs 20-50 s of gcc per problem size; it is not
+used.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ import casadi as ca
 import numpy as np
 
 from pcc_envs.models import RobotModel
-from pcc_envs.scripted import level_out_inputs
+from pcc_envs.scripted import level_out_rollout
 from safety_filter.constraints import casadi_constraint
 
 SOLVERS = ("hpipm", "piqp", "ipopt")
@@ -258,8 +259,8 @@ class ChanceConstrainedMPC:
         relinearise_above: models with ``state_limits`` only: when the warm start's states
             violate an attitude row (``state_limits.attitude_rows``, the quadrotor's tilt) by
             more than this (row units, about rad: default 0.5, i.e. a tilt near 70 deg for the
-            default 40 deg limit), the QP is linearised instead along the rollout of
-            :func:`pcc_envs.scripted.level_out_inputs` from ``x_init`` (level out and stop).
+            default 40 deg limit), the QP is linearised instead along
+            :func:`pcc_envs.scripted.level_out_rollout` from ``x_init`` (level out and stop).
             A linearisation along a tumbling trajectory (e.g. a cold start that holds a
             nominal body rate for the whole horizon) gives plans that are meaningless for the
             nonlinear model. ``None`` switches this off. The collision rows stay valid for
@@ -354,7 +355,7 @@ class ChanceConstrainedMPC:
             attitude = list(self._limits.attitude_rows)
             limit = self.relinearise_above
             if limit is not None and attitude and violations[:, attitude].max() > limit:
-                guess_states, guess_inputs = self._level_out_rollout(x_init)
+                guess_states, guess_inputs = level_out_rollout(self.model, x_init, self.horizon)
                 violations = self._limits.violations(guess_states[1:])
                 relinearised = True
             violation = violations.max(axis=1)
@@ -395,16 +396,6 @@ class ChanceConstrainedMPC:
             ),
             relinearised=relinearised,
         )
-
-    def _level_out_rollout(self, x_init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States ``(N + 1, nx)`` and inputs ``(N, nu)`` of the level-out law from ``x_init``."""
-        states = np.empty((self.horizon + 1, self.model.state_dim))
-        inputs = np.empty((self.horizon, self.model.input_dim))
-        states[0] = x_init
-        for k in range(self.horizon):
-            inputs[k] = level_out_inputs(self.model, states[k : k + 1])[0]
-            states[k + 1] = self.model.step(states[k], inputs[k])
-        return states, inputs
 
 
 @dataclass(frozen=True)
