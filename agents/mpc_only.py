@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from safety_filter.config import FilterConfig, make_config
 from safety_filter.filter import SafetyFilter, SolveInfo
 
 
@@ -20,22 +21,13 @@ class MPCOnly:
     """Goal-tracking chance-constrained MPC policy (the :class:`agents.policy.Policy` protocol).
 
     Args:
-        epsilon, method, horizon, solver: as :class:`~safety_filter.filter.SafetyFilter`.
-        **filter_options: further :class:`~safety_filter.filter.SafetyFilter` keywords. The
-            robot radius and the process noise come from the env at the first ``act``.
+        config: the MPC's options (:class:`~safety_filter.config.FilterConfig`); keyword
+            ``filter_options`` override single fields. The robot radius and the process noise
+            come from the env at the first ``act``.
     """
 
-    def __init__(
-        self,
-        epsilon: float = 0.1,
-        method: str = "pcc_bound",
-        horizon: int | None = None,
-        solver: str = "hpipm",
-        **filter_options: Any,
-    ):
-        self.options = dict(
-            epsilon=epsilon, method=method, horizon=horizon, solver=solver, **filter_options
-        )
+    def __init__(self, config: FilterConfig | None = None, **filter_options: Any):
+        self.config = make_config(config, **filter_options)
         self.filters: dict[str, SafetyFilter] = {}
         self.last_infos: dict[str, SolveInfo] = {}
 
@@ -64,5 +56,5 @@ class MPCOnly:
 
     def _filter(self, agent: str, base: Any) -> SafetyFilter:
         if agent not in self.filters:
-            self.filters[agent] = SafetyFilter.for_env(base, **self.options)
+            self.filters[agent] = SafetyFilter.for_env(base, self.config)
         return self.filters[agent]

@@ -173,6 +173,10 @@ class RobotModel:
             ``(g, 0, 0, 0)``).
         state_limits: soft operating limits the MPC plans within (:class:`StateLimits`), or
             ``None`` (unicycle).
+        default_horizon: MPC planning steps when none is asked for (the paper's 1 s for the
+            unicycle, 2 s for the quadrotor).
+        stop_action: name of the model's last-resort fallback manoeuvre, as the safety filter
+            reports it (unicycle ``"brake"``, quadrotor ``"level_out"``: decelerate and level).
     """
 
     name: str
@@ -188,6 +192,8 @@ class RobotModel:
     fallback_input: np.ndarray
     _jacobians: ca.Function = field(repr=False)
     _transition: ca.Function = field(repr=False)
+    default_horizon: int = 10
+    stop_action: str = "brake"
     state_limits: StateLimits | None = None
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
 
@@ -293,6 +299,8 @@ def unicycle(
         measurement_indices=(0, 1, 2),
         angle_indices=(2,),
         fallback_input=np.zeros(2),
+        default_horizon=10,
+        stop_action="brake",
     )
 
 
@@ -382,6 +390,8 @@ def quadrotor(
         measurement_indices=(0, 1, 2, 3, 4, 5, 6),
         angle_indices=(),
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
+        default_horizon=20,
+        stop_action="level_out",
         state_limits=limits,
     )
 

@@ -47,9 +47,9 @@ import numpy as np
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
 from pcc_envs.scripted import level_out_rollout
-from safety_filter.constraints import CONSTRAINT_METHODS, constraint_coefficients
+from safety_filter.config import FilterConfig, make_config
+from safety_filter.constraints import constraint_coefficients
 from safety_filter.mpc import (
-    SOLVERS,
     ChanceConstrainedMPC,
     CollisionParameters,
     CostParameters,
@@ -58,11 +58,6 @@ from safety_filter.mpc import (
     goal_cost,
 )
 
-DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
-FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "level_out"}
-RISK_ALLOCATIONS = ("step", "horizon")
-"""What ``epsilon`` bounds: ``"step"`` -- one planned step (the paper's reading); ``"horizon"``
--- any of the ``N`` planned steps, by Boole's inequality: every step gets ``epsilon / N``."""
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see _turn_away)
@@ -125,66 +120,37 @@ class SafetyFilter:
 
     Args:
         model: the robot model (``pcc_envs.models``).
-        epsilon: maximum allowed probability, in ``(0, 1)``, that the robot and one neighbour
-            overlap at one planned step (``risk_allocation="step"``) or at any planned step
-            (``"horizon"``).
-        method: constraint method, one of ``safety_filter.constraints.CONSTRAINT_METHODS``.
-        horizon: planning steps ``N`` (default: unicycle 10, quadrotor 20, i.e. 1 s and 2 s at
-            ``dt = 0.1`` s).
-        solver: one of :data:`safety_filter.mpc.SOLVERS` (default ``"hpipm"``, RTI).
+        config: the filter options (:class:`~safety_filter.config.FilterConfig`, default: its
+            defaults); ``options`` (its field names as keywords) override single fields.
+            ``epsilon`` bounds the probability that the robot and one neighbour overlap at one
+            planned step (``risk_allocation="step"``) or at any planned step (``"horizon"``:
+            every step is planned at ``epsilon / N``, so ``P(overlap with that neighbour at
+            some step 1..N) <= sum_k P_k <= epsilon`` for the beliefs of the solve, a valid,
+            conservative union bound); the per-step bound in use is :attr:`step_epsilon`. The
+            ``margin`` (m) is planned softly beyond the chance constraint, so that robots do not
+            sit at its boundary, where per-step risk accumulates; only a violation of the
+            chance constraint itself counts as slack (``docs/safety_filter.md``).
         robot_radius: radius of the robot sphere (m).
         process_cov: per-step process-noise covariance ``(nx, nx)`` of the EKF prediction over
             the horizon (default: zero, i.e. the covariance is only transported).
         max_neighbours: neighbour slots of the MPC (default: the number seen at the first call;
             more neighbours later rebuild it once, cached).
-        margin: robustness margin (m, default 0.2): the MPC plans every collision row with
-            this extra clearance (softly, it gives way before the chance constraint does), so
-            that robots do not sit at the chance-constraint boundary for many steps, where the
-            per-step risk ``epsilon`` accumulates, and so that the next belief update, which
-            moves the mean by a few centimetres, rarely makes the problem infeasible. Only a
-            violation of the chance constraint itself (not of the margin) counts as slack.
-            ``docs/safety_filter.md`` has the measurements behind the default.
-        slack_tolerance: largest slack (m) still counted as zero.
-        risk_allocation: one of :data:`RISK_ALLOCATIONS`. ``"horizon"`` plans every step at
-            ``epsilon / N``, so that ``P(overlap with that neighbour at some step 1..N) <=
-            sum_k P_k <= epsilon`` for the beliefs of the solve (a valid, conservative union
-            bound; the steps' events are strongly correlated, so the true horizon risk is
-            usually far below ``epsilon``). The effective per-step bound is
-            :attr:`step_epsilon`.
     """
 
     def __init__(
         self,
         model: RobotModel,
-        epsilon: float = 0.1,
-        method: str = "pcc_bound",
-        horizon: int | None = None,
-        solver: str = "hpipm",
+        config: FilterConfig | None = None,
+        *,
         robot_radius: float = 0.2,
         process_cov: np.ndarray | None = None,
         max_neighbours: int | None = None,
-        margin: float = 0.2,
-        slack_tolerance: float = 1e-5,
-        risk_allocation: str = "step",
+        **options: Any,
     ):
-        if not (isinstance(epsilon, (int, float, np.floating)) and 0.0 < epsilon < 1.0):
-            raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
-        if method not in CONSTRAINT_METHODS:
-            raise ValueError(
-                f"unknown method {method!r}; valid methods: {', '.join(CONSTRAINT_METHODS)}"
-            )
-        if risk_allocation not in RISK_ALLOCATIONS:
-            raise ValueError(
-                f"unknown risk_allocation {risk_allocation!r}; valid: {', '.join(RISK_ALLOCATIONS)}"
-            )
-        if solver not in SOLVERS:
-            raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
-        if not robot_radius > 0:
-            raise ValueError(f"robot_radius must be > 0 m, got {robot_radius}")
-        if not (margin >= 0 and slack_tolerance >= 0):
-            raise ValueError(
-                f"margin and slack_tolerance must be >= 0 m, got {margin}, {slack_tolerance}"
-            )
+        config = make_config(config, **options)
+        if not (isinstance(robot_radius, (int, float)) and np.isfinite(robot_radius)
+                and robot_radius > 0):
+            raise ValueError(f"robot_radius must be a finite number > 0 m, got {robot_radius!r}")
         nx = model.state_dim
         if process_cov is None:
             process_cov = np.zeros((nx, nx))
@@ -192,36 +158,52 @@ class SafetyFilter:
         if process_cov.shape != (nx, nx) or not np.all(np.isfinite(process_cov)):
             raise ValueError(f"process_cov must be a finite ({nx}, {nx}) matrix")
         self.model = model
-        self.epsilon = float(epsilon)
-        self.risk_allocation = risk_allocation
-        self.method = method
-        self.horizon = DEFAULT_HORIZONS[model.name] if horizon is None else int(horizon)
-        self.solver = solver
+        self.config = config
+        self.epsilon = config.epsilon
+        self.risk_allocation = config.risk_allocation
+        self.method = config.method
+        self.horizon = model.default_horizon if config.horizon is None else int(config.horizon)
+        self.solver = config.solver
         self.robot_radius = float(robot_radius)
         self.process_cov = process_cov
-        self.margin = float(margin)
-        self.slack_tolerance = float(slack_tolerance)
+        self.margin = config.margin
+        self.slack_tolerance = config.slack_tolerance
         self.step_epsilon = (
-            self.epsilon if risk_allocation == "step" else self.epsilon / self.horizon
+            self.epsilon if config.risk_allocation == "step" else self.epsilon / self.horizon
         )
         self._mpc: ChanceConstrainedMPC | None = None
         if max_neighbours is not None:
-            self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, solver)
+            self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, self.solver)
         self.last_problem: MPCProblem | None = None
         self.reset()
 
     @classmethod
-    def for_env(cls, env: Any, **options: Any) -> SafetyFilter:
+    def for_env(cls, env: Any, config: FilterConfig | None = None, **options: Any) -> SafetyFilter:
         """A filter for a robot of a ``pcc_envs`` env (or a wrapper of one).
 
         Takes ``model`` and ``robot_radius`` from ``env.unwrapped`` and the per-step process
         noise from its configuration (``config.process_cov()``, for the single-agent envs that
-        of ``parallel_env``) when it has one; ``options`` are the other constructor keywords.
+        of ``parallel_env``) when it has one; ``config`` and ``options`` as the constructor's.
         """
         base = env.unwrapped
-        config = getattr(getattr(base, "parallel_env", base), "config", None)
-        process_cov = config.process_cov() if config is not None else None
-        return cls(base.model, robot_radius=base.robot_radius, process_cov=process_cov, **options)
+        env_config = getattr(getattr(base, "parallel_env", base), "config", None)
+        process_cov = env_config.process_cov() if env_config is not None else None
+        return cls(base.model, config, robot_radius=base.robot_radius, process_cov=process_cov,
+                   **options)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The filter's episode state (previous plan and what else a step updates), for
+        :meth:`restore`; lets a wrapper make a multi-robot step all-or-nothing. The state
+        attributes are rebound, never mutated in place, so a shallow copy is a snapshot."""
+        return dict(vars(self))
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Return to the state of :meth:`snapshot` (the compiled MPC is kept)."""
+        mpc = self._mpc
+        vars(self).clear()
+        vars(self).update(snapshot)
+        if mpc is not None and (self._mpc is None or self._mpc.max_neighbours < mpc.max_neighbours):
+            self._mpc = mpc
 
     @property
     def mpc(self) -> ChanceConstrainedMPC | None:
@@ -456,7 +438,7 @@ class SafetyFilter:
             if collision.values(states[1:, :d]).min() + self.margin >= 0.0:
                 return states, inputs, "shifted_plan"
         states, inputs = level_out_rollout(self.model, mean, self.horizon)
-        return states, inputs, FALLBACK_ACTIONS[self.model.name]
+        return states, inputs, self.model.stop_action
 
     def _turn_away(
         self,

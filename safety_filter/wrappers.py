@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
+from safety_filter.config import FilterConfig
 from safety_filter.filter import SafetyFilter, SolveInfo
 from safety_filter.probability import collision_probability
 
@@ -104,35 +105,26 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
 
     Args:
         env: a ``pcc_envs`` ParallelEnv (or a wrapper of one).
-        epsilon, method, horizon, solver: as :class:`~safety_filter.filter.SafetyFilter`.
+        config: the filter options (:class:`~safety_filter.config.FilterConfig`); keyword
+            ``filter_options`` (its field names: ``epsilon``, ``method``, ``margin``, ...)
+            override single fields. The robot radius and the process noise come from the env.
         risk_method: probability method of the ``collision_probability`` readout.
-        **filter_options: further :class:`~safety_filter.filter.SafetyFilter` keywords
-            (``margin``, ``slack_tolerance``, ...). The robot radius and the process noise
-            come from the env.
     """
 
     def __init__(
         self,
         env: Any,
-        epsilon: float = 0.1,
-        method: str = "pcc_bound",
-        horizon: int | None = None,
-        solver: str = "hpipm",
+        config: FilterConfig | None = None,
+        *,
         risk_method: str = "exact",
         **filter_options: Any,
     ):
         super().__init__(env, risk_method)
         self.filters = {
-            agent: SafetyFilter.for_env(
-                env,
-                epsilon=epsilon,
-                method=method,
-                horizon=horizon,
-                solver=solver,
-                **filter_options,
-            )
+            agent: SafetyFilter.for_env(env, config, **filter_options)
             for agent in env.possible_agents
         }
+        self.config = self.filters[env.possible_agents[0]].config if self.filters else config
 
     def reset(
         self, seed: int | None = None, options: dict | None = None
@@ -173,18 +165,15 @@ class SafetyFilterGymWrapper(gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
-        epsilon: float = 0.1,
-        method: str = "pcc_bound",
-        horizon: int | None = None,
-        solver: str = "hpipm",
+        config: FilterConfig | None = None,
+        *,
         risk_method: str = "exact",
         **filter_options: Any,
     ):
         super().__init__(env)
         self.risk_method = risk_method
-        self.filter = SafetyFilter.for_env(
-            env, epsilon=epsilon, method=method, horizon=horizon, solver=solver, **filter_options
-        )
+        self.filter = SafetyFilter.for_env(env, config, **filter_options)
+        self.config = self.filter.config
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict]:
         self.filter.reset()

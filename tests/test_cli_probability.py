@@ -4,8 +4,8 @@ import json
 
 import pytest
 
+from pcc.cli import main
 from safety_filter.probability import METHODS
-from train.cli import main
 
 TABLE1_KEYS = {"method", "probability", "paper", "valid_upper_bound", "time_ms_mean",
                "time_ms_std"}
@@ -86,8 +86,12 @@ def test_bench_probability_json(capsys):
         assert row["abs_error"] <= 5 * row["monte_carlo_stderr"] + 1e-4
 
 
-def test_bad_arguments_exit_with_a_message():
-    with pytest.raises(SystemExit, match="--repeats must be a positive integer"):
-        main(["table1", "--repeats", "0"])
-    with pytest.raises(SystemExit, match="--obstacle-cov must be >= 0"):
-        main(["table1", "--obstacle-cov", "-1"])
+@pytest.mark.parametrize("argv, message", [
+    (["table1", "--repeats", "0"], "--repeats must be a positive integer"),
+    (["table1", "--obstacle-cov", "-1"], "--obstacle-cov must be >= 0"),
+    (["bench", "probability", "--pairs", "0"], "--pairs must be a positive integer"),
+])
+def test_bad_arguments_exit_2_with_a_one_line_message(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pcc: ") and message in err and err.count("\n") == 1

@@ -1,6 +1,8 @@
 """MPC constraint forms: on each boundary the method's own probability is eps, the valid
 methods keep the exact probability <= eps on and beyond it, CasADi expressions, bad input."""
 
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -298,15 +300,20 @@ def equivalence_cases(seed, n, dim):
     return d_ref, sym, cov_obstacle, radius
 
 
+REFERENCE = Path(__file__).parent / "data" / "constraint_reference.npz"
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("method", CONSTRAINT_METHODS)
 @pytest.mark.parametrize("eps", [1e-4, 0.1, 0.9, "per-pair"])
-def test_coefficients_equal_the_pre_speed_up_reference(dim, method, eps):
-    """The vectorised closed-form implementation gives the numbers of the implementation
-    before the speed-up (kept as ``reference_coefficients`` in the bench module)."""
-    from train.commands.constraints_bench import filter_like_inputs, reference_coefficients
+def test_coefficients_equal_the_recorded_reference(dim, method, eps):
+    """The coefficients equal those of the implementation before the closed-form speed-up
+    (every tenth pair recorded in tests/data/constraint_reference.npz, at commit 51f0f2a)."""
+    from benchmarks.constraints_bench import filter_like_inputs
 
+    reference = np.load(REFERENCE)
     d_ref, cov_robot, cov_obstacle, radius = equivalence_cases(60 + dim, 400, dim)
+    label = eps
     if eps == "per-pair":
         eps = np.random.default_rng(dim).uniform(0.01, 0.3, size=len(radius))
     cases = [(d_ref, cov_robot, cov_obstacle, 0.5 * radius, 0.5 * radius, eps),
@@ -316,13 +323,13 @@ def test_coefficients_equal_the_pre_speed_up_reference(dim, method, eps):
     if not isinstance(eps, np.ndarray):
         shape = {2: (10, 15), 3: (20, 9)}[dim]
         cases.append(filter_like_inputs(*shape, dim, seed=dim)[:-1] + (eps,))
-    for args in cases:
+    for i, args in enumerate(cases):
         new = constraint_coefficients(method, *args)
-        old = reference_coefficients(method, *args)
         for name in ("quadratic", "linear", "offset"):
-            a, b = getattr(new, name), getattr(old, name)
-            assert a.shape == b.shape
-            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
+            a = getattr(new, name)
+            a = a.reshape((-1,) + a.shape[2:]) if i == 3 else a
+            b = reference[f"{dim}/{method}/{label}/{i}/{name}"]
+            np.testing.assert_allclose(a[::10], b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -347,11 +354,10 @@ def test_covariance_fast_accept_matches_the_check(dim):
 
 
 def test_constraints_bench_reports_every_shape():
-    from train.commands.constraints_bench import SHAPES, bench_result
+    from benchmarks.constraints_bench import SHAPES, bench_result
 
     result = bench_result(repeats=2, methods=["pcc_bound"])
     assert len(result["rows"]) == sum(len(shapes) for shapes in SHAPES.values())
     for row in result["rows"]:
         assert row["method"] == "pcc_bound" and row["pairs"] == row["horizon"] * row["neighbours"]
-        assert row["max_relative_difference"] <= 1e-10
-        assert row["speedup_median"] > 0
+        assert row["median_ms"] > 0 and row["ratio_median"] > 0

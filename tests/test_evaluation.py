@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from train.cli import main
+from experiments.evaluation import run_episodes
+from pcc.cli import main
 from train.env_spec import EnvSpec
-from train.evaluation import run_episodes
 
 METRIC_KEYS = {"goal_rate", "collision_rate", "agent_collision_rate", "collisions",
                "timeout_rate", "mean_episode_length", "intervention_rate",

@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
+from experiments.report import ReportPlan, build_report
+from experiments.runner import Episode, belief_collision_probability
+from pcc.cli import main
 from pcc_envs.history import EpisodeHistory
 from safety_filter.probability import collision_probability
-from train.cli import main
-from train.experiments.report import ReportPlan, build_report
-from train.experiments.runner import Episode, belief_collision_probability
 
 SWAP_KEYS = {"success_rate", "collisions", "min_separation", "mpc_ms_mean", "mpc_ms_p95",
              "mpc_ms_per_robot", "path_length_mean", "duration_mean", "per_run", "spec",

@@ -11,8 +11,8 @@ from stable_baselines3.common.logger import configure
 
 from agents.goal_seeking import GoalSeeking
 from agents.mpc_only import MPCOnly
+from pcc.cli import main
 from train import imitation
-from train.cli import main
 from train.config import load_config
 from train.env_spec import EnvSpec
 from train.masked_ppo import MaskedPPO

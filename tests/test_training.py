@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train.cli import main
+from pcc.cli import main
 from train.config import default_values, load_config
 from train.env_spec import EnvSpec
 from train.training import TrainOptions, find_checkpoint, train

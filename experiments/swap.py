@@ -2,8 +2,8 @@
 
 Every robot runs the safety filter over a goal-seeking nominal (or, ``mode="mpc-only"``, the
 paper's goal-tracking MPC) and treats every other robot as a moving obstacle through the plans
-they communicate. Metrics are those of :mod:`train.experiments.runner`; the summary gains
-``paper`` (:data:`train.experiments.paper.SWAP`, ``None`` beyond the paper's sizes).
+they communicate. Metrics are those of :mod:`experiments.runner`; the summary gains
+``paper`` (:data:`experiments.paper.SWAP`, ``None`` beyond the paper's sizes).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from experiments import paper
+from experiments.runner import ExperimentResult, ExperimentSpec, run
+from experiments.tables import cell, markdown_table, percent, versus
 from pcc_envs.rendering import draw_episode
-from train.experiments import paper
-from train.experiments.runner import ExperimentResult, ExperimentSpec, run
-from train.experiments.tables import cell, markdown_table, percent, versus
 
 
 def run_swap(spec: ExperimentSpec, runs: int, seed: int = 0,

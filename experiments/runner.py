@@ -45,8 +45,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from experiments import RISK_SAMPLES
 from pcc_envs.history import EpisodeHistory
-from train.experiments import RISK_SAMPLES
 
 MODES = ("filter", "mpc-only", "nominal")
 _FAR_SIGMAS = 6.0  # pairs farther than this many std devs outside contact get probability 0

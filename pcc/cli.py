@@ -1,8 +1,9 @@
 """The ``pcc`` command line.
 
-Each module in :mod:`train.commands` contributes sub-commands through a function
-``register(subparsers, bench_subparsers)``; this file only discovers and dispatches them, so
-commands of different issues live in their own modules.
+Each module in :mod:`pcc.commands` (commands) and :mod:`benchmarks` (``pcc bench`` targets)
+contributes sub-commands through a function ``register(subparsers, bench_subparsers)``; this file
+only discovers and dispatches them. A ``ValueError`` raised by a command (bad input found by the
+library) is printed as ``pcc: <message>`` with exit status 2, as argparse does for bad syntax.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ import importlib
 import pkgutil
 import sys
 
-from train import commands
+import benchmarks
+from pcc import commands
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,15 +26,20 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     bench = subparsers.add_parser("bench", help="speed benchmarks (medians/p95, ratios)")
     bench_subparsers = bench.add_subparsers(dest="bench_command", required=True, metavar="TARGET")
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(subparsers, bench_subparsers)
+    for package in (commands, benchmarks):
+        for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
+            module = importlib.import_module(f"{package.__name__}.{info.name}")
+            module.register(subparsers, bench_subparsers)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    result = args.func(args)
+    try:
+        result = args.func(args)
+    except ValueError as error:
+        print(f"pcc: {error}", file=sys.stderr)
+        return 2
     return int(result or 0)
 
 

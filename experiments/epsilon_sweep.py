@@ -3,7 +3,7 @@
 The paper reports success below 100% above eps = 0.2 (mobile robots) and blames eps. The sweep
 runs the same seeded swaps for ``thomas2021`` and ``pcc_bound`` at every eps and measures, per
 run, each pair's peak over time of the collision probability under the robots' beliefs (Monte
-Carlo, :func:`train.experiments.runner.belief_collision_probability`). A constraint that does
+Carlo, :func:`experiments.runner.belief_collision_probability`). A constraint that does
 what it says keeps that peak at or below eps; ``thomas2021``'s exceeds it by a factor, at every
 eps, so failures come from its constraint, not from eps.
 """
@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from train.experiments import paper
-from train.experiments.runner import ExperimentSpec, run_grid
-from train.experiments.tables import cell, markdown_table, percent
+from experiments import paper
+from experiments.runner import ExperimentSpec, run_grid
+from experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
 METHODS = ("thomas2021", "pcc_bound")
@@ -42,7 +42,7 @@ def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
     (the mean peak divided by eps), the same peaks over *certified* steps only
     (``certified_peak_collision_probability_mean``, ``certified_step_collision_probability_max``:
     steps where neither robot of the pair had fallen back, so the constraint was in force;
-    :meth:`train.experiments.runner.Episode.certified`) and ``mpc_ms_mean``.
+    :meth:`experiments.runner.Episode.certified`) and ``mpc_ms_mean``.
     """
     if not base.risk_samples:
         raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")

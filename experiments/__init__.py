@@ -1,8 +1,8 @@
 """The paper's experiments, rerunnable: swaps (Fig. 2/3), Table 2, the epsilon sweep, the report.
 
-Every experiment runs seeded episodes through one loop, :func:`train.experiments.runner.run`,
+Every experiment runs seeded episodes through one loop, :func:`experiments.runner.run`,
 and returns JSON-serialisable dictionaries; the published numbers it is compared with live in
-:mod:`train.experiments.paper`. The CLI front-end is :mod:`train.commands.experiments`
+:mod:`experiments.paper`. The CLI front-end is :mod:`pcc.commands.experiments`
 (``pcc swap``, ``pcc table2``, ``pcc epsilon-sweep``, ``pcc report``).
 """
 

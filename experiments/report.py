@@ -3,7 +3,7 @@
 :func:`build_report` runs the swaps the paper shows (unicycles 2 and 4, quadrotors 4 and 6, with
 ``pcc_bound`` at eps = 0.1) plus the 4-unicycle swap unfiltered and with a small 0.03 m margin,
 the swaps beyond the paper (unicycles 8 and 16, quadrotors 10), Table 2, the epsilon sweep and
-the constraint-boundary table (:mod:`train.experiments.boundary`), and writes
+the constraint-boundary table (:mod:`experiments.boundary`), and writes
 ``OUT/results.json`` (every number), ``OUT/figures/*.png`` and ``OUT/results.md``.
 :func:`render_report` rewrites the markdown and the JSON-derived figures from ``results.json``
 alone, so every measured number in the markdown comes from the run that wrote the JSON.
@@ -24,9 +24,9 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from train.experiments import RISK_SAMPLES, paper
-from train.experiments.boundary import boundary_rows
-from train.experiments.epsilon_sweep import (
+from experiments import RISK_SAMPLES, paper
+from experiments.boundary import boundary_rows
+from experiments.epsilon_sweep import (
     EPSILONS,
     SMALL_MARGIN,
     SWEEP,
@@ -34,10 +34,10 @@ from train.experiments.epsilon_sweep import (
     run_epsilon_sweep,
     sweep_table,
 )
-from train.experiments.runner import ExperimentSpec
-from train.experiments.swap import plot_scaling, plot_swap, robot_table, run_swap, swap_table
-from train.experiments.table2 import CROSSING, plot_table2, run_table2, table2_table
-from train.experiments.tables import cell, markdown_table, percent
+from experiments.runner import ExperimentSpec
+from experiments.swap import plot_scaling, plot_swap, robot_table, run_swap, swap_table
+from experiments.table2 import CROSSING, plot_table2, run_table2, table2_table
+from experiments.tables import cell, markdown_table, percent
 
 SWAPS = (("unicycle", 2), ("unicycle", 4), ("quadrotor", 4), ("quadrotor", 6))
 SCALE = (("unicycle", 8), ("unicycle", 16), ("quadrotor", 10))

@@ -132,8 +132,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from experiments.evaluation import BASELINES, evaluate, plot_comparison
     from train.env_spec import EnvSpec
-    from train.evaluation import BASELINES, evaluate, plot_comparison
 
     base = EnvSpec()
     if args.policy not in BASELINES:

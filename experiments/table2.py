@@ -3,7 +3,7 @@ obstacle of radius 0.2 m at (1.5, 0), at measurement noise Sigma, 4 Sigma and 16
 
 Per (method, noise scale), averaged over the runs: ``d`` the least true centre distance between
 robot and obstacle (m), ``l`` the robot's path length (m), ``T`` its duration (s), beside the
-paper's values (:data:`train.experiments.paper.TABLE2`; the paper's "our method" is
+paper's values (:data:`experiments.paper.TABLE2`; the paper's "our method" is
 ``thomas2021``). Rows also give ground-truth ``collisions`` and ``collision_rate`` (runs with a
 collision / runs) and the largest per-step collision probability under the beliefs
 (``step_collision_probability_max``, Monte Carlo; ``certified_...`` over the steps without a
@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from train.experiments import paper
-from train.experiments.runner import ExperimentSpec, run_grid
-from train.experiments.tables import cell, markdown_table, percent, versus
+from experiments import paper
+from experiments.runner import ExperimentSpec, run_grid
+from experiments.tables import cell, markdown_table, percent, versus
 
 METHODS = ("bounding_volume", "thomas2021", "pcc_bound")
 CROSSING = ExperimentSpec(scenario="crossing", n_agents=1, keep_right=1.0)

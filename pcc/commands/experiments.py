@@ -1,5 +1,5 @@
 """``pcc swap``, ``pcc table2``, ``pcc epsilon-sweep`` and ``pcc report``: the paper's
-experiments with its numbers beside ours (:mod:`train.experiments`).
+experiments with its numbers beside ours (:mod:`experiments`).
 
 Every command takes ``--seed`` (run ``i`` uses ``seed + i``), ``--json`` (the result on stdout),
 ``--plot FILE`` (the figure) and shows tqdm progress on stderr (``--no-progress`` hides it).
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from train.experiments import RISK_SAMPLES
+from experiments import RISK_SAMPLES
 
 _MODELS = ("unicycle", "quadrotor")
 _MODES = ("filter", "mpc-only", "nominal")
@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction,
         "robot treats the others as moving obstacles through their communicated plans. Prints "
         "success, collisions, minimum true separation, path length, duration and MPC solve "
         "times beside the paper's numbers. Unset options take the experiment's defaults "
-        "(train.experiments.runner.ExperimentSpec), printed with the result.")
+        "(experiments.runner.ExperimentSpec), printed with the result.")
     swap.add_argument("--runs", type=int, default=10, help="seeded runs (default 10, as the "
                       "paper)")
     _add_spec_arguments(swap, agents=True)
@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction,
         "table2", help="the paper's Table 2: crossing an uncertain obstacle at 1/4/16 Sigma",
         description="One robot from (0, 0) to (3, 0) past an obstacle at (1.5, 0): minimum "
         "distance d, path length l and duration T per method and measurement noise, beside "
-        "the paper's numbers. Unset options take train.experiments.table2.CROSSING.")
+        "the paper's numbers. Unset options take experiments.table2.CROSSING.")
     table2.add_argument("--runs", type=int, default=10, help="runs per cell (default 10)")
     table2.add_argument("--methods", nargs="+", default=None,
                         help="constraint methods (default bounding_volume thomas2021 pcc_bound)")
@@ -54,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction,
         "epsilon-sweep", help="success and empirical per-step collision probability vs eps",
         description="Seeded swaps at eps from 0.01 to 0.3 for thomas2021 and pcc_bound: "
         "success rate and the per-step collision probability under the robots' beliefs "
-        "(Monte Carlo) against eps. Unset options take train.experiments.epsilon_sweep.SWEEP "
+        "(Monte Carlo) against eps. Unset options take experiments.epsilon_sweep.SWEEP "
         "(4 unicycles, a small 0.03 m filter margin).")
     sweep.add_argument("--runs", type=int, default=5, help="runs per point (default 5)")
     sweep.add_argument("--epsilons", nargs="+", type=float, default=None,
@@ -94,7 +94,7 @@ def register(subparsers: argparse._SubParsersAction,
 
 def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
                         epsilon: bool = True, method: bool = True) -> None:
-    """The :class:`~train.experiments.runner.ExperimentSpec` fields; unset = the base spec's."""
+    """The :class:`~experiments.runner.ExperimentSpec` fields; unset = the base spec's."""
     parser.add_argument("--model", choices=_MODELS, help="robot model (default unicycle)")
     if agents:
         parser.add_argument("--agents", type=int, help="robots (default 4)")
@@ -163,8 +163,8 @@ def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any
 
 
 def _swap(args: argparse.Namespace) -> int:
-    from train.experiments.runner import ExperimentSpec
-    from train.experiments.swap import plot_swap, robot_table, run_swap, swap_table
+    from experiments.runner import ExperimentSpec
+    from experiments.swap import plot_swap, robot_table, run_swap, swap_table
 
     result = run_swap(_spec(args, ExperimentSpec()), args.runs, args.seed, not args.no_progress)
     summary = result.summary
@@ -174,8 +174,8 @@ def _swap(args: argparse.Namespace) -> int:
 
 
 def _table2(args: argparse.Namespace) -> int:
-    from train.experiments import paper
-    from train.experiments.table2 import CROSSING, METHODS, plot_table2, run_table2, table2_table
+    from experiments import paper
+    from experiments.table2 import CROSSING, METHODS, plot_table2, run_table2, table2_table
 
     result = run_table2(_spec(args, CROSSING), args.runs, args.seed,
                         tuple(args.methods or METHODS),
@@ -186,7 +186,7 @@ def _table2(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from train.experiments.epsilon_sweep import (
+    from experiments.epsilon_sweep import (
         EPSILONS,
         METHODS,
         SWEEP,
@@ -207,7 +207,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from train.experiments.report import ReportPlan, build_report, render_report
+    from experiments.report import ReportPlan, build_report, render_report
 
     if args.render_only:
         path = render_report(args.out)
