@@ -15,16 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from pcc_envs.kinematics import wrap_angle
 from pcc_envs.models import RobotModel
+
+__all__ = ["ExtendedKalmanFilter", "check_covariance", "wrap_angle"]
 
 
 def _symmetrise(cov: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + np.swapaxes(cov, -1, -2))
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles (rad) to ``(-pi, pi]``."""
-    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
 
 
 class ExtendedKalmanFilter:
@@ -47,7 +45,6 @@ class ExtendedKalmanFilter:
         self._measured = np.array(model.measurement_indices)
         self._eye = np.eye(model.state_dim)
         self._angle_rows = [model.measurement_indices.index(i) for i in model.angle_indices]
-        self._angles = list(model.angle_indices)
 
     def predict(
         self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray
@@ -91,11 +88,7 @@ class ExtendedKalmanFilter:
 
     def normalise(self, mean: np.ndarray) -> np.ndarray:
         """Wrap angle components and renormalise quaternions of means ``(n, nx)`` in place."""
-        if self._angles:
-            mean[:, self._angles] = wrap_angle(mean[:, self._angles])
-        if self.model.name == "quadrotor":
-            mean[:, 3:7] /= np.linalg.norm(mean[:, 3:7], axis=1, keepdims=True)
-        return mean
+        return self.model.kinematics.normalise(mean)
 
 
 def check_covariance(cov: np.ndarray, dim: int, name: str, definite: bool = False) -> np.ndarray:

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-GRAVITY = 9.8066  # m/s^2, the value used by RPG-MPC and the paper
+from pcc_envs.kinematics import GRAVITY, Kinematics, PlanarKinematics, RigidBodyKinematics
 
 MODEL_NAMES = ("unicycle", "quadrotor")
 
@@ -173,6 +173,8 @@ class RobotModel:
             ``(g, 0, 0, 0)``).
         state_limits: soft operating limits the MPC plans within (:class:`StateLimits`), or
             ``None`` (unicycle).
+        kinematics: the model-specific geometry and scripted control laws
+            (:class:`pcc_envs.kinematics.Kinematics`).
         default_horizon: MPC planning steps when none is asked for (the paper's 1 s for the
             unicycle, 2 s for the quadrotor).
         stop_action: name of the model's last-resort fallback manoeuvre, as the safety filter
@@ -192,6 +194,7 @@ class RobotModel:
     fallback_input: np.ndarray
     _jacobians: ca.Function = field(repr=False)
     _transition: ca.Function = field(repr=False)
+    kinematics: Kinematics = field(default_factory=PlanarKinematics, repr=False)
     default_horizon: int = 10
     stop_action: str = "brake"
     state_limits: StateLimits | None = None
@@ -234,6 +237,15 @@ class RobotModel:
         if key not in self._evaluators:
             self._evaluators[key] = _BatchEvaluator(function, n)
         return self._evaluators[key]
+
+    def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """States ``(len(inputs) + 1, nx)`` of applying ``inputs (k, nu)`` open loop from
+        ``x0 (nx,)``."""
+        states = np.empty((len(inputs) + 1, self.state_dim))
+        states[0] = x0
+        for k, u in enumerate(inputs):
+            states[k + 1] = self.step(states[k], u)
+        return states
 
     def position(self, x: np.ndarray) -> np.ndarray:
         """Positions ``x[..., :position_dim]`` in metres (world frame)."""
@@ -299,6 +311,7 @@ def unicycle(
         measurement_indices=(0, 1, 2),
         angle_indices=(2,),
         fallback_input=np.zeros(2),
+        kinematics=PlanarKinematics(),
         default_horizon=10,
         stop_action="brake",
     )
@@ -390,6 +403,7 @@ def quadrotor(
         measurement_indices=(0, 1, 2, 3, 4, 5, 6),
         angle_indices=(),
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
+        kinematics=RigidBodyKinematics(),
         default_horizon=20,
         stop_action="level_out",
         state_limits=limits,

@@ -27,7 +27,6 @@ from pettingzoo import ParallelEnv
 
 from pcc_envs.config import EnvConfig
 from pcc_envs.ekf import ExtendedKalmanFilter
-from pcc_envs.frames import velocities
 from pcc_envs.history import EpisodeHistory
 from pcc_envs.models import RobotModel, make_model
 from pcc_envs.observations import ObservationBuilder, observation_size
@@ -36,7 +35,6 @@ from pcc_envs.predictions import (
     Neighbour,
     Plan,
     constant_velocity,
-    position_velocity_map,
     shifted_plan,
 )
 from pcc_envs.scenarios import Scenario, make_scenario, sample_obstacle_truth
@@ -399,17 +397,17 @@ class MultiRobotEnv(ParallelEnv):
         d = self.model.position_dim
         means = self._mean[rows]
         moving = self._active[rows]
-        jac = position_velocity_map(self.config.model, means, self._speeds[rows], moving)
+        jac = self.model.kinematics.position_velocity_map(means, self._speeds[rows], moving)
         jac_t = np.swapaxes(jac, 1, 2)
         joint_cov = jac @ self._cov[rows] @ jac_t
         joint_process = jac @ self._process_cov @ jac_t
         joint_process[~moving] = 0.0
-        vel = velocities(self.config.model, means, self._speeds[rows]) * moving[:, None]
+        vel = self.model.kinematics.velocities(means, self._speeds[rows]) * moving[:, None]
         return constant_velocity(means[:, :d], vel, joint_cov, joint_process, self.dt, horizon)
 
     def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
         obs = self._observe(
-            self._mean, self._cov, velocities(self.config.model, self._mean, self._speeds)
+            self._mean, self._cov, self.model.kinematics.velocities(self._mean, self._speeds)
         )
         return {a: obs[self._index[a]] for a in agents}
 

@@ -20,18 +20,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from pcc_envs.frames import world_to_body
+from pcc_envs.kinematics import kinematics
 
-_OWN_STATE = {"unicycle": 4, "quadrotor": 10}
-_DIMS = {"unicycle": (2, 3), "quadrotor": (3, 10)}
 SLOT_EXTRA = 4  # position std, combined radius, is_robot, mask
 
 
 def observation_layout(model: str, k_nearest: int) -> dict[str, slice]:
     """Slices of the observation vector by block name (see the module docstring)."""
-    d, nx = _DIMS[model]
+    geometry = kinematics(model)
+    d, nx = geometry.position_dim, geometry.state_dim
     sizes = {
-        "own_state": _OWN_STATE[model],
+        "own_state": geometry.pose_size,
         "own_std": nx,
         "own_corr": d * (d - 1) // 2,
         "goal": d,
@@ -71,8 +70,8 @@ class ObservationBuilder:
         k_nearest: int,
     ):
         n, m = len(goals), len(obstacle_means)
-        self._model = model
-        self._d, _ = _DIMS[model]
+        self._kinematics = kinematics(model)
+        self._d = self._kinematics.position_dim
         self._layout = observation_layout(model, k_nearest)
         self._goals = goals
         self._k = k_nearest
@@ -93,12 +92,7 @@ class ObservationBuilder:
         d, layout, n = self._d, self._layout, len(means)
         out = np.zeros((n, layout["neighbours"].stop), dtype=np.float32)
         positions = means[:, :d]
-        if self._model == "unicycle":
-            out[:, 0:2] = positions
-            out[:, 2] = np.cos(means[:, 2])
-            out[:, 3] = np.sin(means[:, 2])
-        else:
-            out[:, layout["own_state"]] = means
+        out[:, layout["own_state"]] = self._kinematics.pose_features(means)
         std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
         out[:, layout["own_std"]] = std
         rows, cols = self._corr_index
@@ -110,7 +104,7 @@ class ObservationBuilder:
         if self._count:
             nearest, world = self._nearest(positions, velocities)
             vectors.append(world)
-        body = world_to_body(self._model, means, np.concatenate(vectors, axis=1))
+        body = self._kinematics.world_to_body(means, np.concatenate(vectors, axis=1))
         out[:, layout["goal"]] = body[:, 0]
         if self._count:
             robot_std = np.sqrt(np.trace(covs[:, :d, :d], axis1=1, axis2=2) / d)

@@ -48,26 +48,6 @@ class Plan(NamedTuple):
     covs: np.ndarray
 
 
-def position_velocity_map(
-    model: str, means: np.ndarray, speeds: np.ndarray, moving: np.ndarray
-) -> np.ndarray:
-    """Linear map ``J (n, 2d, nx)`` from a state perturbation to the ``(p, v)`` perturbation.
-
-    Rows of robots that are not ``moving`` map to zero velocity.
-    """
-    n, nx = means.shape
-    d = 2 if model == "unicycle" else 3
-    jac = np.zeros((n, 2 * d, nx))
-    jac[:, np.arange(d), np.arange(d)] = 1.0
-    if model == "unicycle":
-        jac[:, 2, 2] = -speeds * np.sin(means[:, 2])
-        jac[:, 3, 2] = speeds * np.cos(means[:, 2])
-    else:
-        jac[:, np.arange(d, 2 * d), np.arange(7, 10)] = 1.0
-    jac[~moving, d:] = 0.0
-    return jac
-
-
 def constant_velocity(
     positions: np.ndarray,
     velocities: np.ndarray,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pcc_envs.config import START_CLEARANCE, EnvConfig
+from pcc_envs.kinematics import kinematics
 
 _LAYERS = (1.0, 2.0)  # m, quadrotor swap altitudes
 _MAX_TRIES = 2000
@@ -51,7 +52,8 @@ class Scenario:
 
 def make_scenario(config: EnvConfig, rng: np.random.Generator) -> Scenario:
     """The scenario named by ``config.scenario`` (``rng`` is used by ``random`` only)."""
-    d = 3 if config.model == "quadrotor" else 2
+    geometry = kinematics(config.model)
+    d = geometry.position_dim
     if config.scenario == "swap":
         starts, goals, obstacles = *_swap(config, d), np.zeros((0, d))
     elif config.scenario == "crossing":
@@ -60,7 +62,7 @@ def make_scenario(config: EnvConfig, rng: np.random.Generator) -> Scenario:
         starts, goals, obstacles = _random(config, d, rng)
     m = len(obstacles)
     return Scenario(
-        starts=initial_states(config.model, starts, goals),
+        starts=geometry.initial_states(starts, goals),
         goals=goals,
         obstacle_means=obstacles,
         obstacle_covs=np.broadcast_to(config.obstacle_variance * np.eye(d), (m, d, d)).copy(),
@@ -73,17 +75,6 @@ def swap_radius(config: EnvConfig) -> float:
     if config.swap_radius is None:
         return float(max(2.0, config.swap_spacing()))
     return float(config.swap_radius)
-
-
-def initial_states(model: str, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """States at rest at ``positions`` ``(n, d)`` facing ``goals`` (heading / yaw)."""
-    delta = goals - positions
-    heading = np.arctan2(delta[:, 1], delta[:, 0])
-    n = len(positions)
-    if model == "unicycle":
-        return np.column_stack([positions, heading])
-    quaternion = np.column_stack([np.cos(heading / 2), np.zeros((n, 2)), np.sin(heading / 2)])
-    return np.column_stack([positions, quaternion, np.zeros((n, 3))])
 
 
 def sample_obstacle_truth(

@@ -217,18 +217,11 @@ def goal_cost(
     """Goal-tracking cost (the paper's MPC): positions towards ``goal`` (m), inputs towards
     ``model.fallback_input`` (brake / hover), terminal stage ``terminal_factor`` times heavier.
 
-    The quadrotor also tracks a level attitude ``q = (1, 0, 0, 0)`` and zero velocity with small
-    weights so the plan settles at the goal instead of swinging through it.
+    Beyond the position, the state reference is the model's
+    (:meth:`pcc_envs.kinematics.Kinematics.goal_reference`: the quadrotor also tracks a level
+    attitude and zero velocity with small weights, so the plan settles at the goal).
     """
-    d = model.position_dim
-    x_ref = np.zeros(model.state_dim)
-    x_ref[:d] = goal
-    x_weight = np.zeros(model.state_dim)
-    x_weight[:d] = position_weight
-    if model.name == "quadrotor":
-        x_ref[3] = 1.0
-        x_weight[3:7] = 0.5 * position_weight
-        x_weight[7:10] = 0.2 * position_weight
+    x_ref, x_weight = model.kinematics.goal_reference(goal, position_weight)
     x_weights = np.tile(x_weight, (horizon, 1))
     x_weights[-1] *= terminal_factor
     return CostParameters(

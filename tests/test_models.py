@@ -117,3 +117,43 @@ def test_models_pickle_after_use_and_step_with_jacobian_matches():
         np.testing.assert_allclose(a, model.jacobians_batch(x, u)[0], atol=1e-14)
         copy = pickle.loads(pickle.dumps(model))
         np.testing.assert_array_equal(copy.step_batch(x, u), x_next)
+
+
+@pytest.mark.parametrize("make", [unicycle, quadrotor])
+def test_kinematics_frames_are_rotations_and_agree(make):
+    """Body rotations are orthonormal; the planar fast path of world_to_body equals R^T v."""
+    from pcc_envs.kinematics import Kinematics
+
+    model = make()
+    geometry = model.kinematics
+    rng = np.random.default_rng(3)
+    positions = rng.normal(size=(5, model.position_dim))
+    goals = rng.normal(size=(5, model.position_dim))
+    states = geometry.normalise(geometry.initial_states(positions, goals) + 0.1 * rng.normal(
+        size=(5, model.state_dim)))
+    rotation = geometry.body_rotations(states)
+    np.testing.assert_allclose(rotation @ np.swapaxes(rotation, 1, 2),
+                               np.broadcast_to(np.eye(model.position_dim), rotation.shape),
+                               atol=1e-12)
+    vectors = rng.normal(size=(5, 4, model.position_dim))
+    np.testing.assert_allclose(geometry.world_to_body(states, vectors),
+                               Kinematics.world_to_body(geometry, states, vectors), atol=1e-12)
+    heading = geometry.initial_states(positions, goals)
+    forward = geometry.body_rotations(heading)[:, :, 0]  # body x axis faces the goal
+    delta = goals - positions
+    np.testing.assert_allclose(forward[:, :2] / np.linalg.norm(forward[:, :2], axis=1)[:, None],
+                               delta[:, :2] / np.linalg.norm(delta[:, :2], axis=1)[:, None],
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("make", [unicycle, quadrotor])
+def test_rollout_is_repeated_step(make):
+    model = make()
+    x0 = model.kinematics.initial_states(np.zeros((1, model.position_dim)),
+                                         np.ones((1, model.position_dim)))[0]
+    inputs = np.tile(0.5 * (model.u_low + model.u_high), (4, 1))
+    states = model.rollout(x0, inputs)
+    expected = [x0]
+    for u in inputs:
+        expected.append(model.step(expected[-1], u))
+    np.testing.assert_array_equal(states, np.array(expected))

@@ -1,0 +1,154 @@
+"""``pcc bench filter [--json] [--plot FILE]``: the whole safety-filter call per robot-step.
+
+Closed-loop swaps (``swap`` scenario, seeded) with a ``GoalSeeking(keep_right=0.5)`` nominal
+through :class:`safety_filter.wrappers.SafetyFilterWrapper` at the filter defaults. For every
+robot-step it reads the filter's own timings: the whole ``certify_action`` (belief checks,
+covariance propagation, constraint coefficients, the MPC call, fallback and report) and the MPC
+solve inside it (QP data and QP). Per setup (``unicycle-4-swap``, ``quadrotor-6-swap``,
+``unicycle-16-swap``, ``quadrotor-10-swap``):
+
+* ``whole_median_ms`` / ``whole_p95_ms`` -- the whole call; ``qp_median_ms`` -- the solve;
+* ``outside_qp_share`` -- ``1 - sum(solve) / sum(whole)``: the share of the call spent outside
+  the MPC solve;
+* the baseline in the same process: ``env_step_ms_per_agent``, the bare env's step per agent
+  (same setup, same nominal, no filter), and ``filter_over_env``, the ratio of the two medians.
+
+``--plot FILE`` adds the scaling sweep (per-robot whole-call median against the number of
+neighbours: 2-16 unicycles, 2-10 quadrotors) and draws it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+SETUPS = (("unicycle", 4), ("quadrotor", 6), ("unicycle", 16), ("quadrotor", 10))
+SCALING = {"unicycle": (2, 4, 8, 12, 16), "quadrotor": (2, 4, 6, 8, 10)}
+
+
+def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
+    """Add ``filter`` to ``pcc bench``."""
+    parser = bench_subparsers.add_parser(
+        "filter", help="the whole certify_action per robot-step in the swaps, QP beside it",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    parser.add_argument("--max-steps", type=int, default=150,
+                        help="steps per swap (default 150 = 15 s)")
+    parser.add_argument("--plot", metavar="FILE", help="also run the scaling sweep, write a PNG")
+    parser.set_defaults(func=run)
+
+
+def _timings(info: dict[str, Any]) -> tuple[float, float]:
+    """(whole call, MPC solve) in seconds from one agent's step info."""
+    timing = info["filter_timing"]
+    return float(timing["total_time"]), float(timing["solve_time"])
+
+
+def _episode(model: str, n_agents: int, seed: int, max_steps: int,
+             filtered: bool) -> tuple[list[float], list[float], float, int]:
+    """Per robot-step whole/solve times (s), env wall time (s) and agent-steps of one swap."""
+    import pcc_envs
+    from agents.goal_seeking import GoalSeeking
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    env = pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario="swap",
+                                max_steps=max_steps)
+    if filtered:
+        env = SafetyFilterWrapper(env, timings=True)
+    policy = GoalSeeking(keep_right=0.5)
+    observations, _ = env.reset(seed=seed)
+    whole, solve, env_time, agent_steps = [], [], 0.0, 0
+    while env.agents:
+        actions = policy.act(observations, env)
+        start = time.perf_counter()
+        observations, _, _, _, infos = env.step(actions)
+        env_time += time.perf_counter() - start
+        agent_steps += len(actions)
+        if filtered:
+            for info in infos.values():
+                total, qp = _timings(info)
+                whole.append(total)
+                solve.append(qp)
+    return whole, solve, env_time, agent_steps
+
+
+def bench_setup(model: str, n_agents: int, seed: int = 0, max_steps: int = 150) -> dict[str, Any]:
+    """One row of ``pcc bench filter --json``."""
+    import numpy as np
+
+    whole, solve, _, _ = _episode(model, n_agents, seed, max_steps, filtered=True)
+    _, _, env_time, agent_steps = _episode(model, n_agents, seed, max_steps, filtered=False)
+    whole_ms, solve_ms = 1e3 * np.array(whole), 1e3 * np.array(solve)
+    env_ms = 1e3 * env_time / max(agent_steps, 1)
+    return {
+        "setup": f"{model}-{n_agents}-swap", "model": model, "robots": n_agents,
+        "neighbours": n_agents - 1, "robot_steps": len(whole),
+        "whole_median_ms": float(np.median(whole_ms)),
+        "whole_p95_ms": float(np.percentile(whole_ms, 95)),
+        "qp_median_ms": float(np.median(solve_ms)),
+        "qp_p95_ms": float(np.percentile(solve_ms, 95)),
+        "outside_qp_share": float(1.0 - solve_ms.sum() / whole_ms.sum()),
+        "env_step_ms_per_agent": float(env_ms),
+        "filter_over_env": float(np.median(whole_ms) / env_ms),
+    }
+
+
+def scaling(seed: int = 0, max_steps: int = 60) -> list[dict[str, Any]]:
+    """Per-robot whole-call median against the neighbour count, both models."""
+    import numpy as np
+
+    rows = []
+    for model, counts in SCALING.items():
+        for n in counts:
+            whole, solve, _, _ = _episode(model, n, seed, max_steps, filtered=True)
+            rows.append({"model": model, "robots": n, "neighbours": n - 1,
+                         "whole_median_ms": float(1e3 * np.median(whole)),
+                         "qp_median_ms": float(1e3 * np.median(solve))})
+    return rows
+
+
+def plot_scaling(rows: list[dict[str, Any]], path: str) -> None:
+    """Per-robot filter time against neighbours, one line per model (PNG)."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(5.5, 3.5), layout="constrained")
+    axes = figure.subplots()
+    for model in SCALING:
+        mine = [r for r in rows if r["model"] == model]
+        axes.plot([r["neighbours"] for r in mine], [r["whole_median_ms"] for r in mine], "o-",
+                  label=f"{model}: whole call")
+        axes.plot([r["neighbours"] for r in mine], [r["qp_median_ms"] for r in mine], "x--",
+                  label=f"{model}: MPC solve")
+    axes.set_xlabel("neighbours per robot")
+    axes.set_ylabel("median per robot-step (ms)")
+    axes.legend(fontsize=8)
+    figure.savefig(path, dpi=120)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    if args.max_steps < 1:
+        raise ValueError(f"--max-steps must be a positive integer, got {args.max_steps}")
+    rows = []
+    for model, n in SETUPS:
+        print(f"bench filter: {model}-{n}-swap", file=sys.stderr)
+        rows.append(bench_setup(model, n, args.seed, args.max_steps))
+    result: dict[str, Any] = {"rows": rows}
+    if args.plot:
+        result["scaling"] = scaling(args.seed)
+        plot_scaling(result["scaling"], args.plot)
+    if args.json:
+        print(json.dumps(result, indent=2, allow_nan=False))
+        return 0
+    print(f"{'setup':<18} {'whole':>7} {'p95':>7} {'QP':>7} {'outside':>8} {'env/agent':>10} "
+          f"{'filter/env':>10}")
+    for row in rows:
+        print(f"{row['setup']:<18} {row['whole_median_ms']:>7.2f} {row['whole_p95_ms']:>7.2f} "
+              f"{row['qp_median_ms']:>7.2f} {row['outside_qp_share']:>8.0%} "
+              f"{row['env_step_ms_per_agent']:>10.3f} {row['filter_over_env']:>9.1f}x")
+    print("(ms per robot-step, medians; outside = share of the call outside the MPC solve)")
+    return 0

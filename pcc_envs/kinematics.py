@@ -1,0 +1,247 @@
+"""What differs between robot models beyond ``x_next = f(x, u)``, one class per model.
+
+A :class:`Kinematics` object (``RobotModel.kinematics``, or :func:`kinematics` by model name)
+answers every model-specific question the envs, the filter and the scripted controllers ask --
+body frames, world velocities, initial states, the state-to-(position, velocity) map of the
+constant-velocity predictions, normalisation of means, the observation's pose features and the
+MPC's goal reference, the scripted goal-seeking and level-out controllers -- so that no other
+module branches on the model's name (as VMAS puts
+model behaviour on its ``Dynamics`` classes).
+
+States: unicycle ``(x, y, theta)``; quadrotor ``(p (3), q (4) = (w, x, y, z), v (3))``. The body
+frame of a unicycle is the planar rotation by ``theta``, that of a quadrotor ``R(q)``; a world
+vector ``v`` is ``R^T v`` in the body frame. Units: m, s, rad.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+GRAVITY = 9.8066  # m/s^2, the value used by RPG-MPC and the paper
+
+# quadrotor PD loop (s^-2, s^-1, m, m/s^2, s^-1); see RigidBodyKinematics.goal_seeking_inputs
+_KP, _KD = 1.0, 1.8  # far from the goal
+_KP_NEAR, _FORCE_NEAR = 8.0, 1.2  # stiffness near the goal and where it saturates
+_KD_NEAR, _DAMPING_RADIUS = 3.5, 0.5  # velocity gain at the goal, ramp radius
+_ACCEL_MAX = 4.0
+_ATTITUDE_GAIN = 10.0
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped to ``(-pi, pi]`` (rad)."""
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+
+
+class Kinematics:
+    """The model-specific geometry of one robot model (batched over ``n`` robots).
+
+    Attributes:
+        position_dim: ``d``, 2 (planar) or 3.
+        state_dim: ``nx``.
+        pose_size: length of the observation's ``own_state`` block (:meth:`pose_features`).
+    """
+
+    position_dim: int
+    state_dim: int
+    pose_size: int
+
+    def body_rotations(self, states: np.ndarray) -> np.ndarray:
+        """Rotation matrices body -> world ``(n, d, d)`` of states ``(n, nx)``."""
+        raise NotImplementedError
+
+    def world_to_body(self, states: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        """World-frame vectors ``(n, ..., d)`` of robots with states ``(n, nx)`` in body frames."""
+        return np.einsum("nji,n...j->n...i", self.body_rotations(states), vectors)
+
+    def velocities(self, states: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+        """World-frame velocities ``(n, d)`` (m/s); ``speeds (n,)`` is the last applied forward
+        speed, for models whose state has no velocity."""
+        raise NotImplementedError
+
+    def initial_states(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """States ``(n, nx)`` at rest at ``positions (n, d)`` facing ``goals (n, d)``."""
+        raise NotImplementedError
+
+    def position_velocity_map(
+        self, means: np.ndarray, speeds: np.ndarray, moving: np.ndarray
+    ) -> np.ndarray:
+        """Linear map ``J (n, 2d, nx)`` from a state perturbation to the ``(p, v)`` one (rows of
+        robots that are not ``moving`` map to zero velocity)."""
+        n, d = len(means), self.position_dim
+        jac = np.zeros((n, 2 * d, self.state_dim))
+        jac[:, np.arange(d), np.arange(d)] = 1.0
+        self._velocity_rows(jac[:, d:], means, speeds)
+        jac[~moving, d:] = 0.0
+        return jac
+
+    def _velocity_rows(self, rows: np.ndarray, means: np.ndarray, speeds: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def normalise(self, means: np.ndarray) -> np.ndarray:
+        """Means ``(n, nx)`` made valid states in place (angles wrapped, unit quaternions)."""
+        return means
+
+    def pose_features(self, means: np.ndarray) -> np.ndarray:
+        """The observation's ``own_state`` block ``(n, pose_size)`` of belief means."""
+        raise NotImplementedError
+
+    def goal_seeking_inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Scripted inputs ``(n, nu)`` of ``model`` (a ``RobotModel``, for its bounds) driving
+        robots with belief means ``(n, nx)`` to goals ``(n, d)``; no collision avoidance."""
+        raise NotImplementedError
+
+    def level_out_inputs(self, model: Any, means: np.ndarray) -> np.ndarray:
+        """Recovery inputs ``(n, nu)``: come to rest (and level) from belief means."""
+        return np.tile(model.fallback_input, (len(means), 1))
+
+    def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """State reference and weights ``(nx,)`` of the MPC's goal-tracking cost: the goal
+        position at ``weight``, plus whatever else the model needs to settle there."""
+        d = self.position_dim
+        x_ref, x_weight = np.zeros(self.state_dim), np.zeros(self.state_dim)
+        x_ref[:d], x_weight[:d] = goal, weight
+        return x_ref, x_weight
+
+
+class PlanarKinematics(Kinematics):
+    """The unicycle: pose ``(x, y, theta)``, forward speed from the last input."""
+
+    position_dim, state_dim, pose_size = 2, 3, 4
+
+    def body_rotations(self, states: np.ndarray) -> np.ndarray:
+        c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
+        return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+    def world_to_body(self, states: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
+        shape = (-1,) + (1,) * (vectors.ndim - 2)
+        c, s = c.reshape(shape), s.reshape(shape)
+        x, y = vectors[..., 0], vectors[..., 1]
+        body = np.empty_like(vectors)
+        body[..., 0] = c * x + s * y
+        body[..., 1] = c * y - s * x
+        return body
+
+    def velocities(self, states: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+        return speeds[:, None] * np.column_stack([np.cos(states[:, 2]), np.sin(states[:, 2])])
+
+    def initial_states(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        delta = goals - positions
+        return np.column_stack([positions, np.arctan2(delta[:, 1], delta[:, 0])])
+
+    def _velocity_rows(self, rows: np.ndarray, means: np.ndarray, speeds: np.ndarray) -> None:
+        rows[:, 0, 2] = -speeds * np.sin(means[:, 2])
+        rows[:, 1, 2] = speeds * np.cos(means[:, 2])
+
+    def normalise(self, means: np.ndarray) -> np.ndarray:
+        means[:, 2] = wrap_angle(means[:, 2])
+        return means
+
+    def pose_features(self, means: np.ndarray) -> np.ndarray:
+        return np.column_stack([means[:, :2], np.cos(means[:, 2]), np.sin(means[:, 2])])
+
+    def goal_seeking_inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Turn towards the goal, ``omega = 2 alpha`` (``alpha`` the heading error), and drive at
+        ``v = min(0.8 |goal - p|, v_max) max(cos alpha, 0)``. Level out: brake."""
+        delta = goals - means[:, :2]
+        alpha = wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - means[:, 2])
+        speed = np.minimum(0.8 * np.linalg.norm(delta, axis=1), model.u_high[0])
+        u = np.column_stack([speed * np.maximum(np.cos(alpha), 0.0), 2.0 * alpha])
+        return model.clip_input(u)
+
+
+class RigidBodyKinematics(Kinematics):
+    """The quadrotor: position, unit quaternion ``(w, x, y, z)`` and world velocity."""
+
+    position_dim, state_dim, pose_size = 3, 10, 10
+
+    def body_rotations(self, states: np.ndarray) -> np.ndarray:
+        w, x, y, z = states[:, 3], states[:, 4], states[:, 5], states[:, 6]
+        rows = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+        return np.stack([np.stack(row, -1) for row in rows], -2)
+
+    def velocities(self, states: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+        return states[:, 7:10]
+
+    def initial_states(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        delta = goals - positions
+        heading = np.arctan2(delta[:, 1], delta[:, 0])
+        n = len(positions)
+        quaternion = np.column_stack([np.cos(heading / 2), np.zeros((n, 2)), np.sin(heading / 2)])
+        return np.column_stack([positions, quaternion, np.zeros((n, 3))])
+
+    def _velocity_rows(self, rows: np.ndarray, means: np.ndarray, speeds: np.ndarray) -> None:
+        rows[:, np.arange(3), np.arange(7, 10)] = 1.0
+
+    def normalise(self, means: np.ndarray) -> np.ndarray:
+        means[:, 3:7] /= np.linalg.norm(means[:, 3:7], axis=1, keepdims=True)
+        return means
+
+    def pose_features(self, means: np.ndarray) -> np.ndarray:
+        return means
+
+    def goal_seeking_inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """A PD position loop ``a = F(|e|) e / |e| - k_d(|e|) v`` on the position error
+        ``e = goal - p`` (norm capped at 4 m/s^2) plus gravity gives the thrust ``|a + g e_z|``
+        and the desired body z axis; body rates ``w = 10 R^T (z_body x z_desired)`` tilt the
+        body towards it (no yaw rate). Far from the goal it is the plain PD loop
+        ``F = 1.0 |e|``, ``k_d = 1.8``; near the goal it is stiffer so that it holds the goal
+        despite the estimation noise: ``F = max(1.0 |e|, min(8 |e|, 1.2 m/s^2))`` and ``k_d``
+        rises linearly from 1.8 at 0.5 m to 3.5 s^-1 at the goal. Why: the loop acts on the EKF
+        mean, whose velocity is not measured, so the plain loop's ``1.8 v`` term injects slowly
+        varying acceleration noise larger than its restoring force at the 0.1 m goal
+        tolerance, and the robot hovers beside its goal (``docs/results.md``, quadrotor swaps).
+        Higher position gains were unstable with the attitude loop."""
+        delta = goals - means[:, :3]
+        distance = np.linalg.norm(delta, axis=1, keepdims=True)
+        force = np.maximum(_KP * distance, np.minimum(_KP_NEAR * distance, _FORCE_NEAR))
+        near = np.clip(1.0 - distance / _DAMPING_RADIUS, 0.0, 1.0)
+        damping = _KD + (_KD_NEAR - _KD) * near
+        accel = delta * (force / np.maximum(distance, 1e-9)) - damping * means[:, 7:10]
+        return self._thrust_and_rates(model, means, accel)
+
+    def level_out_inputs(self, model: Any, means: np.ndarray) -> np.ndarray:
+        """The attitude and thrust law of :meth:`goal_seeking_inputs` with the position term
+        switched off, ``a = -1.8 v``: levels the body, cancels the velocity, holds altitude
+        (plain hover would keep the tilt and velocity it has)."""
+        return self._thrust_and_rates(model, means, -_KD * means[:, 7:10])
+
+    def _thrust_and_rates(self, model: Any, means: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """Thrust ``|a + g e_z|`` and body rates turning body z towards it (``a`` capped)."""
+        norm = np.linalg.norm(accel, axis=1, keepdims=True)
+        accel = accel * np.minimum(1.0, _ACCEL_MAX / np.maximum(norm, 1e-9))
+        accel[:, 2] += GRAVITY
+        thrust = np.linalg.norm(accel, axis=1)
+        rotation = self.body_rotations(means)
+        tilt = np.cross(rotation[:, :, 2], accel / thrust[:, None])
+        rates = _ATTITUDE_GAIN * np.einsum("nji,nj->ni", rotation, tilt)
+        u = np.column_stack([thrust, rates[:, 0], rates[:, 1], np.zeros(len(means))])
+        return model.clip_input(u)
+
+    def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """Also a level attitude ``q = (1, 0, 0, 0)`` and zero velocity, with small weights, so
+        that the plan settles at the goal instead of swinging through it."""
+        x_ref, x_weight = super().goal_reference(goal, weight)
+        x_ref[3] = 1.0
+        x_weight[3:7] = 0.5 * weight
+        x_weight[7:10] = 0.2 * weight
+        return x_ref, x_weight
+
+
+KINEMATICS: dict[str, Kinematics] = {
+    "unicycle": PlanarKinematics(),
+    "quadrotor": RigidBodyKinematics(),
+}
+
+
+def kinematics(model: str) -> Kinematics:
+    """The :class:`Kinematics` of a model name (``"unicycle"`` or ``"quadrotor"``)."""
+    if model not in KINEMATICS:
+        raise ValueError(f"unknown model {model!r}; valid: {', '.join(KINEMATICS)}")
+    return KINEMATICS[model]

@@ -1,0 +1,26 @@
+"""The benchmark commands run and report consistent rows (not their speed: that is measured by
+running them, not in tests)."""
+
+import pytest
+
+from pcc.cli import main
+
+
+def test_bench_filter_row_is_consistent():
+    from benchmarks.filter_bench import bench_setup
+
+    row = bench_setup("unicycle", 2, seed=0, max_steps=6)
+    assert row["setup"] == "unicycle-2-swap" and row["robot_steps"] == 2 * 6
+    assert 0 < row["qp_median_ms"] <= row["whole_median_ms"] <= row["whole_p95_ms"]
+    assert 0.0 < row["outside_qp_share"] < 1.0
+    assert row["filter_over_env"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "filter", "--max-steps", "0"], "--max-steps must be a positive integer"),
+    (["bench", "constraints", "--repeats", "0"], "--repeats must be a positive integer"),
+    (["bench", "constraints", "--methods", "exact"], "unknown method 'exact'"),
+])
+def test_bench_bad_arguments_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
