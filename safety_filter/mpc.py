@@ -53,14 +53,18 @@ quadrotor (N = 20, 5 neighbours, state limits) 2.84 ms, against 4.9 ms and 85 ms
 the same problems; PIQP is as fast on the unicycle and 1.5x slower on the quadrotor. HPIPM
 options that matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit),
 ``mode = speed`` with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The
-RTI function is called through CasADi's zero-copy buffers. C code generation of the QP data
-would save another 0.6 ms on the quadrotor but costs 20-50 s of gcc per problem size; it is not
-used.
+RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
+dynamics and rows, the part of the RTI outside the QP solver) is compiled to C once per problem
+size and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
+``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
+ready, and wherever there is no C compiler, the interpreted function is used, with the same
+results.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 
@@ -69,6 +73,7 @@ import numpy as np
 
 from pcc_envs.models import RobotModel
 from pcc_envs.scripted import level_out_rollout
+from safety_filter import codegen
 from safety_filter.constraints import casadi_constraint
 
 SOLVERS = ("hpipm", "piqp", "ipopt")
@@ -408,7 +413,7 @@ class _Problem:
     """
 
     layout: _Layout
-    rti: _Buffered | None
+    rti: _RTI | None
     nlp: ca.Function | None
     dynamics_jacobian: ca.Function
     lbg: np.ndarray
@@ -472,6 +477,41 @@ class _Buffered:
     def stats(self) -> dict:
         """Statistics of the last call (for ``pcc_mpc_rti``: those of its QP solver)."""
         return self._buffer.stats()
+
+
+class _RTI:
+    """The RTI function ``rti(w_bar, p, lbx, ubx) -> (w, lam_a, A)`` called through
+    :class:`_Buffered`, with the QP data compiled to C (:mod:`safety_filter.codegen`).
+
+    Until the compiled library of the QP-data function is ready (built in the background on
+    first use, then cached on disk) the interpreted function is used; the switch happens
+    between two calls. Both run the same instruction sequence, so the switch does not change
+    the numbers.
+    """
+
+    def __init__(self, make: Callable[[ca.Function], ca.Function], qp_data: ca.Function):
+        self._make = make
+        self.build = codegen.build(qp_data)
+        compiled = self.build.poll()
+        self._call = _Buffered(make(compiled if compiled is not None else qp_data))
+        self._pending = compiled is None and self.build.reason == "pending"
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the compiled QP-data function is in use."""
+        return self.build.ready and not self._pending
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        if self._pending:
+            compiled = self.build.poll()
+            if compiled is not None:
+                self._call = _Buffered(self._make(compiled))
+            self._pending = compiled is None and self.build.reason == "pending"
+        return self._call(*args)
+
+    def stats(self) -> dict:
+        """Statistics of the last call (those of its QP solver)."""
+        return self._call.stats()
 
 
 @cache
@@ -620,11 +660,15 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
     w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
     lbx_in, ubx_in = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)
-    h_, q_, a_, lba_, uba_, blocks_ = qp_data(w_in, p_in)
-    sol = qp(h=h_, g=q_, a=a_, lba=lba_, uba=uba_, lbx=lbx_in, ubx=ubx_in, x0=w_in)
-    rti = ca.Function(
-        "pcc_mpc_rti",
-        [w_in, p_in, lbx_in, ubx_in],
-        [ca.densify(sol["x"]), ca.densify(sol["lam_a"]), ca.densify(blocks_)],
-    )
-    return _Problem(layout, _Buffered(rti), None, dynamics_jacobian, lbg, ubg)
+
+    def rti_function(data: ca.Function) -> ca.Function:
+        h_, q_, a_, lba_, uba_, blocks_ = data(w_in, p_in)
+        sol = qp(h=h_, g=q_, a=a_, lba=lba_, uba=uba_, lbx=lbx_in, ubx=ubx_in, x0=w_in)
+        return ca.Function(
+            "pcc_mpc_rti",
+            [w_in, p_in, lbx_in, ubx_in],
+            [ca.densify(sol["x"]), ca.densify(sol["lam_a"]), ca.densify(blocks_)],
+        )
+
+    rti = _RTI(rti_function, qp_data)
+    return _Problem(layout, rti, None, dynamics_jacobian, lbg, ubg)

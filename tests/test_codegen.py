@@ -1,0 +1,130 @@
+"""C code generation of CasADi functions: built once and cached, the interpreted function as
+fallback (disabled, no compiler, compiler error), concurrent builds, and MPC plans that do not
+depend on whether the QP data is compiled."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import pcc_envs
+from agents.goal_seeking import GoalSeeking
+from safety_filter import codegen, mpc
+from safety_filter.wrappers import SafetyFilterWrapper
+
+
+def _function(name: str = "pcc_test_square") -> ca.Function:
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2)
+    return ca.Function(name, [x, y], [ca.vertcat(x**2 * y[0], ca.sin(y)), ca.dot(x, x) + y[1]])
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("PCC_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("PCC_CODEGEN", "sync")
+    monkeypatch.delenv("CC", raising=False)
+    return tmp_path / "codegen"
+
+
+def _values(function: ca.Function) -> list[np.ndarray]:
+    out = function(ca.DM([0.3, -1.2, 2.0]), ca.DM([0.7, -0.1]))
+    return [np.asarray(value).ravel() for value in out]
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_built_once_then_cached_and_equal(cache):
+    function = _function()
+    first = codegen.build(function)
+    assert first.reason == "built" and first.ready and first.build_seconds > 0
+    assert [p.name for p in cache.iterdir()] == [first.library.name]  # no temporaries left
+    second = codegen.build(function)
+    assert second.reason == "cached" and second.library == first.library
+    for want, got in zip(_values(function), _values(second.poll()), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_background_build_switches_when_ready(cache, monkeypatch):
+    monkeypatch.setenv("PCC_CODEGEN", "1")
+    result = codegen.build(_function("pcc_test_background"))
+    assert result.reason == "pending" and not result.ready
+    assert result.wait() is not None and result.reason == "built"
+
+
+def test_disabled_and_missing_compiler_fall_back(cache, monkeypatch):
+    monkeypatch.setenv("PCC_CODEGEN", "0")
+    off = codegen.build(_function())
+    assert off.reason == "off" and off.poll() is None and off.library is None
+    monkeypatch.setenv("PCC_CODEGEN", "sync")
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    missing = codegen.build(_function())
+    assert missing.reason == "no C compiler found" and missing.poll() is None
+
+
+def test_compiler_error_falls_back(cache, monkeypatch):
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    result = codegen.build(_function("pcc_test_failing"))
+    assert result.poll() is None and not result.ready
+    assert result.reason.startswith("compiler failed")
+    assert not list(cache.glob("*.so")) and not list(cache.glob("*.lock"))
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_concurrent_builds_of_the_same_function(cache):
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {os.getcwd()!r})
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_codegen import _function
+        from safety_filter import codegen
+        result = codegen.build(_function("pcc_test_concurrent"))
+        print(result.reason, result.ready)
+    """)
+    env = {**os.environ, "PCC_CACHE_DIR": str(cache.parent), "PCC_CODEGEN": "sync"}
+    processes = [subprocess.Popen([sys.executable, "-c", script], env=env, text=True,
+                                  stdout=subprocess.PIPE) for _ in range(3)]
+    outputs = [process.communicate(timeout=300)[0].split() for process in processes]
+    assert all(process.returncode == 0 for process in processes)
+    assert all(output[1] == "True" for output in outputs), outputs
+    assert sorted(output[0] for output in outputs).count("built") <= 3
+    assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob("tmp_*"))
+
+
+def _recorded_problems(model: str, n_agents: int, horizon: int, steps: int) -> tuple[tuple, list]:
+    env = SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
+                                                    scenario="swap"), horizon=horizon)
+    policy = GoalSeeking(keep_right=0.5)
+    observations, _ = env.reset(seed=0)
+    problems = []
+    for _ in range(steps):
+        observations, *_ = env.step(policy.act(observations, env))
+        problems += [env.filters[agent].last_problem for agent in env.agents]
+    solver = env.filters[env.possible_agents[0]].mpc
+    return (solver.model, solver.horizon, solver.max_neighbours), problems
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+@pytest.mark.parametrize("model, n_agents, horizon, steps",
+                         [("unicycle", 3, 10, 15), ("quadrotor", 2, 4, 8)])
+def test_compiled_qp_data_gives_the_same_plans(cache, monkeypatch, model, n_agents, horizon,
+                                               steps):
+    """Recorded closed-loop problems solved with the interpreted and the compiled QP data
+    (small horizons: the compiler's time grows with the problem)."""
+    arguments, problems = _recorded_problems(model, n_agents, horizon, steps)
+    solvers = {}
+    for how in ("0", "sync"):
+        monkeypatch.setenv("PCC_CODEGEN", how)
+        solver = mpc.ChanceConstrainedMPC(*arguments)
+        solver._problem = mpc._build.__wrapped__(*arguments, "hpipm")  # not the shared cache
+        solvers[how] = solver
+    assert not solvers["0"]._problem.rti.compiled and solvers["sync"]._problem.rti.compiled
+    for problem in problems:
+        interpreted, compiled = (solvers[how].solve(problem) for how in ("0", "sync"))
+        assert interpreted.success == compiled.success
+        for field in ("states", "inputs", "slacks", "multipliers", "jacobians"):
+            np.testing.assert_allclose(getattr(compiled, field), getattr(interpreted, field),
+                                       rtol=0, atol=1e-9, err_msg=field)
