@@ -22,6 +22,7 @@ states and ``initial_velocity_variance`` on the velocity (quadrotor).
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from pcc_envs.ekf import check_covariance
-from pcc_envs.models import MODEL_NAMES
+from pcc_envs.models import MODEL_NAMES, quadrotor, unicycle
 
 SCENARIO_NAMES = ("swap", "crossing", "random")
 START_CLEARANCE = 0.2  # m, least gap between robot spheres at the starts and at the goals
@@ -47,6 +48,7 @@ _DEFAULT_AGENTS = {"swap": 2, "crossing": 1, "random": 4}
 _STATE_DIM = {"unicycle": 3, "quadrotor": 10}
 _MEASUREMENT_DIM = {"unicycle": 3, "quadrotor": 7}
 _RENDER_MODES = (None, "human", "rgb_array")
+_MODEL_BUILDERS = {"unicycle": unicycle, "quadrotor": quadrotor}
 
 NoiseSpec = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | None
 
@@ -61,7 +63,8 @@ class EnvConfig:
         n_agents: number of robots; ``None`` picks the scenario default (swap 2, crossing 1,
             random 4). ``crossing`` needs exactly 1.
         dt: control period (s).
-        max_steps: episode length before truncation (steps).
+        max_steps: episode length before truncation (steps); :func:`make_config` also takes
+            PettingZoo's name for it, ``max_cycles``.
         robot_radius: radius of every robot sphere (m).
         model_options: extra keyword options of :func:`pcc_envs.models.make_model` (e.g.
             ``v_min``, ``v_max``, ``omega_max``; ``substeps``, ``thrust_max`` ...; not ``dt``).
@@ -152,6 +155,15 @@ class EnvConfig:
             raise ValueError("model_options: must be a mapping of make_model keyword options")
         if "dt" in self.model_options:
             raise ValueError("model_options: set dt through the dt field, not model_options")
+        valid = [
+            name for name in inspect.signature(_MODEL_BUILDERS[self.model]).parameters
+            if name != "dt"
+        ]
+        unknown = sorted(set(self.model_options) - set(valid))
+        if unknown:
+            raise ValueError(
+                f"model_options: unknown {self.model} option(s) {unknown}; valid: {valid}"
+            )
         object.__setattr__(self, "model_options", dict(self.model_options))
         self.measurement_cov()  # validates measurement_noise
         self.process_cov()  # validates process_noise
@@ -159,6 +171,12 @@ class EnvConfig:
     @property
     def state_dim(self) -> int:
         return _STATE_DIM[self.model]
+
+    @property
+    def obstacle_count(self) -> int:
+        """Number of static obstacles of the scenario (swap 0, crossing 1, random
+        ``n_obstacles``)."""
+        return {"swap": 0, "crossing": 1}.get(self.scenario, self.n_obstacles)
 
     def swap_spacing(self) -> float:
         """Smallest swap circle radius (m) keeping neighbours ``2 r + START_CLEARANCE`` apart."""
@@ -190,7 +208,19 @@ class EnvConfig:
 
 
 def make_config(**config) -> EnvConfig:
-    """Build an :class:`EnvConfig`, rejecting unknown keywords with a ``ValueError``."""
+    """Build an :class:`EnvConfig`, rejecting unknown keywords with a ``ValueError``.
+
+    ``max_cycles`` (PettingZoo's keyword, e.g. of ``pettingzoo.test.max_cycles_test``) is an
+    alias of ``max_steps``; giving both with different values is an error.
+    """
+    if "max_cycles" in config:
+        cycles = config.pop("max_cycles")
+        if "max_steps" in config and config["max_steps"] != cycles:
+            raise ValueError(
+                f"max_cycles: alias of max_steps, got max_cycles={cycles!r} and "
+                f"max_steps={config['max_steps']!r}"
+            )
+        config["max_steps"] = cycles
     known = {f.name for f in fields(EnvConfig)}
     unknown = sorted(set(config) - known)
     if unknown:

@@ -25,6 +25,7 @@ from gymnasium import spaces
 from gymnasium.logger import warn
 from pettingzoo import ParallelEnv
 
+from pcc_envs.actions import stack_actions
 from pcc_envs.config import EnvConfig
 from pcc_envs.ekf import ExtendedKalmanFilter
 from pcc_envs.frames import velocities
@@ -103,6 +104,8 @@ class MultiRobotEnv(ParallelEnv):
         self.action_spaces = {
             a: spaces.Box(-1.0, 1.0, (m,), np.float32) for a in self.possible_agents
         }
+        state_size = n * self.model.state_dim + config.obstacle_count * self.model.position_dim
+        self.state_space = spaces.Box(-np.inf, np.inf, (state_size,), np.float32)
         self._rng = np.random.default_rng()
         self._renderer = None
         self._scenario: Scenario | None = None
@@ -160,8 +163,9 @@ class MultiRobotEnv(ParallelEnv):
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance all live robots by one control period ``dt`` (see the module docstring).
 
-        ``actions`` must hold one finite action of shape ``(m,)`` for every live agent; actions
-        of agents that are already done are ignored.
+        ``actions`` must hold one finite action of shape ``(m,)`` for every live agent
+        (:func:`pcc_envs.actions.check_action`: a ``ValueError`` naming the agent otherwise);
+        actions of agents that are already done are ignored.
         """
         if self._scenario is None:
             raise RuntimeError("call reset() before step()")
@@ -171,7 +175,7 @@ class MultiRobotEnv(ParallelEnv):
         index = np.array([self._index[a] for a in live_agents], dtype=int)
         # a slice (views, no copies) in the common case that every robot is live
         live = slice(None) if len(index) == self.config.n_agents else index
-        requested = self._stack_actions(actions, live_agents)
+        requested = stack_actions(actions, live_agents, self._index, self.model.input_dim)
         action = np.clip(requested, -1.0, 1.0)
         self._clipped[:] = 0
         self._clipped[live] = np.count_nonzero(action != requested, axis=1)
@@ -212,7 +216,10 @@ class MultiRobotEnv(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """Global ground truth: all true robot states, then true obstacle centres (float32)."""
+        """Global ground truth: all true robot states, then true obstacle centres (float32,
+        in ``state_space``)."""
+        if self._scenario is None:
+            raise RuntimeError("call reset() before state()")
         return np.concatenate([self._true.ravel(), self._obstacle_true.ravel()]).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
@@ -349,26 +356,6 @@ class MultiRobotEnv(ParallelEnv):
         index = list(self.model.measurement_indices)
         cov[np.ix_(index, index)] = self.config.measurement_cov()
         return cov
-
-    def _stack_actions(self, actions: dict[str, np.ndarray], live_agents: list[str]) -> np.ndarray:
-        unknown = set(actions) - set(self._index)
-        if unknown:
-            raise ValueError(f"actions for unknown agents {sorted(unknown)}")
-        missing = [a for a in live_agents if a not in actions]
-        if missing:
-            raise ValueError(f"missing actions for live agents {missing}")
-        m = self.model.input_dim
-        try:
-            stacked = np.array([actions[a] for a in live_agents], dtype=float)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"actions must be numeric arrays of shape ({m},): {error}") from None
-        if stacked.shape != (len(live_agents), m):
-            raise ValueError(f"each action must have shape ({m},); got {stacked.shape[1:]}")
-        bad = ~np.all(np.isfinite(stacked), axis=1)
-        if np.any(bad):
-            agent = live_agents[int(np.argmax(bad))]
-            raise ValueError(f"action of {agent} is not finite (NaN/inf): {actions[agent]}")
-        return stacked
 
     def _advance(self, live: np.ndarray | slice, u: np.ndarray) -> None:
         """Truth, measurement and EKF for the robots selected by ``live`` (inputs ``u``)."""
