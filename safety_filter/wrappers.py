@@ -286,7 +286,7 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         return observations, rewards, terminations, truncations, infos
 
 
-class SafetyFilterGymWrapper(gym.Wrapper):
+class SafetyFilterGymWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The safety filter for the single-agent envs (``pcc_envs/UnicycleNav-v0`` ...).
 
     Same arguments and info keys as :class:`SafetyFilterWrapper`, describing the controlled
@@ -308,6 +308,10 @@ class SafetyFilterGymWrapper(gym.Wrapper):
                 f"env must be a Gymnasium Env (gymnasium.make('pcc_envs/UnicycleNav-v0')), got "
                 f"{type(env).__name__}; for the PettingZoo env use SafetyFilterWrapper"
             )
+        gym.utils.RecordConstructorArgs.__init__(  # lets gymnasium.make(env.spec) rebuild it
+            self, config=config, risk_method=risk_method, risk_readout=risk_readout,
+            timings=timings, **filter_options,
+        )
         super().__init__(env)
         self.risk_method = check_method(risk_method, METHODS, "risk_method")
         self.risk_readout = _check_flag("risk_readout", risk_readout)

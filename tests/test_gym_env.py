@@ -1,26 +1,13 @@
-"""The Gymnasium single-agent environments: registration, checkers, scripted others."""
+"""The Gymnasium single-agent environments: registration, scripted others (the checkers:
+tests/test_checkers.py)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import pcc_envs  # noqa: F401  (registers the ids)
 
 IDS = ("pcc_envs/UnicycleNav-v0", "pcc_envs/QuadrotorNav-v0")
-
-
-@pytest.mark.filterwarnings("ignore:.*Box observation space m..imum value is")
-@pytest.mark.parametrize("env_id", IDS)
-def test_gymnasium_check_env(env_id):
-    env = gym.make(env_id, render_mode="rgb_array")
-    check_env(env.unwrapped, skip_render_check=False)
-
-
-@pytest.mark.parametrize("env_id", IDS)
-def test_sb3_check_env(env_id):
-    sb3_check_env(gym.make(env_id).unwrapped, warn=True)
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -1,34 +1,37 @@
-"""Wrappers: PettingZoo API compliance, per-agent filter infos, plan publication, risk readout."""
+"""Wrappers: per-agent filter infos, plan publication, risk readout, nominal clipping report
+(the PettingZoo / Gymnasium checkers: tests/test_checkers.py)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
 import pcc_envs
 from safety_filter.probability import collision_probability
-from safety_filter.wrappers import CollisionRiskWrapper, SafetyFilterGymWrapper, SafetyFilterWrapper
+from safety_filter.wrappers import (
+    CollisionRiskWrapper,
+    SafetyFilterGymWrapper,
+    SafetyFilterWrapper,
+    collision_risk,
+    collision_risks,
+)
 
 
 def _swap(model="unicycle", n_agents=3, **config):
     return pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario="swap", **config)
 
 
-@pytest.mark.parametrize("wrapper", [SafetyFilterWrapper, CollisionRiskWrapper])
-def test_parallel_api(wrapper):
-    parallel_api_test(wrapper(_swap()), num_cycles=25)
-
-
 def test_filter_infos_and_published_plans():
-    env = SafetyFilterWrapper(_swap(), epsilon=0.05)
+    env = SafetyFilterWrapper(_swap(), epsilon=0.05, risk_readout=True, timings=True)
     observations, infos = env.reset(seed=3)
     assert all("collision_probability" in info for info in infos.values())
     actions = {a: env.action_space(a).sample() * 0 + 1.0 for a in env.agents}  # full speed
     observations, _, _, _, infos = env.step(actions)
     report = infos["robot_0"]["filter"]
+    assert not set(report) & {"solve_time", "solve_cpu_time", "total_time"}
+    assert set(infos["robot_0"]["filter_timing"]) == {"solve_time", "solve_cpu_time", "total_time"}
+    assert infos["robot_0"]["filter_nominal_clipped"] == 0
     for key in (
         "status",
-        "solve_time",
         "iterations",
         "max_slack",
         "active_constraints",
@@ -47,13 +50,49 @@ def test_filter_infos_and_published_plans():
     np.testing.assert_allclose(seen.covs[:10], report["plan_covs"][1:])
 
 
+def test_defaults_leave_readout_and_timings_out():
+    env = SafetyFilterWrapper(_swap(n_agents=2))
+    _, infos = env.reset(seed=0)
+    assert not any("collision_probability" in info for info in infos.values())
+    *_, infos = env.step({a: np.zeros(2) for a in env.agents})
+    assert {"filter", "filter_nominal_clipped"} <= set(infos["robot_0"])
+    assert not {"filter_timing", "collision_probability"} & set(infos["robot_0"])
+
+
 def test_filtered_actions_stay_in_the_box_and_nan_actions_are_rejected():
     env = SafetyFilterWrapper(_swap(n_agents=2))
     env.reset(seed=0)
-    observations, *_, infos = env.step({a: np.full(2, 5.0) for a in env.agents})  # clipped
+    observations, *_, infos = env.step({a: np.array([5.0, 0.0]) for a in env.agents})
     assert all(np.all(np.abs(o) < np.inf) for o in observations.values())
-    with pytest.raises(ValueError, match="u_nominal"):
+    info = infos["robot_0"]
+    # the env only sees in-box actions; the wrapper reports what the policy asked for
+    assert info["action_clipped"] == 0 and info["filter_nominal_clipped"] == 1
+    *_, infos = env.step({a: np.array([5.0, -3.0]) for a in env.agents})
+    assert infos["robot_0"]["filter_nominal_clipped_total"] == 3
+    # correction is measured against the request (>= 4 from the first component alone)
+    assert infos["robot_0"]["filter"]["correction_norm"] >= 4.0
+    with pytest.raises(ValueError, match="action of robot_0 is not finite"):
         env.step({a: np.array([np.nan, 0.0]) for a in env.agents})
+    env.reset(seed=0)
+    assert env.step({a: np.zeros(2) for a in env.agents})[4]["robot_0"][
+        "filter_nominal_clipped_total"] == 0
+
+
+def test_vectorised_readout_matches_one_call_per_pair():
+    env = CollisionRiskWrapper(
+        pcc_envs.parallel_env(n_agents=3, scenario="random", n_obstacles=2, arena_size=1.5)
+    )
+    _, infos = env.reset(seed=4)
+    base = env.unwrapped
+    for agent, info in infos.items():
+        expected = collision_risk(
+            base.belief(agent), base.neighbour_predictions(agent, 0), base.robot_radius
+        )
+        assert list(info["collision_probability"]) == list(expected)
+        np.testing.assert_allclose(
+            list(info["collision_probability"].values()), list(expected.values()), rtol=1e-12
+        )
+    assert collision_risks(base, []) == {}
 
 
 def test_risk_readout_matches_the_probability_module():
@@ -76,7 +115,7 @@ def test_risk_readout_matches_the_probability_module():
 
 @pytest.mark.parametrize("env_id", ["pcc_envs/UnicycleNav-v0", "pcc_envs/QuadrotorNav-v0"])
 def test_gym_wrapper(env_id):
-    env = SafetyFilterGymWrapper(gym.make(env_id))
+    env = SafetyFilterGymWrapper(gym.make(env_id), risk_readout=True)
     observation, info = env.reset(seed=0)
     assert "collision_probability" in info
     for _ in range(5):
