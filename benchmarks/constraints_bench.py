@@ -16,9 +16,10 @@ ratios up to 3, distances 0.5-5 m (log-uniform), radii 0.2 m + 0.1-0.3 m, ``epsi
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from typing import Any
+
+from agents.run import dumps
 
 SHAPES: dict[int, tuple[tuple[int, int], ...]] = {2: ((10, 3), (10, 15)), 3: ((20, 5), (20, 9))}
 
@@ -125,5 +126,5 @@ def _run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise ValueError(f"--repeats must be a positive integer, got {args.repeats}")
     result = bench_result(args.repeats, args.methods)
-    print(json.dumps(result, indent=2) if args.json else _format(result))
+    print(dumps(result, indent=2) if args.json else _format(result))
     return 0

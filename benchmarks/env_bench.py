@@ -13,9 +13,10 @@ over repetitions, and the ratio is ours over MPE's.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable
+
+from agents.run import dumps
 
 _PEER = "mpe2 simple_spread_v4"
 
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             )
     report = {"steps": args.steps, "repeats": args.repeats, "peer": _PEER, "results": results}
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(dumps(report, indent=2))
     else:
         print(f"{'agents':>6}  {'environment':<32} {'agent-steps/s':>14} {'ratio vs MPE':>13}")
         for row in results:

@@ -1,12 +1,12 @@
 """``pcc bench mpc [--json]``: solve time of the chance-constrained MPC against plain IPOPT.
 
-Closed-loop swaps with the safety filter (``SafetyFilterWrapper``, ``pcc_bound``, eps = 0.1)
-on a ``GoalSeeking(keep_right=0.5)`` nominal policy: 4 unicycles (3 neighbours each, N = 10)
-and 6 quadrotors (5 neighbours each, N = 20), ``swap`` scenario, seeded. Every per-robot solve
-is timed (``SolveInfo.solve_time``: parameter packing, QP data and QP, the MPC call) and the very
-same problem (parameters and warm start, ``SafetyFilter.last_problem``) is solved again right
-away by IPOPT on the nonlinear program (exact Hessian, warm-started, default options), so
-machine load affects both alike. Per model:
+Closed-loop swaps with the safety filter (``SafetyFilterWrapper``, by default ``pcc_bound``,
+eps = 0.1; every filter option can be set) on a ``GoalSeeking(keep_right=0.5)`` nominal policy:
+4 unicycles (3 neighbours each, N = 10) and 6 quadrotors (5 neighbours each, N = 20),
+``swap`` scenario, seeded. Every per-robot solve is timed (``SolveInfo.solve_time``: parameter
+packing, QP data and QP, the MPC call) and the very same problem (parameters and warm start,
+``SafetyFilter.last_problem``) is solved again right away by IPOPT on the nonlinear program
+(exact Hessian, warm-started, default options), so machine load affects both alike. Per model:
 
 * ``median_ms`` / ``p95_ms`` -- wall time of the filter's MPC solve (default solver: RTI with
   HPIPM); ``cpu_median_ms`` / ``cpu_p95_ms`` -- its process CPU time, which excludes time the
@@ -25,8 +25,9 @@ machine load affects both alike. Per model:
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
+
+from pcc import options
 
 _CASES = (("unicycle", 4), ("quadrotor", 6))
 _TARGETS = {"unicycle": 1.5, "quadrotor": 3.0}  # ms, median
@@ -42,23 +43,23 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
     parser.add_argument("--episodes", type=int, default=1, help="swaps per model (default 1)")
-    parser.add_argument(
-        "--solver", default="hpipm", help="filter solver (safety_filter.mpc.SOLVERS)"
-    )
+    options.add_filter_options(parser)
     parser.add_argument(
         "--models", nargs="+", default=[m for m, _ in _CASES], help="unicycle and/or quadrotor"
     )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    config = options.filter_config(args)
     report = {
-        model: _bench(model, n_agents, args.solver, args.seed, args.episodes)
+        model: _bench(model, n_agents, config, args.seed, args.episodes, not args.no_progress)
         for model, n_agents in _CASES
         if model in args.models
     }
     if args.json:
-        print(json.dumps(report, indent=2))
+        options.print_json(report)
         return 0
     print(
         f"{'model':<10} {'median':>7} {'p95':>7} {'cpu p95':>8} {'IPOPT':>8} {'speedup':>8} "
@@ -75,66 +76,38 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> dict[str, Any]:
+def _bench(model: str, n_agents: int, config: Any, seed: int, episodes: int,
+           progress: bool = True) -> dict[str, Any]:
     import numpy as np
     from tqdm import tqdm
 
-    import pcc_envs
-    from agents.goal_seeking import GoalSeeking
-    from safety_filter.mpc import ChanceConstrainedMPC
-    from safety_filter.wrappers import SafetyFilterWrapper
+    from agents.episode import run_episode
+    from agents.run import RunSpec
 
-    env = SafetyFilterWrapper(
-        pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario="swap"), solver=solver
-    )
-    policy = GoalSeeking(keep_right=0.5)
-    ipopt: ChanceConstrainedMPC | None = None
-    times, cpu, totals, ipopt_times, ok, ipopt_ok, gaps, turned = ([] for _ in range(8))
-    steps = reached = collided = 0
-    progress = tqdm(desc=f"bench mpc {model}", unit="step", leave=False)
-    for episode in range(episodes):
-        observations, _ = env.reset(seed=seed + episode)
-        while env.agents:
-            observations, _, _, _, infos = env.step(policy.act(observations, env))
-            steps += 1
-            progress.update()
-            for agent, info in infos.items():
-                report = info["filter"]
-                times.append(report["solve_time"])
-                cpu.append(report["solve_cpu_time"])
-                totals.append(report["total_time"])
-                ok.append(report["status"] == "ok")
-                safety_filter = env.filters[agent]
-                if ipopt is None:
-                    rti = safety_filter.mpc
-                    ipopt = ChanceConstrainedMPC(
-                        rti.model, rti.horizon, rti.max_neighbours, "ipopt"
-                    )
-                solution = ipopt.solve(safety_filter.last_problem)
-                ipopt_times.append(solution.solve_time)
-                ipopt_ok.append(
-                    solution.success
-                    and solution.slacks.max()
-                    <= safety_filter.margin + safety_filter.slack_tolerance
-                )
-                turned.append(bool(report["turned_away"]))
-                if ok[-1] and ipopt_ok[-1] and not turned[-1]:  # the QP's own first input
-                    span = ipopt.model.u_high - ipopt.model.u_low
-                    gap = 2 * (report["plan_inputs"][0] - solution.inputs[0]) / span
-                    gaps.append(float(np.abs(gap).max()))
-                reached += bool(info["goal_reached"])
-                collided += bool(info["collided"])
-    progress.close()
-    ms = 1e3 * np.array(times)
-    cpu_ms = 1e3 * np.array(cpu)
-    ipopt_ms = 1e3 * np.array(ipopt_times)
-    filter_ms = 1e3 * np.array(totals)
+    spec = RunSpec(model=model, n_agents=n_agents, scenario="swap", filter=config,
+                   keep_right=0.5)
+    env, policy = spec.make_env(), spec.make_policy()
+    bar = tqdm(desc=f"bench mpc {model}", unit="step", leave=False, disable=not progress)
+    compare = _IpoptComparison(bar)
+    records = []
+    try:
+        for episode in range(episodes):
+            records.append(run_episode(spec, seed + episode, env=env, policy=policy,
+                                       observer=compare))
+    finally:
+        bar.close()
+        env.close()
+    ms = np.array([t for r in records for robot in r.mpc_ms for t in robot])
+    cpu_ms = np.array([t for r in records for robot in r.mpc_cpu_ms for t in robot])
+    filter_ms = np.array([t for r in records for robot in r.total_ms for t in robot])
+    ipopt_ms = 1e3 * np.array(compare.ipopt_times)
+    outcomes = [kind for r in records for kind in r.outcome.values()]
     return {
-        "solver": solver,
+        "solver": config.solver,
         "n_agents": n_agents,
         "neighbours": n_agents - 1,
         "horizon": env.filters[env.possible_agents[0]].horizon,
-        "solves": len(times),
+        "solves": len(ms),
         "median_ms": float(np.median(ms)),
         "p95_ms": float(np.percentile(ms, 95)),
         "cpu_median_ms": float(np.median(cpu_ms)),
@@ -142,16 +115,55 @@ def _bench(model: str, n_agents: int, solver: str, seed: int, episodes: int) -> 
         "ipopt_median_ms": float(np.median(ipopt_ms)),
         "ipopt_p95_ms": float(np.percentile(ipopt_ms, 95)),
         "speedup_vs_ipopt": float(np.median(ipopt_ms) / np.median(ms)),
-        "success_rate": float(np.mean(ok)),
-        "ipopt_success_rate": float(np.mean(ipopt_ok)),
-        "turned_away_rate": float(np.mean(turned)),
-        "input_gap_median": float(np.median(gaps)),
-        "input_gap_p95": float(np.percentile(gaps, 95)),
+        "success_rate": float(np.mean(compare.ok)),
+        "ipopt_success_rate": float(np.mean(compare.ipopt_ok)),
+        "turned_away_rate": float(np.mean(compare.turned)),
+        "input_gap_median": float(np.median(compare.gaps)),
+        "input_gap_p95": float(np.percentile(compare.gaps, 95)),
         "filter_median_ms": float(np.median(filter_ms)),
         "filter_p95_ms": float(np.percentile(filter_ms, 95)),
         "target_median_ms": _TARGETS[model],
         "episodes": episodes,
-        "steps": steps,
-        "goals_reached": reached,
-        "collisions": collided,
+        "steps": sum(r.steps for r in records),
+        "goals_reached": outcomes.count("goal"),
+        "collisions": outcomes.count("collided"),
     }
+
+
+class _IpoptComparison:
+    """Episode observer: after every step, solve each robot's problem of that step again with
+    IPOPT (:meth:`ChanceConstrainedMPC.solve` on ``SafetyFilter.last_problem``)."""
+
+    def __init__(self, bar: Any) -> None:
+        self.bar = bar
+        self.ipopt: Any = None
+        self.ipopt_times: list[float] = []
+        self.ok: list[bool] = []
+        self.ipopt_ok: list[bool] = []
+        self.turned: list[bool] = []
+        self.gaps: list[float] = []
+
+    def __call__(self, env: Any, _observations: Any, _actions: Any, _rewards: Any,
+                 infos: dict[str, Any]) -> None:
+        import numpy as np
+
+        from safety_filter.mpc import ChanceConstrainedMPC
+
+        self.bar.update()
+        for agent, info in infos.items():
+            report = info["filter"]
+            safety_filter = env.filters[agent]
+            if self.ipopt is None:
+                rti = safety_filter.mpc
+                self.ipopt = ChanceConstrainedMPC(rti.model, rti.horizon, rti.max_neighbours,
+                                                  "ipopt")
+            solution = self.ipopt.solve(safety_filter.last_problem)
+            self.ipopt_times.append(solution.solve_time)
+            self.ok.append(report["status"] == "ok")
+            self.ipopt_ok.append(solution.success and solution.slacks.max()
+                                 <= safety_filter.margin + safety_filter.slack_tolerance)
+            self.turned.append(bool(report["turned_away"]))
+            if self.ok[-1] and self.ipopt_ok[-1] and not self.turned[-1]:  # the QP's own input
+                span = self.ipopt.model.u_high - self.ipopt.model.u_low
+                gap = 2 * (report["plan_inputs"][0] - solution.inputs[0]) / span
+                self.gaps.append(float(np.abs(gap).max()))

@@ -7,10 +7,11 @@ error) in the same run.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
+
+from agents.run import dumps
 
 _SAMPLING = ("monte_carlo", "lambert2008")
 
@@ -147,5 +148,5 @@ def _format_bench(result: dict[str, Any]) -> str:
 def _bench(args: argparse.Namespace) -> int:
     result = bench_result(_positive("--pairs", args.pairs),
                           _positive("--mc-samples", args.mc_samples))
-    print(json.dumps(result, indent=2) if args.json else _format_bench(result))
+    print(dumps(result, indent=2) if args.json else _format_bench(result))
     return 0

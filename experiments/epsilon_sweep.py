@@ -3,7 +3,7 @@
 The paper reports success below 100% above eps = 0.2 (mobile robots) and blames eps. The sweep
 runs the same seeded swaps for ``thomas2021`` and ``pcc_bound`` at every eps and measures, per
 run, each pair's peak over time of the collision probability under the robots' beliefs (Monte
-Carlo, :func:`experiments.runner.belief_collision_probability`). A constraint that does
+Carlo, :func:`agents.episode.belief_collision_probability`). A constraint that does
 what it says keeps that peak at or below eps; ``thomas2021``'s exceeds it by a factor, at every
 eps, so failures come from its constraint, not from eps.
 """
@@ -16,8 +16,11 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from agents.run import RunSpec
 from experiments import paper
-from experiments.runner import ExperimentSpec, run_grid
+from experiments.parallel import Executor
+from experiments.runner import run_grid
+from experiments.swap import SWAP
 from experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
@@ -25,14 +28,14 @@ METHODS = ("thomas2021", "pcc_bound")
 SMALL_MARGIN = 0.03
 """m: the filter margin of the sweep and of the report's margin ablation, small enough that the
 chance constraint, not the margin, sets how close robots come."""
-SWEEP = ExperimentSpec(margin=SMALL_MARGIN)
+SWEEP = SWAP.replace(margin=SMALL_MARGIN)
 """The default sweep spec: 4-unicycle swaps with the small margin above."""
 
 
-def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
+def run_epsilon_sweep(base: RunSpec, runs: int, seed: int = 0,
                       epsilons: tuple[float, ...] = EPSILONS,
                       methods: tuple[str, ...] = METHODS,
-                      progress: bool = True) -> dict[str, Any]:
+                      progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     """Every (method, eps) of ``base`` with the same seeds; ``base.risk_samples`` must be > 0.
 
     Returns ``{"spec", "runs", "seed", "rows", "paper"}``; each row has ``method``, ``epsilon``,
@@ -42,13 +45,13 @@ def run_epsilon_sweep(base: ExperimentSpec, runs: int, seed: int = 0,
     (the mean peak divided by eps), the same peaks over *certified* steps only
     (``certified_peak_collision_probability_mean``, ``certified_step_collision_probability_max``:
     steps where neither robot of the pair had fallen back, so the constraint was in force;
-    :meth:`experiments.runner.Episode.certified`) and ``mpc_ms_mean``.
+    :meth:`agents.episode.EpisodeRecord.certified`) and ``mpc_ms_mean``.
     """
     if not base.risk_samples:
         raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")
     cells = [{"method": m, "epsilon": float(e)} for m in methods for e in epsilons]
     rows = []
-    summaries = run_grid(base, cells, runs, seed, progress, desc="epsilon-sweep")
+    summaries = run_grid(base, cells, runs, seed, progress, executor)
     for changes, s in zip(cells, summaries, strict=True):
         method, epsilon = changes["method"], changes["epsilon"]
         rows.append({

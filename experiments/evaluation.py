@@ -13,24 +13,31 @@ obstacles for all compared policies). Metrics (``goal_rate`` etc. are fractions 
   :mod:`train.metrics`) / filtered agent-steps; ``mean_correction_norm`` — mean
   ``|a_safe - a_nominal|`` over filtered agent-steps (normalised action units);
   ``fallback_rate`` — filtered agent-steps that used the filter's fallback action. All three
-  are 0 for an unfiltered configuration (``filtered_agent_steps`` = 0).
+  are 0 for an unfiltered configuration (``filtered_agent_steps`` = 0);
+* ``episodes_lost`` -- episodes a parallel executor could not finish (killed workers retried
+  too often; :mod:`experiments.parallel`), not counted in any rate.
+
+Every episode runs through :func:`agents.episode.run_episode` on a fresh env and policy built
+from the :class:`agents.run.RunSpec`, so the numbers do not depend on ``--workers``.
 """
 
 from __future__ import annotations
 
+import functools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from agents.policy import Policy
-from train.env_spec import EnvSpec
-from train.metrics import filter_readout
+from agents.episode import EpisodeRecord, run_episode
+from agents.run import BASELINES, RunSpec
+from experiments.parallel import Executor
+from safety_filter.config import FilterConfig
 
-BASELINES = ("goal_seeking", "mpc_only")
+__all__ = ["BASELINES", "COMPARISON", "evaluate", "plot_comparison", "run_episodes"]
+
 COMPARISON = (("ppo", False), ("ppo", True), ("goal_seeking", True), ("mpc_only", False))
 """The ``--compare`` rows: (policy, filter). ``ppo`` stands for the ``--policy`` model."""
 
@@ -72,85 +79,63 @@ class _Tally:
         }
 
 
-def make_policy(name_or_path: str | Path, spec: EnvSpec) -> Policy:
-    """``goal_seeking``, ``mpc_only`` or a PPO model (zip or ``pcc train`` run directory)."""
-    if name_or_path == "goal_seeking":
-        from agents.goal_seeking import GoalSeeking
+    def add(self, record: EpisodeRecord) -> None:
+        """Count one episode."""
+        self.episodes += 1
+        self.steps += record.steps
+        self.agent_steps += record.agent_steps
+        self.filtered_agent_steps += record.filtered_agent_steps
+        self.interventions += record.interventions
+        self.fallbacks += record.filter_fallbacks
+        for correction in record.corrections:  # step order, as one running sum
+            self.correction_sum += correction
+        kinds = list(record.outcome.values())
+        self.agent_episodes += len(kinds)
+        self.goals += kinds.count("goal")
+        self.collisions += kinds.count("collided")
+        self.timeouts += kinds.count("timeout")
+        self.episodes_with_collision += "collided" in kinds
 
-        return GoalSeeking()
-    if name_or_path == "mpc_only":
-        from agents.mpc_only import MPCOnly
 
-        options = {} if spec.margin is None else {"margin": spec.margin}
-        return MPCOnly(epsilon=spec.epsilon, method=spec.method,
-                       risk_allocation=spec.risk_allocation, **options)
-    from agents.ppo import PPOPolicy
-
-    return PPOPolicy(name_or_path)
-
-
-def run_episodes(policy: Policy, spec: EnvSpec, episodes: int, seed: int = 0,
-                 progress: bool = True, label: str = "") -> dict[str, Any]:
-    """The metrics (module docstring) of ``policy`` over ``episodes`` seeded episodes."""
-    env = spec.make()
+def run_episodes(spec: RunSpec, episodes: int, seed: int = 0, progress: bool = True,
+                 label: str = "", executor: Executor | None = None) -> dict[str, Any]:
+    """The metrics (module docstring) of ``spec`` over ``episodes`` seeded episodes
+    (``seed + i``), on ``executor`` (default: in this process)."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    executor = executor or Executor(progress=progress)
     tally = _Tally()
     start = time.perf_counter()
-    try:
-        for episode in tqdm(range(episodes), desc=label or "evaluate", unit="episode",
-                            disable=not progress, dynamic_ncols=True):
-            observations, _ = env.reset(seed=seed + episode)
-            policy.reset(seed=seed + episode)
-            outcome: dict[str, str] = {}
-            while env.agents:
-                observations, _, terminations, truncations, infos = env.step(
-                    policy.act(observations, env))
-                tally.steps += 1
-                for agent, info in infos.items():
-                    tally.agent_steps += 1
-                    readout = filter_readout(info)
-                    if readout is not None:
-                        tally.filtered_agent_steps += 1
-                        tally.interventions += readout.intervened
-                        tally.fallbacks += readout.fallback
-                        tally.correction_sum += readout.correction_norm
-                    if info.get("collided"):
-                        outcome[agent] = "collided"
-                    elif info.get("goal_reached"):
-                        outcome[agent] = "goal"
-                    elif terminations.get(agent) or truncations.get(agent):
-                        outcome.setdefault(agent, "timeout")
-            tally.episodes += 1
-            tally.agent_episodes += len(outcome)
-            kinds = list(outcome.values())
-            tally.goals += kinds.count("goal")
-            tally.collisions += kinds.count("collided")
-            tally.timeouts += kinds.count("timeout")
-            tally.episodes_with_collision += "collided" in kinds
-    finally:
-        env.close()
-    return tally.metrics(time.perf_counter() - start)
+    mapped = executor.map(functools.partial(run_episode, spec), range(seed, seed + episodes),
+                          desc=label or "evaluate")
+    for record in mapped.results:
+        tally.add(record)
+    return {**tally.metrics(time.perf_counter() - start), "episodes_lost": len(mapped.lost)}
 
 
-def evaluate(policy: str | Path, spec: EnvSpec, episodes: int, seed: int = 0,
-             compare: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Metrics of ``policy`` in ``spec`` (top level) and, with ``compare``, every
-    :data:`COMPARISON` row under ``"comparison"`` (``ppo`` rows need a model ``policy``)."""
-    result = {**_describe(policy, spec, episodes, seed),
-              **run_episodes(make_policy(policy, spec), spec, episodes, seed, progress,
-                             label=_label(policy, spec.filter))}
+def evaluate(spec: RunSpec, episodes: int, seed: int = 0, compare: bool = False,
+             progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
+    """Metrics of ``spec`` (its policy, filter and env; top level) and, with ``compare``, every
+    :data:`COMPARISON` row under ``"comparison"`` (``ppo`` rows need a model ``spec.policy``;
+    the rows' filter is ``spec.filter``, or the defaults)."""
+    executor = executor or Executor(progress=progress)
+    result = {**_describe(spec, seed),
+              **run_episodes(spec, episodes, seed, progress, _label(spec.policy, spec.filtered),
+                             executor)}
     if compare:
-        if str(policy) in BASELINES:
+        if spec.policy in BASELINES:
             raise ValueError("compare: --policy must be a PPO model (the 'ppo' rows)")
+        config = spec.filter or FilterConfig()
         rows = []
         for name, filtered in COMPARISON:
-            row_spec = spec.replace(filter=filtered)
-            row_policy = policy if name == "ppo" else name
-            if name == "ppo" and filtered == spec.filter:
+            row_spec = replace(spec, policy=spec.policy if name == "ppo" else name,
+                               filter=config if filtered or name == "mpc_only" else None)
+            if name == "ppo" and filtered == spec.filtered:
                 metrics = dict(result)
             else:
-                metrics = {**_describe(row_policy, row_spec, episodes, seed),
-                           **run_episodes(make_policy(row_policy, row_spec), row_spec, episodes,
-                                          seed, progress, label=_label(name, filtered))}
+                metrics = {**_describe(row_spec, seed),
+                           **run_episodes(row_spec, episodes, seed, progress,
+                                          _label(name, filtered), executor)}
             rows.append({"label": _label(name, filtered), **metrics})
         result["comparison"] = rows
     return result
@@ -186,11 +171,10 @@ def _label(policy: str | Path, filtered: bool) -> str:
     return name + ("+filter" if filtered else "")
 
 
-def _describe(policy: str | Path, spec: EnvSpec, episodes: int, seed: int) -> dict[str, Any]:
-    return {"policy": str(policy), "filter": spec.filter,
-            "epsilon": spec.epsilon if spec.filter else None,
-            "method": spec.method if spec.filter else None,
-            "margin": spec.margin if spec.filter else None,
-            "risk_allocation": spec.risk_allocation if spec.filter else None, "seed": seed,
-            "env": {k: v for k, v in spec.to_dict().items()
-                    if k not in ("filter", "epsilon", "method", "margin", "risk_allocation")}}
+def _describe(spec: RunSpec, seed: int) -> dict[str, Any]:
+    """Policy, filter (and its fields, ``None`` where no MPC runs), seed and env of a row."""
+    view = spec.describe()
+    return {"policy": spec.policy, "filter": spec.filtered,
+            **{f: view[f] for f in FilterConfig.__dataclass_fields__}, "seed": seed,
+            "env": {"model": spec.model, "n_agents": spec.n_agents, "scenario": spec.scenario,
+                    "env_options": view["env_options"]}}

@@ -24,6 +24,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from agents.run import RunSpec, dumps
 from experiments import RISK_SAMPLES, paper
 from experiments.boundary import boundary_rows
 from experiments.epsilon_sweep import (
@@ -34,8 +35,9 @@ from experiments.epsilon_sweep import (
     run_epsilon_sweep,
     sweep_table,
 )
-from experiments.runner import ExperimentSpec
-from experiments.swap import plot_scaling, plot_swap, robot_table, run_swap, swap_table
+from experiments.parallel import Executor
+from experiments.runner import with_mode
+from experiments.swap import SWAP, plot_scaling, plot_swap, robot_table, run_swap, swap_table
 from experiments.table2 import CROSSING, plot_table2, run_table2, table2_table
 from experiments.tables import cell, markdown_table, percent
 
@@ -63,9 +65,9 @@ class ReportPlan:
         epsilons: the sweep's thresholds.
     """
 
-    swap: ExperimentSpec = ExperimentSpec()
-    crossing: ExperimentSpec = CROSSING
-    sweep: ExperimentSpec = SWEEP
+    swap: RunSpec = SWAP
+    crossing: RunSpec = CROSSING
+    sweep: RunSpec = SWEEP
     runs: int = 20
     scale_runs: int = 5
     table2_runs: int = 20
@@ -79,41 +81,51 @@ class ReportPlan:
         """The plan with every spec's ``horizon`` and/or ``max_steps`` replaced (if given)."""
         changes = {k: v for k, v in (("horizon", horizon), ("max_steps", max_steps))
                    if v is not None}
-        return replace(self, **{name: replace(getattr(self, name), **changes)
+        return replace(self, **{name: getattr(self, name).replace(**changes)
                                 for name in ("swap", "crossing", "sweep")})
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the specs as their flat :meth:`RunSpec.describe` views."""
+        values = asdict(self)
+        values.update({name: getattr(self, name).describe()
+                       for name in ("swap", "crossing", "sweep")})
+        return values
 
 
 def build_report(out: str | Path, plan: ReportPlan = ReportPlan(),
-                 progress: bool = True) -> Path:
+                 progress: bool = True, executor: Executor | None = None) -> Path:
     """Run everything of ``plan``; write ``results.json``, the figures and ``results.md``."""
     out = Path(out)
     model, n = BASELINE
     swaps = [("paper", replace(plan.swap, model=m, n_agents=k), plan.runs) for m, k in plan.swaps]
-    swaps += [("baseline", replace(plan.swap, model=model, n_agents=n, mode="nominal"),
+    swaps += [("baseline", with_mode(replace(plan.swap, model=model, n_agents=n), "nominal"),
                plan.runs),
-              ("ablation", replace(plan.swap, model=model, n_agents=n, margin=SMALL_MARGIN),
-               plan.runs)]
+              ("ablation", replace(plan.swap, model=model, n_agents=n).replace(
+                  margin=SMALL_MARGIN), plan.runs)]
     swaps += [("scale", replace(plan.swap, model=m, n_agents=k), plan.scale_runs)
               for m, k in plan.scale]
     bar = tqdm(total=len(swaps) + 2, desc="report", unit="experiment", disable=not progress,
                dynamic_ncols=True)
-    results: dict[str, Any] = {"plan": asdict(plan), "machine": machine(),
+    results: dict[str, Any] = {"plan": plan.to_dict(), "machine": machine(),
                                "boundary": boundary_rows(), "swaps": []}
+    executor = executor or Executor(progress=progress)
     for group, spec, runs in swaps:
-        result = run_swap(spec, runs, plan.seed, progress)
+        result = run_swap(spec, runs, plan.seed, progress, executor)
         result.summary["group"] = group
         kind = "filter_margin" if group == "ablation" else spec.mode
         result.summary["figure"] = f"figures/swap_{spec.model}_{spec.n_agents}_{kind}.png"
         plot_swap(result, out / result.summary["figure"])
         results["swaps"].append(result.summary)
         bar.update()
-    results["table2"] = run_table2(plan.crossing, plan.table2_runs, plan.seed, progress=progress)
+    results["table2"] = run_table2(plan.crossing, plan.table2_runs, plan.seed, progress=progress,
+                                   executor=executor)
     bar.update()
     results["epsilon_sweep"] = run_epsilon_sweep(plan.sweep, plan.sweep_runs, plan.seed,
-                                                 epsilons=plan.epsilons, progress=progress)
+                                                 epsilons=plan.epsilons, progress=progress,
+                                                 executor=executor)
     bar.update()
     bar.close()
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "results.json").write_text(dumps(results, indent=1))
     return render_report(out)
 
 
@@ -141,7 +153,7 @@ def markdown(results: dict[str, Any]) -> str:
                        for k in ("runs", "scale_runs", "table2_runs", "sweep_runs", "seed"))
     if plan["swap"]["horizon"] is not None:
         options += f" --horizon {plan['swap']['horizon']}"
-    if plan["swap"]["max_steps"] != ExperimentSpec().max_steps:
+    if plan["swap"]["max_steps"] != SWAP.describe()["max_steps"]:
         options += f" --max-steps {plan['swap']['max_steps']}"
     lines = [
         "# Results: the paper's experiments, rerun",

@@ -1,7 +1,6 @@
-"""The one episode loop every experiment uses, and the metrics it measures.
+"""The experiments' runs: seeded episodes of a :class:`agents.run.RunSpec` and their metrics.
 
-An :class:`ExperimentSpec` names an environment (model, robots, scenario, noise, episode length)
-and who drives the robots (``mode``):
+Who drives the robots (``mode``, :attr:`agents.run.RunSpec.mode`):
 
 * ``"filter"`` -- the library's use: a goal-seeking nominal controller
   (:class:`agents.goal_seeking.GoalSeeking`, aim point ``keep_right`` m to the right) whose every
@@ -10,8 +9,10 @@ and who drives the robots (``mode``):
   goal itself (:class:`agents.mpc_only.MPCOnly`);
 * ``"nominal"`` -- the goal-seeking controller unfiltered (the baseline the filter fixes).
 
-Episode ``i`` of :func:`run` is reset with ``seed + i``. Metrics per episode (ground truth
-unless said otherwise; metres, seconds):
+:func:`with_mode` sets one on a spec. Episode ``i`` of :func:`run` is reset with ``seed + i`` and
+runs through :func:`agents.episode.run_episode` (in parallel with an
+:class:`experiments.parallel.Executor`). Metrics per episode (ground truth unless said
+otherwise; metres, seconds):
 
 * ``success`` -- every robot reached its goal and none collided (true spheres overlapping);
   ``collisions`` -- robots that collided;
@@ -30,200 +31,103 @@ unless said otherwise; metres, seconds):
 * with ``risk_samples > 0``, the *per-step collision probability under the beliefs*: for every
   recorded step and every pair (robot-robot, robot-obstacle), ``P(spheres overlap)`` for the
   robots' EKF position beliefs, estimated by Monte Carlo with ``risk_samples`` draws
-  (:func:`belief_collision_probability`). That is the quantity the chance constraint promises
-  to keep below ``epsilon`` (per neighbour and step), so its peak over an encounter is the
-  empirical check of a constraint method.
+  (:func:`agents.episode.belief_collision_probability`). That is the quantity the chance
+  constraint promises to keep below ``epsilon`` (per neighbour and step), so its peak over an
+  encounter is the empirical check of a constraint method.
 """
 
 from __future__ import annotations
 
+import functools
 import time
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from experiments import RISK_SAMPLES
+from agents.episode import EpisodeRecord, run_episode
+from agents.run import RunSpec
+from experiments.parallel import Executor
 from pcc_envs.history import EpisodeHistory
+from safety_filter.config import FilterConfig
 
 MODES = ("filter", "mpc-only", "nominal")
-_FAR_SIGMAS = 6.0  # pairs farther than this many std devs outside contact get probability 0
 
 
-@dataclass(frozen=True)
-class ExperimentSpec:
-    """What one experiment runs (see the module docstring).
-
-    Attributes:
-        model: ``"unicycle"`` or ``"quadrotor"``.
-        n_agents: robots (the ``crossing`` scenario has exactly 1).
-        scenario: ``"swap"``, ``"crossing"`` or ``"random"`` (:mod:`pcc_envs.scenarios`).
-        mode: one of :data:`MODES`.
-        epsilon: collision-probability bound per neighbour and planned step.
-        method: constraint method (``safety_filter.constraints.CONSTRAINT_METHODS``).
-        horizon: MPC steps (``None``: the filter's default, unicycle 10, quadrotor 20).
-        max_steps: episode length limit (steps of ``dt`` = 0.1 s).
-        noise_scale: factor on the measurement covariance (Table 2: 1, 4, 16).
-        keep_right: lateral aim offset of the goal-seeking nominal (m), so that robots meeting
-            head-on pass on the same side like traffic in a roundabout (``filter`` and
-            ``nominal`` modes); unfiltered, the 0.8 m nominal still collides in most swaps
-            (``--mode nominal``).
-        margin: the filter's soft robustness margin (m, extra clearance asked of every
-            collision row; ``None``: the filter's default, also 0.2 m). With 0.03 m, robots
-            that brake at the boundary of the safe set in a jam are pushed into each other by
-            process noise (the report's margin ablation, ``docs/results.md``).
-        risk_samples: Monte Carlo draws per pair-step of the belief collision probability
-            (0: not measured).
-        env_options: further :class:`pcc_envs.config.EnvConfig` fields.
-    """
-
-    model: str = "unicycle"
-    n_agents: int = 4
-    scenario: str = "swap"
-    mode: str = "filter"
-    epsilon: float = 0.1
-    method: str = "pcc_bound"
-    horizon: int | None = None
-    max_steps: int = 400
-    noise_scale: float = 1.0
-    keep_right: float = 0.8
-    margin: float | None = 0.2
-    risk_samples: int = RISK_SAMPLES
-    env_options: Mapping[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode: unknown value {self.mode!r}; valid: {MODES}")
-        if not 0.0 < self.epsilon < 1.0:
-            raise ValueError(f"epsilon: must be in (0, 1), got {self.epsilon}")
-        if self.risk_samples < 0:
-            raise ValueError(f"risk_samples: must be >= 0, got {self.risk_samples}")
-
-    def describe(self) -> dict[str, Any]:
-        """The spec as a JSON-serialisable dictionary (filter fields ``None`` when unused)."""
-        values = asdict(self)
-        values["env_options"] = dict(self.env_options)
-        if self.mode == "nominal":
-            values.update(epsilon=None, method=None, horizon=None, margin=None)
-        return values
-
-    def make_env(self) -> Any:
-        """The PettingZoo env, wrapped in the safety filter in ``filter`` mode."""
-        import pcc_envs
-
-        env = pcc_envs.parallel_env(
-            model=self.model,
-            n_agents=self.n_agents,
-            scenario=self.scenario,
-            max_steps=self.max_steps,
-            measurement_noise_scale=self.noise_scale,
-            **self.env_options,
-        )
-        if self.mode == "filter":
-            from safety_filter.wrappers import SafetyFilterWrapper
-
-            env = SafetyFilterWrapper(env, **self._filter_options())
-        return env
-
-    def make_policy(self) -> Any:
-        """The :class:`agents.policy.Policy` that drives the robots."""
-        if self.mode == "mpc-only":
-            from agents.mpc_only import MPCOnly
-
-            return MPCOnly(**self._filter_options())
-        from agents.goal_seeking import GoalSeeking
-
-        return GoalSeeking(keep_right=self.keep_right)
-
-    def _filter_options(self) -> dict[str, Any]:
-        options: dict[str, Any] = {"epsilon": self.epsilon, "method": self.method,
-                                   "horizon": self.horizon}
-        if self.margin is not None:
-            options["margin"] = self.margin
-        return options
+def with_mode(spec: RunSpec, mode: str) -> RunSpec:
+    """``spec`` driven as ``mode`` (:data:`MODES`); ``filter`` and ``mpc-only`` keep the
+    spec's filter config (the defaults when it has none), ``nominal`` drops it."""
+    if mode not in MODES:
+        raise ValueError(f"mode: unknown value {mode!r}; valid: {', '.join(MODES)}")
+    if mode == "nominal":
+        return replace(spec, policy="goal_seeking", filter=None)
+    return replace(spec, policy="goal_seeking" if mode == "filter" else "mpc_only",
+                   filter=spec.filter or FilterConfig())
 
 
-@dataclass
-class Episode:
-    """Raw record of one episode (``n`` robots)."""
+def episode_metrics(record: EpisodeRecord, epsilon: float | None) -> dict[str, Any]:
+    """The per-episode metrics of the module docstring (JSON-serialisable)."""
+    h = record.history
+    distance, gap = _true_distances(h)
+    trail = np.linalg.norm(np.diff(h.true_positions, axis=0), axis=2).sum(axis=0)
+    collided, reached = h.collided.astype(bool), h.reached.astype(bool)
+    solves = [t for robot in record.mpc_ms for t in robot]
+    row: dict[str, Any] = {
+        "seed": record.seed,
+        "success": bool(reached.all() and not collided.any()),
+        "collisions": int(collided.sum()),
+        "reached": reached.tolist(),
+        "collided": collided.tolist(),
+        "steps": int(h.steps),
+        "min_separation": float(gap.min()),
+        "min_distance": float(distance.min()),
+        "path_length": trail.tolist(),
+        "straight_distance": np.linalg.norm(h.true_positions[0] - h.goals, axis=1).tolist(),
+        "final_distance": np.linalg.norm(h.true_positions[-1] - h.goals, axis=1).tolist(),
+        "duration": (record.done_step * h.dt).tolist(),
+        "mpc_ms_per_robot": [_mean(t) for t in record.mpc_ms],
+        "mpc_ms_mean": _mean(solves),
+        "mpc_ms_p95": _p95(solves),
+        "mpc_cpu_ms_mean": _mean([t for robot in record.mpc_cpu_ms for t in robot]),
+        "total_ms_mean": _mean([t for robot in record.total_ms for t in robot]),
+        "fallbacks": int(record.fallback.sum()),
+    }
+    if record.pair_risk is not None:
+        row.update(_risk_metrics(record, epsilon))
+    return row
 
-    seed: int
-    history: EpisodeHistory
-    done_step: np.ndarray  # (n,) step at which each robot was done
-    mpc_ms: list[list[float]]  # per robot, per filtered step
-    mpc_cpu_ms: list[list[float]]
-    total_ms: list[list[float]]
-    fallback: np.ndarray  # (steps + 1, n) bool: the action leading to that step was a fallback
-    pair_risk: np.ndarray | None  # (steps + 1, pairs) belief collision probability
-    pair_names: list[str]
 
-    def certified(self) -> np.ndarray:
-        """``(steps + 1, pairs)``: no robot of the pair had fallen back on the step leading
-        there, i.e. the chance constraint was in force for the pair."""
-        n, m = len(self.history.names), len(self.history.obstacle_radii)
-        first, second = pair_members(n, m)
-        fell = self.fallback[:, first] | np.where(second >= 0, self.fallback[:, second], False)
-        return ~fell
-
-    def metrics(self, epsilon: float | None) -> dict[str, Any]:
-        """The per-episode metrics of the module docstring (JSON-serialisable)."""
-        h = self.history
-        distance, gap = _true_distances(h)
-        trail = np.linalg.norm(np.diff(h.true_positions, axis=0), axis=2).sum(axis=0)
-        collided, reached = h.collided.astype(bool), h.reached.astype(bool)
-        solves = [t for robot in self.mpc_ms for t in robot]
-        row: dict[str, Any] = {
-            "seed": self.seed,
-            "success": bool(reached.all() and not collided.any()),
-            "collisions": int(collided.sum()),
-            "reached": reached.tolist(),
-            "collided": collided.tolist(),
-            "steps": int(h.steps),
-            "min_separation": float(gap.min()),
-            "min_distance": float(distance.min()),
-            "path_length": trail.tolist(),
-            "straight_distance": np.linalg.norm(h.true_positions[0] - h.goals, axis=1).tolist(),
-            "final_distance": np.linalg.norm(h.true_positions[-1] - h.goals, axis=1).tolist(),
-            "duration": (self.done_step * h.dt).tolist(),
-            "mpc_ms_per_robot": [_mean(t) for t in self.mpc_ms],
-            "mpc_ms_mean": _mean(solves),
-            "mpc_ms_p95": _p95(solves),
-            "mpc_cpu_ms_mean": _mean([t for robot in self.mpc_cpu_ms for t in robot]),
-            "total_ms_mean": _mean([t for robot in self.total_ms for t in robot]),
-            "fallbacks": int(self.fallback.sum()),
-        }
-        if self.pair_risk is not None:
-            peak = self.pair_risk.max(axis=0)
-            certified = np.where(self.certified(), self.pair_risk, 0.0).max(axis=0)
-            row["pair_peak_collision_probability"] = dict(
-                zip(self.pair_names, peak.tolist(), strict=True)
-            )
-            row["pair_peak_certified_collision_probability"] = dict(
-                zip(self.pair_names, certified.tolist(), strict=True)
-            )
-            row["step_collision_probability_max"] = float(peak.max(initial=0.0))
-            row["certified_step_collision_probability_max"] = float(certified.max(initial=0.0))
-            if epsilon is not None:
-                row["pairs_above_epsilon"] = int((peak > epsilon).sum())
-        return row
+def _risk_metrics(record: EpisodeRecord, epsilon: float | None) -> dict[str, Any]:
+    peak = record.pair_risk.max(axis=0)
+    certified = np.where(record.certified(), record.pair_risk, 0.0).max(axis=0)
+    row = {
+        "pair_peak_collision_probability": dict(
+            zip(record.pair_names, peak.tolist(), strict=True)),
+        "pair_peak_certified_collision_probability": dict(
+            zip(record.pair_names, certified.tolist(), strict=True)),
+        "step_collision_probability_max": float(peak.max(initial=0.0)),
+        "certified_step_collision_probability_max": float(certified.max(initial=0.0)),
+    }
+    if epsilon is not None:
+        row["pairs_above_epsilon"] = int((peak > epsilon).sum())
+    return row
 
 
 @dataclass
 class ExperimentResult:
-    """Aggregated metrics (``summary``, JSON) and the raw :class:`Episode` records."""
+    """Aggregated metrics (``summary``, JSON) and the raw episode records (seed order)."""
 
     summary: dict[str, Any]
-    episodes: list[Episode]
+    episodes: list[EpisodeRecord]
 
 
 def run(
-    spec: ExperimentSpec,
+    spec: RunSpec,
     runs: int,
     seed: int = 0,
     progress: bool = True,
     label: str | None = None,
+    executor: Executor | None = None,
 ) -> ExperimentResult:
     """Run ``runs`` seeded episodes (``seed + i``) of ``spec`` and aggregate their metrics.
 
@@ -238,144 +142,58 @@ def run(
     robot-step) and, with ``risk_samples``,
     ``step_collision_probability_max`` (largest over runs, pairs and steps),
     ``peak_collision_probability_mean`` (mean over runs and pairs of each pair's peak) and
-    ``pairs_above_epsilon_fraction``.
+    ``pairs_above_epsilon_fraction``; ``runs_lost`` counts episodes a parallel executor lost.
     """
-    if runs < 1:
-        raise ValueError(f"runs: must be >= 1, got {runs}")
-    env = spec.make_env()
-    policy = spec.make_policy()
+    return run_specs([spec], runs, seed, progress, executor, [label or _label(spec)])[0]
+
+
+def run_specs(specs: list[RunSpec], runs: int, seed: int = 0, progress: bool = True,
+              executor: Executor | None = None,
+              labels: list[str] | None = None) -> list[ExperimentResult]:
+    """:func:`run` of every spec with the same seeds, all episodes in one parallel map."""
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"runs: must be an integer >= 1, got {runs!r}")
+    executor = executor or Executor(progress=progress)
+    items = [(k, seed + i) for k in range(len(specs)) for i in range(runs)]
     start = time.perf_counter()
-    episodes = []
-    try:
-        for i in tqdm(range(runs), desc=label or _label(spec), unit="run", disable=not progress,
-                      dynamic_ncols=True, leave=False):
-            episodes.append(run_episode(env, policy, seed + i, spec.risk_samples))
-    finally:
-        env.close()
-    summary = aggregate(spec, [e.metrics(_epsilon(spec)) for e in episodes], episodes)
-    summary["wall_time_s"] = time.perf_counter() - start
-    return ExperimentResult(summary, episodes)
+    desc = labels[0] if labels and len(specs) == 1 else f"{len(specs)} cells"
+    mapped = executor.map(functools.partial(_spec_episode, specs), items, desc)
+    wall = time.perf_counter() - start
+    results = []
+    for k, spec in enumerate(specs):
+        episodes = [r for (j, _), r in zip(mapped.items, mapped.results, strict=True) if j == k]
+        if not episodes:
+            raise ValueError(f"every episode of {_label(spec)} was lost")
+        summary = aggregate(spec, [episode_metrics(e, _epsilon(spec)) for e in episodes],
+                            episodes)
+        summary["runs_lost"] = sum(j == k for j, _ in mapped.lost)
+        summary["wall_time_s"] = wall
+        results.append(ExperimentResult(summary, episodes))
+    return results
+
+
+def _spec_episode(specs: list[RunSpec], item: tuple[int, int]) -> EpisodeRecord:
+    index, seed = item
+    return run_episode(specs[index], seed)
 
 
 def run_grid(
-    base: ExperimentSpec,
+    base: RunSpec,
     cells: list[dict[str, Any]],
     runs: int,
     seed: int = 0,
     progress: bool = True,
-    desc: str = "grid",
+    executor: Executor | None = None,
 ) -> list[dict[str, Any]]:
-    """:func:`run` summaries of ``base`` with each cell's fields replaced, in order.
-
-    Every cell runs the same seeds (``seed .. seed + runs - 1``); one progress bar over cells.
-    """
-    summaries = []
-    for changes in tqdm(cells, desc=desc, unit="cell", disable=not progress,
-                        dynamic_ncols=True):
-        label = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{v}"
-                         for k, v in changes.items())
-        summaries.append(run(replace(base, **changes), runs, seed, progress, label).summary)
-    return summaries
-
-
-def run_episode(env: Any, policy: Any, seed: int, risk_samples: int = 0) -> Episode:
-    """One episode of ``policy`` in ``env`` from ``reset(seed=seed)`` until every robot is done."""
-    observations, _ = env.reset(seed=seed)
-    policy.reset(seed=seed)
-    agents = list(env.possible_agents)
-    index = {a: i for i, a in enumerate(agents)}
-    done_step = np.zeros(len(agents), dtype=int)
-    mpc_ms: list[list[float]] = [[] for _ in agents]
-    mpc_cpu_ms: list[list[float]] = [[] for _ in agents]
-    total_ms: list[list[float]] = [[] for _ in agents]
-    fallback = [np.zeros(len(agents), dtype=bool)]
-    step = 0
-    while env.agents:
-        actions = policy.act(observations, env)
-        observations, _, terminations, truncations, infos = env.step(actions)
-        step += 1
-        fallback.append(np.zeros(len(agents), dtype=bool))
-        for agent, info in infos.items():
-            i = index[agent]
-            record = _solve_record(info, policy, agent)
-            if record is not None:
-                mpc_ms[i].append(1e3 * record["solve_time"])
-                mpc_cpu_ms[i].append(1e3 * record["solve_cpu_time"])
-                total_ms[i].append(1e3 * record["total_time"])
-                fallback[-1][i] = bool(record["fallback"])
-            if terminations[agent] or truncations[agent]:
-                done_step[i] = step
-    history = env.unwrapped.history()
-    pair_risk, names = None, []
-    if risk_samples:
-        pair_risk, names = belief_collision_probability(
-            history, risk_samples, np.random.default_rng(seed)
-        )
-    return Episode(seed, history, done_step, mpc_ms, mpc_cpu_ms, total_ms, np.array(fallback),
-                   pair_risk, names)
-
-
-def belief_collision_probability(
-    history: EpisodeHistory, samples: int, rng: np.random.Generator
-) -> tuple[np.ndarray, list[str]]:
-    """Monte Carlo collision probability of every pair's beliefs at every recorded step.
-
-    Pairs are every two robots ``(i, j)``, ``i < j``, and every robot with every obstacle
-    (believed centre and covariance of the scenario). For a pair with relative belief
-    ``w ~ N(mu, S)`` and combined radius ``r`` the estimate is the fraction of ``samples`` draws
-    of ``w`` with ``||w|| <= r`` (:func:`safety_filter.probability.collision_probability`,
-    ``method="monte_carlo"``, vectorised over pairs and steps). Pairs with
-    ``||mu|| - r >= 6 sqrt(lambda_max(S))`` are set to 0 without sampling: the half-space bound
-    ``Phi((r - ||mu||) / sqrt(a^T S a))`` puts their probability below ``1e-9``.
-
-    Returns:
-        probabilities ``(steps + 1, pairs)`` and the pair names (``"robot_0-robot_1"``, ...).
-    """
-    from safety_filter.probability import collision_probability
-
-    n, m = len(history.names), len(history.obstacle_radii)
-    first, second = pair_members(n, m)
-    robots = second >= 0
-    means, covs = history.belief_means, history.belief_covs
-    steps = len(means)
-    obstacle = np.tile(np.arange(m), n)  # robot-major, as pair_members
-    mu_b = np.empty(means[:, first].shape)
-    cov_b = np.empty(covs[:, first].shape)
-    mu_b[:, robots], cov_b[:, robots] = means[:, second[robots]], covs[:, second[robots]]
-    mu_b[:, ~robots] = history.obstacle_means[obstacle]
-    cov_b[:, ~robots] = history.obstacle_covs[obstacle]
-    mu_a, cov_a = means[:, first], covs[:, first]
-    radius_b = np.full(len(first), history.robot_radius)
-    radius_b[~robots] = history.obstacle_radii[obstacle]
-    names = [f"{history.names[i]}-{history.names[j]}"
-             for i, j in zip(first[robots], second[robots], strict=True)]
-    names += [f"{history.names[i]}-obstacle_{k}"
-              for i, k in zip(first[~robots], obstacle, strict=True)]
-
-    relative = np.linalg.norm(mu_a - mu_b, axis=-1)
-    spread = np.sqrt(np.linalg.eigvalsh(cov_a + cov_b)[..., -1])
-    near = relative - (history.robot_radius + radius_b) < _FAR_SIGMAS * spread
-    probability = np.zeros((steps, len(first)))
-    if near.any():
-        probability[near] = collision_probability(
-            mu_a[near], cov_a[near], mu_b[near], cov_b[near], history.robot_radius,
-            np.broadcast_to(radius_b, relative.shape)[near], method="monte_carlo",
-            n_samples=samples, rng=rng,
-        )
-    return probability, names
-
-
-def pair_members(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs of :func:`belief_collision_probability`: first robot ``(P,)`` and second robot
-    ``(P,)`` (``-1`` for an obstacle); robot pairs ``i < j`` first, then every robot with every
-    obstacle (robot-major)."""
-    first, second = np.triu_indices(n, k=1)
-    return (np.concatenate([first, np.repeat(np.arange(n), m)]),
-            np.concatenate([second, np.full(n * m, -1)]))
+    """:func:`run` summaries of ``base`` with each cell's changes (:meth:`RunSpec.replace`:
+    spec, filter or env fields), in order. Every cell runs the same seeds
+    (``seed .. seed + runs - 1``); one progress bar over all episodes."""
+    specs = [base.replace(**changes) for changes in cells]
+    return [r.summary for r in run_specs(specs, runs, seed, progress, executor)]
 
 
 def aggregate(
-    spec: ExperimentSpec, rows: list[dict[str, Any]], episodes: list[Episode]
+    spec: RunSpec, rows: list[dict[str, Any]], episodes: list[EpisodeRecord]
 ) -> dict[str, Any]:
     """The aggregates documented in :func:`run`, plus ``spec`` and ``per_run``."""
     n = spec.n_agents
@@ -420,23 +238,6 @@ def aggregate(
     return summary
 
 
-def _solve_record(info: Mapping[str, Any], policy: Any, agent: str) -> dict[str, Any] | None:
-    """Solve wall and CPU time, total time (s) and fallback flag of this robot-step, if it was
-    solved.
-
-    Filter mode: the wrapper's ``info["filter"]``; MPC-only: the policy's last solve report.
-    """
-    entry = info.get("filter")
-    if entry is None:
-        last = getattr(policy, "last_infos", None)
-        solve = None if last is None else last.get(agent)
-        if solve is None:
-            return None
-        entry = {"solve_time": solve.solve_time, "solve_cpu_time": solve.solve_cpu_time,
-                 "total_time": solve.total_time, "fallback": solve.fallback}
-    return entry
-
-
 def _true_distances(history: EpisodeHistory) -> tuple[np.ndarray, np.ndarray]:
     """True centre distances and surface gaps ``(steps + 1, pairs)`` of all robot-robot and
     robot-obstacle pairs (``inf`` columns if there are none)."""
@@ -456,12 +257,13 @@ def _true_distances(history: EpisodeHistory) -> tuple[np.ndarray, np.ndarray]:
     return distance, distance - np.concatenate(radii)
 
 
-def _epsilon(spec: ExperimentSpec) -> float | None:
-    return None if spec.mode == "nominal" else spec.epsilon
+def _epsilon(spec: RunSpec) -> float | None:
+    return spec.describe()["epsilon"]
 
 
-def _label(spec: ExperimentSpec) -> str:
-    what = "nominal" if spec.mode == "nominal" else f"{spec.method} eps={spec.epsilon:g}"
+def _label(spec: RunSpec) -> str:
+    view = spec.describe()
+    what = "nominal" if view["epsilon"] is None else f"{view['method']} eps={view['epsilon']:g}"
     return f"{spec.scenario} {spec.model} x{spec.n_agents} {what}"
 
 

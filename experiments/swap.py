@@ -14,18 +14,28 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from experiments import paper
-from experiments.runner import ExperimentResult, ExperimentSpec, run
+from agents.run import RunSpec
+from experiments import RISK_SAMPLES, paper
+from experiments.parallel import Executor
+from experiments.runner import ExperimentResult, run
 from experiments.tables import cell, markdown_table, percent, versus
 from pcc_envs.rendering import draw_episode
+from safety_filter.config import FilterConfig
+
+SWAP = RunSpec(scenario="swap", n_agents=4, filter=FilterConfig(), keep_right=0.8,
+               risk_samples=RISK_SAMPLES)
+"""The default swap: 4 unicycles, the goal-seeking nominal aiming 0.8 m right of its goal
+through the safety filter with its default options (``pcc_bound``, eps = 0.1, margin 0.2 m), so
+that robots meeting head-on pass on the same side like traffic in a roundabout (unfiltered, the
+0.8 m nominal still collides in most swaps: ``--mode nominal``)."""
 
 
-def run_swap(spec: ExperimentSpec, runs: int, seed: int = 0,
-             progress: bool = True) -> ExperimentResult:
+def run_swap(spec: RunSpec, runs: int, seed: int = 0, progress: bool = True,
+             executor: Executor | None = None) -> ExperimentResult:
     """Run the swap of ``spec`` (its ``scenario`` must be ``"swap"``) and attach the paper's."""
     if spec.scenario != "swap":
         raise ValueError(f"scenario: the swap experiment needs 'swap', got {spec.scenario!r}")
-    result = run(spec, runs, seed, progress)
+    result = run(spec, runs, seed, progress, executor=executor)
     result.summary["paper"] = paper.swap(spec.model, spec.n_agents)
     return result
 

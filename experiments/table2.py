@@ -13,28 +13,32 @@ fallback), which a valid method keeps near or below ``epsilon``. The default spe
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 
+from agents.run import RunSpec
 from experiments import paper
-from experiments.runner import ExperimentSpec, run_grid
+from experiments.parallel import Executor
+from experiments.runner import run_grid
+from experiments.swap import SWAP
 from experiments.tables import cell, markdown_table, percent, versus
 
 METHODS = ("bounding_volume", "thomas2021", "pcc_bound")
-CROSSING = ExperimentSpec(scenario="crossing", n_agents=1, keep_right=1.0)
+CROSSING = replace(SWAP, scenario="crossing", n_agents=1, keep_right=1.0)
 """The default Table 2 spec: the goal-seeking nominal through the filter, aiming 1 m right of
 the goal. The obstacle sits on the straight line; with a smaller offset the nominal heads into
 it and the filter stops the robot in front of it, and the paper's goal-tracking MPC
-(``mode="mpc-only"``, one RTI step per control step) stops there too."""
+(``--mode mpc-only``, one RTI step per control step) stops there too."""
 
 
-def run_table2(base: ExperimentSpec, runs: int, seed: int = 0,
+def run_table2(base: RunSpec, runs: int, seed: int = 0,
                methods: tuple[str, ...] = METHODS,
                noise_scales: tuple[float, ...] = paper.TABLE2_NOISE_SCALES,
-               progress: bool = True) -> dict[str, Any]:
+               progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     """Every (method, noise scale) cell of ``base`` (a ``crossing`` spec; same seeds in every
     cell).
 
@@ -43,11 +47,12 @@ def run_table2(base: ExperimentSpec, runs: int, seed: int = 0,
     ``pcc_bound``'s ``l`` and ``T`` are below ``bounding_volume``'s (the paper's claim for its
     method), when both were run.
     """
-    cells = [{"method": m, "noise_scale": float(s)} for s in noise_scales for m in methods]
+    cells = [{"method": m, "measurement_noise_scale": float(s)}
+             for s in noise_scales for m in methods]
     rows = []
-    summaries = run_grid(base, cells, runs, seed, progress, desc="table2")
+    summaries = run_grid(base, cells, runs, seed, progress, executor)
     for changes, s in zip(cells, summaries, strict=True):
-        method, scale = changes["method"], changes["noise_scale"]
+        method, scale = changes["method"], changes["measurement_noise_scale"]
         rows.append({
             "method": method,
             "noise_scale": scale,

@@ -3,7 +3,8 @@
 Each module in :mod:`pcc.commands` (commands) and :mod:`benchmarks` (``pcc bench`` targets)
 contributes sub-commands through a function ``register(subparsers, bench_subparsers)``; this file
 only discovers and dispatches them. A ``ValueError`` raised by a command (bad input found by the
-library) is printed as ``pcc: <message>`` with exit status 2, as argparse does for bad syntax.
+library) and a usage error found by argparse are printed as one line ``pcc: <message>`` with
+exit status 2.
 """
 
 from __future__ import annotations
@@ -17,8 +18,19 @@ import benchmarks
 from pcc import commands
 
 
+class UsageError(ValueError):
+    """Bad command-line syntax or value, found by argparse."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is raised (and reported in one line by :func:`main`)."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog.removeprefix('pcc ')}: {message}")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="pcc",
         description="Probabilistic collision constraints: probability methods, environments, "
         "the chance-constrained MPC safety filter, experiments and training.",
@@ -34,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         result = args.func(args)
     except ValueError as error:
         print(f"pcc: {error}", file=sys.stderr)

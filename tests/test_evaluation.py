@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
+from train.env_spec import EnvSpec
 
 from experiments.evaluation import run_episodes
 from pcc.cli import main
-from train.env_spec import EnvSpec
 
 METRIC_KEYS = {"goal_rate", "collision_rate", "agent_collision_rate", "collisions",
                "timeout_rate", "mean_episode_length", "intervention_rate",

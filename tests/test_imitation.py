@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.logger import configure
+from train.env_spec import EnvSpec
 
 from agents.goal_seeking import GoalSeeking
 from agents.mpc_only import MPCOnly
 from pcc.cli import main
 from train import imitation
 from train.config import load_config
-from train.env_spec import EnvSpec
 from train.masked_ppo import MaskedPPO
 from train.vec_env import ParallelVecEnv
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from train.env_spec import EnvSpec
 
 from pcc.cli import main
 from train.config import default_values, load_config
-from train.env_spec import EnvSpec
 from train.training import TrainOptions, find_checkpoint, train
 
 TINY = {"n_copies": 2, "n_steps": 64, "batch_size": 256, "n_epochs": 2, "net_arch": [32, 32],

@@ -9,7 +9,6 @@ transition gives the intervention statistics (:func:`train.metrics.filter_readou
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
+from agents.run import dumps
 from train.metrics import filter_readout
 
 
@@ -126,10 +126,10 @@ class RolloutStats(BaseCallback):
                     "mean_correction_norm", "rollout_agent_steps_per_s"):
             if row[key] is not None:
                 self.logger.record(f"pcc/{key}", row[key])
-        self.path.write_text(json.dumps(self.history, indent=1))
+        self.path.write_text(dumps(self.history, indent=1))
 
     def _on_training_end(self) -> None:
-        self.path.write_text(json.dumps(self.history, indent=1))
+        self.path.write_text(dumps(self.history, indent=1))
 
 
 def _mean(values: list) -> float | None:

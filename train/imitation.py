@@ -34,6 +34,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.episode import run_episode
+
 _SEED_BASE = 10_000_000
 
 
@@ -72,6 +74,37 @@ Actor = Callable[[np.ndarray], np.ndarray]
 """Deterministic learner: observations ``(n, obs_dim)`` -> actions ``(n, act_dim)``."""
 
 
+class _DAggerDriver:
+    """The executed policy of one collection round: the expert's clipped labels, each replaced
+    by the learner's action with probability ``learner_probability`` (module docstring)."""
+
+    def __init__(self, expert: Any, learner: Actor | None, learner_probability: float,
+                 rng: np.random.Generator) -> None:
+        self.expert, self.learner, self.probability, self.rng = (
+            expert, learner, learner_probability, rng)
+        self.observations: dict[str, np.ndarray] = {}
+        self.labels: dict[str, np.ndarray] = {}
+
+    def reset(self, seed: int | None = None) -> None:
+        self.expert.reset(seed=seed)
+
+    def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
+        agents = list(env.agents)  # ``observations`` also holds the robots that just finished
+        self.observations = {a: observations[a] for a in agents}
+        labels = self.expert.act(self.observations, env)
+        self.labels = {a: np.clip(np.asarray(labels[a], dtype=np.float32), -1.0, 1.0)
+                       for a in agents}
+        executed = dict(self.labels)
+        if self.learner is not None and self.probability > 0:
+            batch = np.stack([np.asarray(self.observations[a], dtype=np.float32)
+                              for a in agents])
+            own = self.learner(batch)
+            for k, agent in enumerate(agents):
+                if self.rng.random() < self.probability:
+                    executed[agent] = np.clip(own[k], -1.0, 1.0).astype(np.float32)
+        return executed
+
+
 def collect(env: Any, expert: Any, episodes: int, seed: int, round_index: int = 0,
             learner: Actor | None = None, learner_probability: float = 0.0,
             gamma: float = 0.99) -> Demonstrations:
@@ -86,51 +119,46 @@ def collect(env: Any, expert: Any, episodes: int, seed: int, round_index: int = 
         learner_probability: chance per robot-step that the learner's action is executed.
         gamma: discount of the recorded returns.
     """
-    rng = np.random.default_rng([seed, round_index])
+    driver = _DAggerDriver(expert, learner, learner_probability,
+                           np.random.default_rng([seed, round_index]))
     observations, actions, returns = [], [], []
-    goals = agent_episodes = 0
+    counts = {"goals": 0, "agent_episodes": 0}
     start = time.perf_counter()
+    trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+
+    def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
+        for agent, obs in driver.observations.items():
+            trajectories.setdefault(agent, []).append(
+                (np.asarray(obs, dtype=np.float32), driver.labels[agent],
+                 float(rewards[agent])))
+            if agent not in env.agents:
+                counts["agent_episodes"] += 1
+                counts["goals"] += bool(infos[agent].get("goal_reached"))
+
     for episode in range(episodes):
-        obs, _ = env.reset(seed=imitation_seed(seed, round_index, episode))
-        expert.reset(seed=imitation_seed(seed, round_index, episode))
-        trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
-        while env.agents:
-            agents = list(env.agents)  # ``obs`` also holds the robots that just finished
-            obs = {a: obs[a] for a in agents}
-            labels = expert.act(obs, env)
-            executed = {a: np.clip(np.asarray(labels[a], dtype=np.float32), -1.0, 1.0)
-                        for a in agents}
-            if learner is not None and learner_probability > 0:
-                batch = np.stack([np.asarray(obs[a], dtype=np.float32) for a in agents])
-                own = learner(batch)
-                for k, agent in enumerate(agents):
-                    if rng.random() < learner_probability:
-                        executed[agent] = np.clip(own[k], -1.0, 1.0).astype(np.float32)
-            next_obs, rewards, _, _, infos = env.step(executed)
-            for agent in agents:
-                trajectories.setdefault(agent, []).append(
-                    (np.asarray(obs[agent], dtype=np.float32),
-                     np.clip(np.asarray(labels[agent], dtype=np.float32), -1.0, 1.0),
-                     float(rewards[agent])))
-                if agent not in env.agents:
-                    agent_episodes += 1
-                    goals += bool(infos[agent].get("goal_reached"))
-            obs = next_obs
+        trajectories.clear()
+        run_episode(None, imitation_seed(seed, round_index, episode), env=env, policy=driver,
+                    observer=record)
         for steps in trajectories.values():
-            ret, backwards = 0.0, []
-            for _, _, reward in reversed(steps):
-                ret = reward + gamma * ret
-                backwards.append(ret)
             observations.extend(step[0] for step in steps)
             actions.extend(step[1] for step in steps)
-            returns.extend(reversed(backwards))
+            returns.extend(_discounted([step[2] for step in steps], gamma))
     stats = {"round": round_index, "episodes": episodes, "samples": len(observations),
              "learner_probability": learner_probability,
-             "goal_rate": goals / max(agent_episodes, 1),
+             "goal_rate": counts["goals"] / max(counts["agent_episodes"], 1),
              "wall_time_s": time.perf_counter() - start}
     return Demonstrations(np.array(observations, dtype=np.float32).reshape(len(observations), -1),
                           np.array(actions, dtype=np.float32).reshape(len(actions), -1),
                           np.array(returns, dtype=np.float32), [stats])
+
+
+def _discounted(rewards: list[float], gamma: float) -> list[float]:
+    """The discounted return from every step of one robot's episode."""
+    ret, backwards = 0.0, []
+    for reward in reversed(rewards):
+        ret = reward + gamma * ret
+        backwards.append(ret)
+    return backwards[::-1]
 
 
 def behaviour_clone(policy: Any, data: Demonstrations, epochs: int, batch_size: int,

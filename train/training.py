@@ -29,8 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agents.run import RunSpec, dumps
+from safety_filter.config import FilterConfig
 from train.config import TrainConfig
-from train.env_spec import EnvSpec
 
 _CHECKPOINT = re.compile(r"ppo_(\d+)_steps\.zip$")
 
@@ -40,7 +41,8 @@ class TrainOptions:
     """One ``pcc train`` invocation.
 
     Attributes:
-        env: the training environment (filter included or not).
+        env: the training environment (:class:`agents.run.RunSpec`; its ``filter``, if any,
+            sits inside the env; its ``policy`` is not used).
         timesteps: total SB3 timesteps to reach (slot-steps, padding of finished robots
             included; a resumed run continues up to this total).
         seed: seeds the env copies (copy ``k``: ``seed + k * n_agents``), torch and numpy.
@@ -48,15 +50,29 @@ class TrainOptions:
         config: hyper-parameters.
         resume: a checkpoint zip, or a run directory (its latest checkpoint), to continue from.
         progress: show the progress bar.
+        force: overwrite an existing ``out/model.zip`` (without it, and without ``resume``,
+            training into a run directory that holds a model is refused).
     """
 
-    env: EnvSpec
+    env: RunSpec
     timesteps: int
     seed: int
     out: Path
     config: TrainConfig
     resume: Path | None = None
     progress: bool = True
+    force: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) \
+                or self.timesteps < 1:
+            raise ValueError(f"timesteps: must be an integer >= 1, got {self.timesteps!r}")
+        if self.env.policy == "mpc_only":
+            raise ValueError("env: the training spec's policy must not be mpc_only")
+        model = Path(self.out) / "model.zip"
+        if model.exists() and not self.force and self.resume is None:
+            raise ValueError(f"out: {model} exists; pass --force to overwrite it or choose a "
+                             "fresh --out")
 
 
 def train(options: TrainOptions) -> dict[str, Any]:
@@ -72,7 +88,7 @@ def train(options: TrainOptions) -> dict[str, Any]:
     config, out = options.config, Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.torch_threads)
-    spec = options.env.replace(options={**config.env, **options.env.options})
+    spec = options.env.replace(env_options={**config.env, **options.env.env_options})
     factory = functools.partial(training_env, spec, config.proximity_weight,
                                 config.proximity_distance)
     venv = ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
@@ -132,13 +148,13 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "versions": {"stable_baselines3": stable_baselines3.__version__,
                      "torch": torch.__version__},
     }
-    (out / "training.json").write_text(json.dumps(summary, indent=2))
+    (out / "training.json").write_text(dumps(summary, indent=2))
     return summary
 
 
-def training_env(spec: EnvSpec, proximity_weight: float, proximity_distance: float) -> Any:
+def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: float) -> Any:
     """``spec``'s env, with the proximity shaping of :mod:`train.shaping` when the weight > 0."""
-    env = spec.make()
+    env = spec.make_env()
     if proximity_weight > 0:
         from train.shaping import ProximityPenalty
 
@@ -146,7 +162,7 @@ def training_env(spec: EnvSpec, proximity_weight: float, proximity_distance: flo
     return env
 
 
-def _imitate(model: Any, spec: EnvSpec, config: TrainConfig, seed: int,
+def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int,
              out: Path) -> dict[str, Any] | None:
     """DAgger of MPC-only into ``model`` (:mod:`train.imitation`) when
     ``config.imitation_rounds > 0``; saves ``imitation.zip`` (the clone) and
@@ -158,14 +174,11 @@ def _imitate(model: Any, spec: EnvSpec, config: TrainConfig, seed: int,
     from agents.mpc_only import MPCOnly
     from train import imitation
 
-    env = training_env(spec.replace(filter=False), config.proximity_weight,
+    env = training_env(spec.replace(filter=None), config.proximity_weight,
                        config.proximity_distance)
-    margin = {} if spec.margin is None else {"margin": spec.margin}
     try:
         data, record = imitation.imitate(
-            model.policy, env,
-            MPCOnly(epsilon=spec.epsilon, method=spec.method,
-                    risk_allocation=spec.risk_allocation, **margin),
+            model.policy, env, MPCOnly(spec.filter or FilterConfig()),
             config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
             config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma,
             seed)
@@ -206,7 +219,7 @@ def find_checkpoint(path: Path) -> Path:
     return found[-1][1]
 
 
-def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec,
+def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: RunSpec,
                         window: int = 10) -> None:
     """Mean return and goal/collision (and intervention) rates against SB3 timesteps.
 
@@ -233,7 +246,8 @@ def plot_learning_curve(history: list[dict[str, Any]], path: Path, spec: EnvSpec
     ax_rate.set_ylim(-0.02, 1.02)
     ax_rate.legend(loc="best")
     title = f"PPO, {spec.n_agents} {spec.model}s, {spec.scenario}"
-    title += f", filter eps={spec.epsilon} ({spec.method})" if spec.filter else ", no filter"
+    title += (f", filter eps={spec.filter.epsilon} ({spec.filter.method})" if spec.filtered
+              else ", no filter")
     fig.suptitle(f"{title} — moving average over {window} rollouts")
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -1,20 +1,23 @@
 """``pcc swap``, ``pcc table2``, ``pcc epsilon-sweep`` and ``pcc report``: the paper's
 experiments with its numbers beside ours (:mod:`experiments`).
 
-Every command takes ``--seed`` (run ``i`` uses ``seed + i``), ``--json`` (the result on stdout),
-``--plot FILE`` (the figure) and shows tqdm progress on stderr (``--no-progress`` hides it).
-``--horizon`` and ``--max-steps`` shorten runs (CI). Heavy imports happen inside the commands.
+Every command takes ``--seed`` (run ``i`` uses ``seed + i``), ``--json`` (the result on stdout,
+strict JSON), ``--plot FILE`` (the figure), every safety-filter option
+(:func:`pcc.options.add_filter_options`; the swept ones excepted), ``--env KEY=VALUE``,
+``--workers N`` / ``--ray-address ADDR`` (episodes as Ray tasks, :mod:`experiments.parallel`)
+and shows tqdm progress on stderr (``--no-progress`` hides it). ``--horizon`` and
+``--max-steps`` shorten runs (CI). Heavy imports happen inside the commands.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from experiments import RISK_SAMPLES
+from pcc import options
 
 _MODELS = ("unicycle", "quadrotor")
 _MODES = ("filter", "mpc-only", "nominal")
@@ -29,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction,
         "robot treats the others as moving obstacles through their communicated plans. Prints "
         "success, collisions, minimum true separation, path length, duration and MPC solve "
         "times beside the paper's numbers. Unset options take the experiment's defaults "
-        "(experiments.runner.ExperimentSpec), printed with the result.")
+        "(experiments.swap.SWAP), printed with the result.")
     swap.add_argument("--runs", type=int, default=10, help="seeded runs (default 10, as the "
                       "paper)")
     _add_spec_arguments(swap, agents=True)
@@ -46,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction,
                         help="constraint methods (default bounding_volume thomas2021 pcc_bound)")
     table2.add_argument("--noise-scales", nargs="+", type=float, default=None,
                         help="measurement noise factors (default 1 4 16)")
-    _add_spec_arguments(table2, method=False)
+    _add_spec_arguments(table2, exclude=("method",))
     _add_output_arguments(table2)
     table2.set_defaults(func=_table2)
 
@@ -61,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction,
                        help="thresholds (default 0.01 0.02 0.05 0.1 0.15 0.2 0.25 0.3)")
     sweep.add_argument("--methods", nargs="+", default=None,
                        help="constraint methods (default thomas2021 pcc_bound)")
-    _add_spec_arguments(sweep, agents=True, epsilon=False, method=False)
+    _add_spec_arguments(sweep, agents=True, exclude=("epsilon", "method"))
     _add_output_arguments(sweep)
     sweep.set_defaults(func=_sweep)
 
@@ -81,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction,
     report.add_argument("--sweep-runs", type=int, default=10,
                         help="runs per epsilon-sweep point (default 10)")
     report.add_argument("--horizon", type=int, default=None, help="MPC steps (default: the "
-                        "filter's, 10 unicycle / 20 quadrotor)")
+                        "model's, 10 unicycle / 20 quadrotor)")
     report.add_argument("--max-steps", type=int, default=None,
                         help="episode step limit (default 400 = 40 s)")
     report.add_argument("--render-only", action="store_true",
@@ -89,34 +92,29 @@ def register(subparsers: argparse._SubParsersAction,
                         "OUT/results.json without running anything")
     report.add_argument("--seed", type=int, default=0)
     report.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    options.add_parallel_options(report)
     report.set_defaults(func=_report)
 
 
 def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
-                        epsilon: bool = True, method: bool = True) -> None:
-    """The :class:`~experiments.runner.ExperimentSpec` fields; unset = the base spec's."""
+                        exclude: tuple[str, ...] = ()) -> None:
+    """The run-spec options; unset = the base spec's. ``exclude``: filter fields the command
+    sweeps itself."""
     parser.add_argument("--model", choices=_MODELS, help="robot model (default unicycle)")
     if agents:
         parser.add_argument("--agents", type=int, help="robots (default 4)")
     parser.add_argument("--mode", choices=_MODES,
                         help="filter: goal-seeking nominal through the safety filter "
                         "(default); mpc-only: the paper's goal-tracking MPC; nominal: no filter")
-    if epsilon:
-        parser.add_argument("--epsilon", type=float,
-                            help="collision-probability bound per neighbour and step "
-                            "(default 0.1)")
-    if method:
-        parser.add_argument("--method", help="constraint method (default pcc_bound)")
-    parser.add_argument("--horizon", type=int,
-                        help="MPC steps (default: 10 unicycle, 20 quadrotor)")
     parser.add_argument("--max-steps", type=int, help="episode step limit (default 400 = 40 s)")
     parser.add_argument("--keep-right", type=float,
                         help="lateral aim offset of the goal-seeking nominal (m)")
-    parser.add_argument("--margin", type=float,
-                        help="the filter's soft robustness margin (m; the filter's default is 0.2)")
     parser.add_argument("--risk-samples", type=int,
                         help="Monte Carlo draws per pair-step of the collision probability "
                         f"under the beliefs (0 = off; default {RISK_SAMPLES})")
+    options.add_env_option(parser)
+    options.add_filter_options(parser, exclude)
+    options.add_parallel_options(parser)
 
 
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -126,19 +124,25 @@ def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-_SPEC_ARGUMENTS = {"model": "model", "agents": "n_agents", "mode": "mode", "epsilon": "epsilon",
-                   "method": "method", "horizon": "horizon", "max_steps": "max_steps",
-                   "keep_right": "keep_right", "margin": "margin",
-                   "risk_samples": "risk_samples"}
-
-
 def _spec(args: argparse.Namespace, base: Any) -> Any:
-    """``base`` with every spec option given on the command line."""
-    from dataclasses import replace
+    """``base`` (a :class:`agents.run.RunSpec`) with every spec option given on the command
+    line: model, robots, env options, mode, then the filter options."""
+    from experiments.runner import with_mode
 
-    given = {field: getattr(args, name) for name, field in _SPEC_ARGUMENTS.items()
-             if getattr(args, name, None) is not None}
-    return replace(base, **given)
+    env = options.env_options(args)
+    if args.max_steps is not None:
+        env["max_steps"] = args.max_steps
+    given = {k: v for k, v in (("model", args.model), ("n_agents", getattr(args, "agents", None)),
+                               ("keep_right", args.keep_right),
+                               ("risk_samples", args.risk_samples)) if v is not None}
+    spec = replace(base, **given, env_options={**base.env_options, **env})
+    if args.mode is not None:
+        spec = with_mode(spec, args.mode)
+    if spec.filter is None:
+        if options.filter_options_given(args):
+            raise ValueError("filter options have no effect with --mode nominal (no filter)")
+        return spec
+    return replace(spec, filter=options.filter_config(args, spec.filter))
 
 
 def _settings(spec: dict[str, Any], swept: tuple[str, ...] = ()) -> str:
@@ -154,7 +158,7 @@ def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any
     if args.plot is not None:
         plot(args.plot)
     if args.json:
-        print(json.dumps(result, indent=2))
+        options.print_json(result)
     else:
         print(text)
         if args.plot is not None:
@@ -163,10 +167,11 @@ def _emit(args: argparse.Namespace, result: dict[str, Any], text: str, plot: Any
 
 
 def _swap(args: argparse.Namespace) -> int:
-    from experiments.runner import ExperimentSpec
-    from experiments.swap import plot_swap, robot_table, run_swap, swap_table
+    from experiments.swap import SWAP, plot_swap, robot_table, run_swap, swap_table
 
-    result = run_swap(_spec(args, ExperimentSpec()), args.runs, args.seed, not args.no_progress)
+    spec = _spec(args, SWAP)
+    with options.executor(args) as executor:
+        result = run_swap(spec, args.runs, args.seed, not args.no_progress, executor)
     summary = result.summary
     text = (f"{swap_table([summary])}\n\nper robot over {summary['runs']} run(s):\n"
             f"{robot_table(summary)}\n\n{_settings(summary['spec'])}")
@@ -177,10 +182,11 @@ def _table2(args: argparse.Namespace) -> int:
     from experiments import paper
     from experiments.table2 import CROSSING, METHODS, plot_table2, run_table2, table2_table
 
-    result = run_table2(_spec(args, CROSSING), args.runs, args.seed,
-                        tuple(args.methods or METHODS),
-                        tuple(args.noise_scales or paper.TABLE2_NOISE_SCALES),
-                        not args.no_progress)
+    spec = _spec(args, CROSSING)
+    with options.executor(args) as executor:
+        result = run_table2(spec, args.runs, args.seed, tuple(args.methods or METHODS),
+                            tuple(args.noise_scales or paper.TABLE2_NOISE_SCALES),
+                            not args.no_progress, executor)
     text = f"{table2_table(result)}\n\n{_settings(result['spec'], ('method', 'n_agents'))}"
     return _emit(args, result, text, lambda path: plot_table2(result, path))
 
@@ -196,11 +202,10 @@ def _sweep(args: argparse.Namespace) -> int:
     )
 
     spec = _spec(args, SWEEP)
-    if not spec.risk_samples:
-        print("pcc epsilon-sweep: --risk-samples must be > 0", file=sys.stderr)
-        return 2
-    result = run_epsilon_sweep(spec, args.runs, args.seed, tuple(args.epsilons or EPSILONS),
-                               tuple(args.methods or METHODS), not args.no_progress)
+    with options.executor(args) as executor:
+        result = run_epsilon_sweep(spec, args.runs, args.seed, tuple(args.epsilons or EPSILONS),
+                                   tuple(args.methods or METHODS), not args.no_progress,
+                                   executor)
     text = (f"{sweep_table(result)}\n\npaper: {result['paper']}\n"
             f"{_settings(result['spec'], ('method', 'epsilon'))}")
     return _emit(args, result, text, lambda path: plot_sweep(result, path))
@@ -215,6 +220,8 @@ def _report(args: argparse.Namespace) -> int:
         plan = ReportPlan(runs=args.runs, scale_runs=args.scale_runs,
                           table2_runs=args.table2_runs, sweep_runs=args.sweep_runs,
                           seed=args.seed).shortened(args.horizon, args.max_steps)
-        path = build_report(args.out, plan, progress=not args.no_progress)
+        with options.executor(args) as executor:
+            path = build_report(args.out, plan, progress=not args.no_progress,
+                                executor=executor)
     print(f"wrote {path}")
     return 0

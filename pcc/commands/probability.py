@@ -9,11 +9,12 @@ scipy and matplotlib are imported inside the command functions.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from agents.run import dumps
 
 # Table 1 of the paper: robot (0.38, 0) m, radius 0.2 m, covariance diag(0.04, 0.04) m^2;
 # obstacle at the origin, radius 0.2 m, deterministic. Paper values per method (None: no row).
@@ -144,7 +145,7 @@ def _format_table1(rows: list[dict[str, Any]], obstacle_cov: float) -> str:
 
 def _table1(args: argparse.Namespace) -> int:
     rows = table1_rows(_positive("--repeats", args.repeats), args.obstacle_cov)
-    print(json.dumps(rows, indent=2) if args.json else _format_table1(rows, args.obstacle_cov))
+    print(dumps(rows, indent=2) if args.json else _format_table1(rows, args.obstacle_cov))
     return 0
 
 
@@ -263,7 +264,7 @@ def _validity(args: argparse.Namespace) -> int:
     rows, results = validity_rows()
     if args.plot is not None:
         _plot_validity(results, args.plot)
-    print(json.dumps(rows, indent=2) if args.json else _format_validity(rows))
+    print(dumps(rows, indent=2) if args.json else _format_validity(rows))
     if args.plot is not None and not args.json:
         print(f"wrote {args.plot}")
     return 0

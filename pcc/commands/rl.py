@@ -7,9 +7,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from pcc import options
 
 _MODELS = ("unicycle", "quadrotor")
 _SCENARIOS = ("random", "swap", "crossing")
@@ -35,13 +39,16 @@ def register(subparsers: argparse._SubParsersAction,
     train.add_argument("--copies", type=int, help="env copies (overrides the config n_copies)")
     train.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
                        help="step env copies in worker processes (overrides the config)")
+    train.add_argument("--force", action="store_true",
+                       help="overwrite an existing OUT/model.zip")
     _add_output_arguments(train)
     train.set_defaults(func=_train)
 
     evaluate = subparsers.add_parser(
         "evaluate", help="goal, collision and intervention rates of a policy (seeded episodes)",
-        description="Evaluate a PPO model (zip or run directory) or a baseline. The env "
-        "defaults to the one in the run's training.json.")
+        description="Evaluate a PPO model (zip or run directory) or a baseline. The env and "
+        "the filter (on a run trained with --filter) default to the ones in the run's "
+        "training.json; --no-filter evaluates without it.")
     evaluate.add_argument("--policy", required=True,
                           help="PPO model zip, pcc train run directory, goal_seeking or mpc_only")
     _add_env_arguments(evaluate, defaults=False)
@@ -52,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction,
                           help="also run PPO +/- filter, goal-seeking + filter and MPC-only")
     evaluate.add_argument("--out", type=Path,
                           help="write the JSON here (and, with --compare, a PNG beside it)")
+    evaluate.add_argument("--keep-right", type=float, default=None,
+                          help="lateral aim offset of goal_seeking (m, default 0)")
+    options.add_parallel_options(evaluate)
     _add_output_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
@@ -70,19 +80,12 @@ def _add_env_arguments(parser: argparse.ArgumentParser, defaults: bool,
     parser.add_argument("--model", choices=_MODELS, default="unicycle" if defaults else None)
     parser.add_argument("--agents", type=int, default=4 if defaults else None)
     parser.add_argument("--scenario", choices=_SCENARIOS, default="random" if defaults else None)
+    options.add_env_option(parser)
     if with_filter:
         parser.add_argument("--filter", action=argparse.BooleanOptionalAction,
                             default=False if defaults else None,
                             help="run the safety filter inside the env")
-    parser.add_argument("--epsilon", type=float, default=0.1 if defaults else None,
-                        help="filter collision-probability bound (default 0.1)")
-    parser.add_argument("--method", default="pcc_bound" if defaults else None,
-                        help="filter constraint method (default pcc_bound)")
-    parser.add_argument("--margin", type=float, default=None,
-                        help="filter soft robustness margin in m (default: the filter's, 0.2)")
-    parser.add_argument("--risk-allocation", choices=("step", "horizon"), default=None,
-                        help="what --epsilon bounds: one planned step (default) or any step of "
-                        "the plan (eps / N per step)")
+    options.add_filter_options(parser)
 
 
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,29 +93,35 @@ def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-def _env_spec(args: argparse.Namespace, base: Any) -> Any:
-    """``base`` (an EnvSpec) with every env option given on the command line."""
-    changes = {"model": args.model, "n_agents": args.agents, "scenario": args.scenario,
-               "filter": getattr(args, "filter", None), "epsilon": args.epsilon,
-               "method": args.method, "margin": args.margin,
-               "risk_allocation": args.risk_allocation}
-    return base.replace(**{k: v for k, v in changes.items() if v is not None})
+def _run_spec(args: argparse.Namespace, base: Any) -> Any:
+    """``base`` (a :class:`agents.run.RunSpec`) with every env and filter option given on the
+    command line. ``--filter`` adds the filter (``--no-filter`` removes it); filter options
+    apply to the base's filter, or to the defaults."""
+    given = {k: v for k, v in (("model", args.model), ("n_agents", args.agents),
+                               ("scenario", args.scenario)) if v is not None}
+    spec = replace(base, **given, env_options={**base.env_options, **options.env_options(args)})
+    filtered = getattr(args, "filter", None)
+    config = spec.filter
+    if filtered is False:
+        config = None
+    elif filtered or options.filter_options_given(args) or spec.policy == "mpc_only":
+        config = options.filter_config(args, config)
+    return replace(spec, filter=config)
 
 
 def _train(args: argparse.Namespace) -> int:
+    from agents.run import RunSpec
     from train.config import load_config
-    from train.env_spec import EnvSpec
     from train.training import TrainOptions, train
 
     overrides = {k: v for k, v in (("n_copies", args.copies), ("subprocess", args.subprocess))
                  if v is not None}
-    options = TrainOptions(env=_env_spec(args, EnvSpec()), timesteps=args.timesteps,
-                           seed=args.seed, out=args.out,
-                           config=load_config(args.config, **overrides), resume=args.resume,
-                           progress=not args.no_progress)
-    summary = train(options)
+    run = TrainOptions(env=_run_spec(args, RunSpec()), timesteps=args.timesteps,
+                       seed=args.seed, out=args.out, config=load_config(args.config, **overrides),
+                       resume=args.resume, progress=not args.no_progress, force=args.force)
+    summary = train(run)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        options.print_json(summary)
     else:
         final = summary["final_rollout"]
         if summary["imitation"]:
@@ -120,7 +129,7 @@ def _train(args: argparse.Namespace) -> int:
             print(f"imitation: {len(record['rounds'])} DAgger rounds, {record['samples']} "
                   f"expert-labelled robot-steps in {record['wall_time_s']:.0f} s")
         print(f"{summary['timesteps']} timesteps in {summary['wall_time_s']:.0f} s "
-              f"(filter {'on' if options.env.filter else 'off'}): "
+              f"(filter {'on' if run.env.filtered else 'off'}): "
               f"{summary['env_steps_per_s']:.0f} env-steps/s, "
               f"{summary['agent_steps_per_s']:.0f} agent-steps/s")
         if final:
@@ -132,41 +141,60 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from experiments.evaluation import BASELINES, evaluate, plot_comparison
-    from train.env_spec import EnvSpec
+    from experiments.evaluation import evaluate, plot_comparison
 
-    base = EnvSpec()
-    if args.policy not in BASELINES:
-        from agents.ppo import resolve_model_path
-
-        record = resolve_model_path(args.policy).parent / "training.json"
-        if record.exists():
-            base = EnvSpec.from_dict(json.loads(record.read_text())["env"]).replace(filter=False)
-    spec = _env_spec(args, base)
-    result = evaluate(args.policy, spec, args.episodes, seed=args.seed, compare=args.compare,
-                      progress=not args.no_progress)
+    base, source = _evaluation_base(args.policy)
+    if args.keep_right is not None:
+        base = replace(base, keep_right=args.keep_right)
+    spec = _run_spec(args, base)
+    trained_filter = source is not None and spec.filter is not None and spec.filter == base.filter
+    if trained_filter:
+        print(f"evaluating with the filter of {source} (--no-filter: without)", file=sys.stderr)
+    with options.executor(args) as executor:
+        result = evaluate(spec, args.episodes, seed=args.seed, compare=args.compare,
+                          progress=not args.no_progress, executor=executor)
+    result["filter_from"] = str(source) if trained_filter else None
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2))
+        args.out.write_text(options.dumps(result, indent=2))
         if args.compare:
             plot_comparison(result["comparison"], args.out.with_suffix(".png"))
     if args.json:
-        print(json.dumps(result, indent=2))
+        options.print_json(result)
     else:
         _print_table(result.get("comparison", [{"label": args.policy, **result}]))
+        if result["filter_from"]:
+            print(f"filter: {spec.filter.to_dict()} (from {source})")
     return 0
 
 
+def _evaluation_base(policy: str) -> tuple[Any, Path | None]:
+    """The run spec ``policy`` is evaluated in by default: the env and filter of its
+    ``training.json`` for a PPO run (and the path), else the defaults (and ``None``)."""
+    from agents.run import BASELINES, RunSpec
+
+    if policy in BASELINES:
+        return RunSpec(policy=policy), None
+    from agents.ppo import resolve_model_path
+
+    record = resolve_model_path(policy).parent / "training.json"
+    if not record.exists():
+        return RunSpec(policy=policy), None
+    trained = RunSpec.from_dict(json.loads(record.read_text())["env"])
+    return replace(trained, policy=policy, keep_right=0.0, risk_samples=0), record
+
+
 def _bench(args: argparse.Namespace) -> int:
+    from agents.run import RunSpec
     from train.config import load_config
-    from train.env_spec import EnvSpec
     from train.training import TrainOptions, train
 
     config = load_config(args.config)
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for filtered in (False, True):
-            spec = _env_spec(args, EnvSpec()).replace(filter=filtered)
+            spec = _run_spec(args, RunSpec())
+            spec = replace(spec, filter=options.filter_config(args) if filtered else None)
             summary = train(TrainOptions(env=spec, timesteps=args.timesteps, seed=0,
                                          out=Path(tmp) / str(filtered), config=config,
                                          progress=not args.no_progress))
@@ -175,7 +203,7 @@ def _bench(args: argparse.Namespace) -> int:
                                         "agent_steps_per_s")}
     rows["slowdown"] = rows["no_filter"]["agent_steps_per_s"] / rows["filter"]["agent_steps_per_s"]
     if args.json:
-        print(json.dumps(rows, indent=2))
+        options.print_json(rows)
     else:
         for name in ("no_filter", "filter"):
             row = rows[name]

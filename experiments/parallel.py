@@ -1,0 +1,159 @@
+"""Seeded episodes in parallel: in-process, on a local Ray, or on a Ray cluster.
+
+:func:`map_seeded` (or an open :class:`Executor`, to share one Ray start-up between several
+maps) applies a picklable ``function`` to every item (a seed, or a ``(spec, seed)`` pair) and
+returns the results in item order. Every episode is seeded by its item alone, so the results do
+not depend on how many workers ran them or in which order they finished.
+
+* ``workers=1`` and no ``ray_address``: a plain loop in this process; Ray is not imported.
+* ``workers=N > 1``: a local Ray with ``N`` CPUs is started (and shut down afterwards) unless
+  one is already running in this process; at most ``N`` episodes run at a time, one per Ray task.
+* ``ray_address``: ``ray.init(address=...)`` joins a running cluster (``ray start --head``);
+  ``workers`` then caps the tasks in flight (default: the cluster's CPUs).
+
+A task whose worker process dies (killed, out of memory, node lost) is retried ``max_retries``
+times by Ray; an episode still failing then is *lost* and counted in :attr:`Mapped.lost`, never
+silently dropped. An exception raised by ``function`` itself is raised here. Ray is optional
+(``pip install -e '.[distributed]'``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from tqdm.auto import tqdm
+
+MAX_RETRIES = 3
+
+
+@dataclass
+class Mapped:
+    """Results of the completed items (in item order) and the items that were lost."""
+
+    results: list[Any]
+    items: list[Any]
+    lost: list[Any] = field(default_factory=list)
+
+
+class Executor:
+    """Where :meth:`map` runs its items (see the module docstring); a context manager.
+
+    Args:
+        workers: tasks in flight at once (``1``: in-process unless ``ray_address`` is given).
+        ray_address: address of a running Ray cluster (``"auto"``, ``"ray://host:10001"`` ...).
+        progress: tqdm bar on stderr, advanced as items finish.
+        max_retries: Ray retries of a task whose worker died.
+    """
+
+    def __init__(self, workers: int = 1, ray_address: str | None = None, progress: bool = True,
+                 max_retries: int = MAX_RETRIES) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
+        self.workers = workers
+        self.ray_address = ray_address
+        self.progress = progress
+        self.max_retries = max_retries
+        self._ray: Any = None
+        self._started = False
+        self._depth = 0
+
+    @property
+    def parallel(self) -> bool:
+        return self.workers > 1 or self.ray_address is not None
+
+    def __enter__(self) -> Executor:
+        if self.parallel and self._ray is None:
+            self._ray = _import_ray()
+            if not self._ray.is_initialized():
+                self._init()
+        self._depth += 1
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            if self._started:
+                self._ray.shutdown()
+                self._started = False
+            self._ray = None
+
+    def _init(self) -> None:
+        ray = self._ray
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+        if self.ray_address is None:
+            ray.init(num_cpus=self.workers, include_dashboard=False, logging_level="ERROR",
+                     configure_logging=True)
+        else:
+            ray.init(address=self.ray_address, logging_level="ERROR")
+        self._started = True
+
+    def map(self, function: Callable[[Any], Any], items: Sequence[Any],
+            desc: str = "episodes") -> Mapped:
+        """``function(item)`` for every item, in item order (see the module docstring)."""
+        items = list(items)
+        bar = tqdm(total=len(items), desc=desc, unit="episode", disable=not self.progress,
+                   dynamic_ncols=True, leave=False, file=sys.stderr)
+        try:
+            if not self.parallel:
+                results = []
+                for item in items:
+                    results.append(function(item))
+                    bar.update()
+                return Mapped(results, items)
+            with self:
+                return self._map_ray(function, items, bar)
+        finally:
+            bar.close()
+
+    def _map_ray(self, function: Callable[[Any], Any], items: list[Any], bar: Any) -> Mapped:
+        ray = self._ray
+        remote = ray.remote(max_retries=self.max_retries)(_call)
+        capacity = self.workers if self.workers > 1 else max(
+            int(ray.cluster_resources().get("CPU", 1)), 1)
+        done: dict[int, Any] = {}
+        lost: set[int] = set()
+        pending: dict[Any, int] = {}
+        queue = iter(enumerate(items))
+        function_ref = ray.put(function)
+        while True:
+            while len(pending) < capacity and (nxt := next(queue, None)) is not None:
+                pending[remote.remote(function_ref, nxt[1])] = nxt[0]
+            if not pending:
+                break
+            [ready], _ = ray.wait(list(pending), num_returns=1)
+            index = pending.pop(ready)
+            try:
+                done[index] = ray.get(ready)
+            except ray.exceptions.RayTaskError as error:  # raised by ``function`` itself
+                raise error.as_instanceof_cause() from None
+            except ray.exceptions.RayError:  # the worker died max_retries + 1 times
+                lost.add(index)
+            bar.update()
+        kept = sorted(done)
+        return Mapped([done[i] for i in kept], [items[i] for i in kept],
+                      [items[i] for i in sorted(lost)])
+
+
+def map_seeded(function: Callable[[Any], Any], seeds: Sequence[Any], workers: int = 1,
+               ray_address: str | None = None, progress: bool = True,
+               desc: str = "episodes") -> Mapped:
+    """``function(seed)`` for every seed, in seed order, on an :class:`Executor` of its own."""
+    with Executor(workers, ray_address, progress) as executor:
+        return executor.map(function, seeds, desc)
+
+
+def _call(function: Callable[[Any], Any], item: Any) -> Any:
+    return function(item)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as error:
+        raise ValueError("workers: running episodes in parallel needs Ray; install it with "
+                         "pip install -e '.[distributed]' (or run with --workers 1)") from error
+    return ray
