@@ -39,14 +39,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
-from pcc_envs.scripted import level_out_rollout
+from safety_filter import fallback as recovery
 from safety_filter.constraints import CONSTRAINT_METHODS, constraint_coefficients
 from safety_filter.mpc import (
     SOLVERS,
@@ -57,16 +57,19 @@ from safety_filter.mpc import (
     filter_cost,
     goal_cost,
 )
+from safety_filter.risk import RiskBudget, plan_risk, reach_relevance, split_budget, step_risk
 
 DEFAULT_HORIZONS = {"unicycle": 10, "quadrotor": 20}
-FALLBACK_ACTIONS = {"unicycle": "brake", "quadrotor": "level_out"}
-RISK_ALLOCATIONS = ("step", "horizon")
-"""What ``epsilon`` bounds: ``"step"`` -- one planned step (the paper's reading); ``"horizon"``
--- any of the ``N`` planned steps, by Boole's inequality: every step gets ``epsilon / N``."""
+FALLBACK_ACTIONS = recovery.STOP_ACTIONS
+RISK_ALLOCATIONS = ("step", "horizon", "episode")
+"""What ``epsilon`` bounds: ``"step"`` -- one planned step and one neighbour (the paper's
+reading); ``"horizon"`` -- any of the ``N`` planned steps, by Boole's inequality: every step
+gets ``epsilon / N``; ``"episode"`` -- any collision of this robot with anything during the
+episode (:mod:`safety_filter.risk`)."""
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
-_STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see _turn_away)
-_ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away"
+_OVERSPEND_TOLERANCE = 1e-3  # relative: step risk above budget * (1 + this) is overspent
+_LIMIT_TOLERANCE = 0.1  # row units (rad, m, m/s): state-limit violation a fallback may plan
 
 
 @dataclass(frozen=True)
@@ -90,11 +93,24 @@ class SolveInfo:
         plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
         fallback: whether a fallback action was applied.
         fallback_reason: why (``"solver failed: ..."`` or ``"slack ..."``), else ``None``.
-        fallback_action: ``"shifted_plan"``, ``"brake"``, ``"turn_away"`` or ``"level_out"``, else
-            ``None``.
-        turned_away: the unicycle recovery of :meth:`SafetyFilter._turn_away` replaced the
-            plan (with or without a fallback): the robot turns in place, away from the
-            neighbours whose margin it is inside.
+        fallback_action: the plan applied on a fallback, the least-risk candidate of
+            :mod:`safety_filter.fallback`: ``"recovery"`` (the MPC's minimum-violation plan),
+            ``"shifted_plan"``, ``"brake"``, ``"turn_away"`` or ``"level_out"``; else ``None``.
+        turned_away: the unicycle recovery :func:`safety_filter.fallback.turn_away` replaced
+            the plan (with or without a fallback): the robot turns in place, away from the
+            neighbours whose constraint (or margin) it is inside.
+        step_risk: believed probability that the executed step ends in a collision, summed over
+            the neighbours (an upper bound, :func:`safety_filter.risk.step_risk`, at the
+            EKF prediction of the next state under ``u_safe``); this is what the step consumed.
+        step_budget: the sum over neighbours of the probabilities the first planned step's rows
+            were planned with (``"episode"``: the budget ``b_t`` of this step).
+        episode_risk: the risk consumed since :meth:`SafetyFilter.reset`, this step included.
+        risk_remaining: ``epsilon - episode_risk`` (``"episode"``: the budget left; other
+            allocations: for information).
+        overspent: ``step_risk`` exceeded ``step_budget`` (a fallback that could not keep the
+            budget; its risk is charged all the same).
+        fallback_risks: on a fallback, every candidate's believed plan risk (sum over planned
+            steps and neighbours of ``pcc_bound``), else empty.
     """
 
     status: str
@@ -114,6 +130,12 @@ class SolveInfo:
     fallback_reason: str | None
     fallback_action: str | None
     turned_away: bool
+    step_risk: float = 0.0
+    step_budget: float = 0.0
+    episode_risk: float = 0.0
+    risk_remaining: float = 0.0
+    overspent: bool = False
+    fallback_risks: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as a plain dict (arrays not copied), as the wrappers put it in ``infos``."""
@@ -149,8 +171,15 @@ class SafetyFilter:
             ``epsilon / N``, so that ``P(overlap with that neighbour at some step 1..N) <=
             sum_k P_k <= epsilon`` for the beliefs of the solve (a valid, conservative union
             bound; the steps' events are strongly correlated, so the true horizon risk is
-            usually far below ``epsilon``). The effective per-step bound is
-            :attr:`step_epsilon`.
+            usually far below ``epsilon``). ``"episode"``: ``epsilon`` bounds the probability
+            that this robot has any collision in the episode (:mod:`safety_filter.risk`): the
+            believed risk of every executed step is charged to a budget, and each step is
+            planned with ``b_t = remaining / (episode_steps - t)``, split over the neighbours.
+            The per-step bound in use (per neighbour for ``"step"``/``"horizon"``; the sum over
+            neighbours for ``"episode"``, updated every call) is :attr:`step_epsilon`.
+        episode_steps: ``T``, the episode length (steps) the ``"episode"`` budget is spread
+            over; required for ``"episode"`` (:meth:`for_env` takes the env's ``max_steps``).
+            The step index is the number of calls since :meth:`reset`.
     """
 
     def __init__(
@@ -166,6 +195,7 @@ class SafetyFilter:
         margin: float = 0.2,
         slack_tolerance: float = 1e-5,
         risk_allocation: str = "step",
+        episode_steps: int | None = None,
     ):
         if not (isinstance(epsilon, (int, float, np.floating)) and 0.0 < epsilon < 1.0):
             raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
@@ -177,6 +207,17 @@ class SafetyFilter:
             raise ValueError(
                 f"unknown risk_allocation {risk_allocation!r}; valid: {', '.join(RISK_ALLOCATIONS)}"
             )
+        if risk_allocation == "episode" and episode_steps is None:
+            raise ValueError(
+                "risk_allocation='episode' needs episode_steps (the episode length in steps; "
+                "SafetyFilter.for_env takes the env's max_steps)"
+            )
+        if episode_steps is not None and (
+            isinstance(episode_steps, bool)
+            or not isinstance(episode_steps, (int, np.integer))
+            or episode_steps < 1
+        ):
+            raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")
         if not robot_radius > 0:
@@ -201,9 +242,14 @@ class SafetyFilter:
         self.process_cov = process_cov
         self.margin = float(margin)
         self.slack_tolerance = float(slack_tolerance)
-        self.step_epsilon = (
-            self.epsilon if risk_allocation == "step" else self.epsilon / self.horizon
-        )
+        self.episode_steps = None if episode_steps is None else int(episode_steps)
+        self.budget = RiskBudget(self.epsilon, self.episode_steps or 1)
+        if risk_allocation == "step":
+            self.step_epsilon = self.epsilon
+        elif risk_allocation == "horizon":
+            self.step_epsilon = self.epsilon / self.horizon
+        else:
+            self.step_epsilon = self.budget.allocation()
         self._mpc: ChanceConstrainedMPC | None = None
         if max_neighbours is not None:
             self._mpc = ChanceConstrainedMPC(model, self.horizon, max_neighbours, solver)
@@ -216,11 +262,15 @@ class SafetyFilter:
 
         Takes ``model`` and ``robot_radius`` from ``env.unwrapped`` and the per-step process
         noise from its configuration (``config.process_cov()``, for the single-agent envs that
-        of ``parallel_env``) when it has one; ``options`` are the other constructor keywords.
+        of ``parallel_env``) when it has one, and, for ``risk_allocation="episode"``,
+        ``episode_steps`` from ``config.max_steps`` unless given; ``options`` are the other
+        constructor keywords.
         """
         base = env.unwrapped
         config = getattr(getattr(base, "parallel_env", base), "config", None)
         process_cov = config.process_cov() if config is not None else None
+        if config is not None and options.get("risk_allocation") == "episode":
+            options.setdefault("episode_steps", config.max_steps)
         return cls(base.model, robot_radius=base.robot_radius, process_cov=process_cov, **options)
 
     @property
@@ -229,11 +279,12 @@ class SafetyFilter:
         return self._mpc
 
     def reset(self) -> None:
-        """Forget the previous plan (call at every episode start)."""
+        """Forget the previous plan and start a new risk budget (call at every episode start)."""
         self._plan_states: np.ndarray | None = None
         self._plan_inputs: np.ndarray | None = None
         self._jacobians: np.ndarray | None = None
         self.last_problem = None
+        self.budget.reset()
 
     def certify_action(
         self, belief: Any, u_nominal: np.ndarray, neighbours: Sequence[Any]
@@ -293,7 +344,8 @@ class SafetyFilter:
         mpc = self._mpc_for(len(names))
         guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
         robot_covs = self._propagate(cov, jacobians)
-        collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc)
+        pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs)
+        collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc, pair_epsilon)
         problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
         self.last_problem = problem
         solution = mpc.solve(problem)
@@ -306,28 +358,40 @@ class SafetyFilter:
             reason = f"solver failed: {solution.status}"
         elif max_slack > self.slack_tolerance:
             reason = f"slack {max_slack:.3g} m"
+        fallback_risks: dict[str, float] = {}
+        escape = None
         if reason is None:
             states, inputs, action = solution.states, solution.inputs, None
             self._jacobians = solution.jacobians
+            escape = recovery.turn_away(self.model, mean, states, inputs, collision)
+            if escape is not None and collision.values(escape[0][1:, :d]).min() + self.margin < 0:
+                escape = None  # standing still would violate a chance constraint of this step
         else:
-            states, inputs, action = self._fallback(mean, collision)
+
+            def risk(plan_states: np.ndarray) -> np.ndarray:
+                return plan_risk(
+                    plan_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
+                    self.robot_radius, radii,
+                )
+
+            action, states, inputs, fallback_risks = self._fallback(
+                mean, solution, collision, risk
+            )
+            escape = (states, inputs) if action == "turn_away" else None
             self._jacobians = None
-        escape = None
-        if action in (None, "brake"):
-            escape = self._turn_away(mean, states, inputs, collision, braking=action is not None)
         if escape is not None:
             states, inputs = escape
             self._jacobians = None
-            if action is not None:
-                action = "turn_away"
         self._plan_states, self._plan_inputs = states, inputs
 
+        u_safe = inputs[0].copy()
+        step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
+        consumed = self._charge(mean, cov, u_safe, radii, means, covs)
         n_active = len(names)
         active = (values[:, :n_active] <= _ACTIVE_TOLERANCE) | (
             solution.multipliers[:, :n_active] > 1e-6
         )
         steps, slots = np.nonzero(active)
-        u_safe = inputs[0].copy()
         correction = 0.0
         if u_nominal is not None:
             span = self.model.u_high - self.model.u_low
@@ -352,8 +416,73 @@ class SafetyFilter:
             fallback_reason=reason,
             fallback_action=action,
             turned_away=escape is not None,
+            step_risk=consumed,
+            step_budget=step_budget,
+            episode_risk=self.budget.consumed,
+            risk_remaining=self.budget.remaining,
+            overspent=consumed > step_budget * (1.0 + _OVERSPEND_TOLERANCE),
+            fallback_risks=fallback_risks,
         )
         return u_safe, info
+
+    def _pair_epsilon(
+        self,
+        guess_states: np.ndarray,
+        robot_covs: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+    ) -> np.ndarray:
+        """The probability every (planned step, neighbour) row is planned with ``(N, k)``.
+
+        ``"step"``: ``epsilon``; ``"horizon"``: ``epsilon / N``; ``"episode"``: this step's
+        budget :meth:`safety_filter.risk.RiskBudget.allocation`, split over the neighbours by
+        their reach (:func:`safety_filter.risk.split_budget`), the same split at every planned
+        step (later steps will get at least this budget, see :mod:`safety_filter.risk`).
+        """
+        n, k, d = self.horizon, len(radii), self.model.position_dim
+        if self.risk_allocation != "episode":
+            return np.full((n, k), self.step_epsilon)
+        budget = self.budget.allocation()
+        self.step_epsilon = budget
+        if k == 0:
+            return np.zeros((n, 0))
+        relevance = reach_relevance(
+            guess_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
+            self.robot_radius + radii,
+        )
+        return np.broadcast_to(split_budget(budget, relevance), (n, k))
+
+    def _charge(
+        self,
+        mean: np.ndarray,
+        cov: np.ndarray,
+        u_safe: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+    ) -> float:
+        """Charge the believed risk of executing ``u_safe`` to the budget; returns it.
+
+        The robot's next state is believed ``N(f(mean, u), A cov A^T + Q)`` (the EKF
+        prediction, ``A`` at the mean and ``u``); the neighbours are at index 1 of their
+        predictions.
+        """
+        if len(radii) == 0:
+            self.budget.charge(0.0)
+            return 0.0
+        d = self.model.position_dim
+        next_mean, jac = self.model.step_with_jacobian_batch(mean[None], u_safe[None])
+        next_mean, jac = next_mean[0], jac[0]
+        next_cov = jac @ cov @ jac.T + self.process_cov
+        risk = float(
+            step_risk(
+                next_mean[:d], 0.5 * (next_cov + next_cov.T)[:d, :d], means[:, 1], covs[:, 1],
+                self.robot_radius, radii,
+            ).sum()
+        )
+        self.budget.charge(risk)
+        return risk
 
     def _mpc_for(self, n_neighbours: int) -> ChanceConstrainedMPC:
         if self._mpc is None or self._mpc.max_neighbours < n_neighbours:
@@ -375,7 +504,7 @@ class SafetyFilter:
         if self._plan_states is None:
             cold = cold_input if model.state_limits is None else model.fallback_input
             inputs = np.tile(model.clip_input(cold), (self.horizon, 1))
-            states = self._rollout(mean, inputs)
+            states = recovery.rollout(model, mean, inputs)
             return states, inputs, model.jacobians_batch(states[:-1], inputs)[0]
         prev_states, prev_inputs = self._plan_states, self._plan_inputs
         last = model.step(prev_states[-1], prev_inputs[-1])
@@ -391,12 +520,6 @@ class SafetyFilter:
         else:
             jacobians = np.concatenate([self._jacobians[1:], self._jacobians[-1:]])
         return states, inputs, jacobians
-
-    def _rollout(self, mean: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        states = [mean]
-        for u in inputs:
-            states.append(self.model.step(states[-1], u))
-        return np.array(states)
 
     def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
         """EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` over the horizon: ``(N + 1, nx, nx)``."""
@@ -415,8 +538,10 @@ class SafetyFilter:
         means: np.ndarray,
         covs: np.ndarray,
         mpc: ChanceConstrainedMPC,
+        pair_epsilon: np.ndarray,
     ) -> CollisionParameters:
-        """Scaled coefficients ``(N, M_slots, ...)`` of ``g - margin``; unused slots give 1."""
+        """Scaled coefficients ``(N, M_slots, ...)`` of ``g - margin`` for the probabilities
+        ``pair_epsilon (N, k)``; unused slots give 1."""
         n, d, m = self.horizon, self.model.position_dim, mpc.max_neighbours
         k = len(radii)
         centres = np.zeros((n, m, d))
@@ -435,7 +560,7 @@ class SafetyFilter:
                 cov_obstacle,
                 self.robot_radius,
                 np.broadcast_to(radii, (n, k)),
-                self.step_epsilon,
+                pair_epsilon,
             )
             q, c, b = coefficients.quadratic, coefficients.linear, coefficients.offset
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
@@ -446,72 +571,41 @@ class SafetyFilter:
         return CollisionParameters(centres, quadratic, linear, offset)
 
     def _fallback(
-        self, mean: np.ndarray, collision: CollisionParameters
-    ) -> tuple[np.ndarray, np.ndarray, str]:
-        """The shifted previous plan if its rollout is safe, else stop (brake / level out)."""
-        d = self.model.position_dim
-        if self._plan_inputs is not None:
-            inputs = np.vstack([self._plan_inputs[1:], self._plan_inputs[-1:]])
-            states = self._rollout(mean, inputs)
-            if collision.values(states[1:, :d]).min() + self.margin >= 0.0:
-                return states, inputs, "shifted_plan"
-        states, inputs = level_out_rollout(self.model, mean, self.horizon)
-        return states, inputs, FALLBACK_ACTIONS[self.model.name]
-
-    def _turn_away(
         self,
         mean: np.ndarray,
-        states: np.ndarray,
-        inputs: np.ndarray,
+        solution: Any,
         collision: CollisionParameters,
-        braking: bool,
-    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """Unicycle recovery: turn in place away from the neighbours it is stuck against.
+        risk: Any,
+    ) -> tuple[str, np.ndarray, np.ndarray, dict[str, float]]:
+        """The least-risk plan among the candidates of :mod:`safety_filter.fallback`.
 
-        A unicycle cannot reverse, and at rest its linearisation cannot see that turning first
-        and driving afterwards moves it away (positions do not depend on the heading at
-        ``v = 0``). A robot held at rest inside the margin of a neighbour would therefore sit
-        there while process noise and belief updates ratchet it closer (every step it is let
-        out, the nominal drives it back to the boundary). When the plan's first speed is below
-        ``_STUCK_SPEED`` and its first planned position is inside the margin of some
-        neighbour, this returns the plan that stands still and turns, at full rate, to the
-        heading nearest the current one that points within ``_ESCAPE_CONE`` of the direction
-        away from those neighbours (weighted by how deep inside the margin the robot is).
-        Turning in place does not move the robot, so it is exactly as safe as braking: it
-        replaces the ``"brake"`` fallback unconditionally, and an MPC plan (``braking`` false)
-        only if standing still satisfies every chance constraint of this step. ``None`` for
-        other models, a robot already facing away, outside every margin, or when it does not
-        replace the MPC plan.
+        ``risk`` maps planned states to the ``pcc_bound`` of every (step, neighbour) pair. For
+        a model with state limits, candidates whose rollout violates them by more than the
+        stop does (or ``_LIMIT_TOLERANCE``) are not considered: a recovery must not tumble.
         """
-        model = self.model
-        if model.name != "unicycle" or inputs[0, 0] > _STUCK_SPEED:
-            return None
-        d = model.position_dim
-        depth = -collision.values(states[1:2, :d])[0]  # (M,) m inside the margin, > 0
-        inside = depth > 0.0
-        if not inside.any():
-            return None
-        away = mean[:d] - collision.centres[0, inside]
-        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
-        push = depth[inside] @ away
-        if np.linalg.norm(push) < 1e-9:
-            return None
-        offset = wrap_angle(np.arctan2(push[1], push[0]) - mean[2])  # away minus heading
-        if abs(offset) <= _ESCAPE_CONE:
-            return None
-        turn = offset - np.sign(offset) * _ESCAPE_CONE  # to the edge of the cone
-        rate = model.u_high[1] if turn > 0 else model.u_low[1]
-        steps_full, rest = divmod(abs(turn), abs(rate) * model.dt)
-        omegas = np.zeros(self.horizon)
-        n_full = min(int(steps_full), self.horizon)
-        omegas[:n_full] = rate
-        if n_full < self.horizon:
-            omegas[n_full] = np.sign(rate) * rest / model.dt
-        new_inputs = np.column_stack([np.zeros(self.horizon), omegas])
-        new_states = self._rollout(mean, new_inputs)
-        if not braking and collision.values(new_states[1:, :d]).min() + self.margin < 0.0:
-            return None
-        return new_states, new_inputs
+        model, n = self.model, self.horizon
+        candidates: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if solution.success:
+            candidates["recovery"] = (recovery.rollout(model, mean, solution.inputs),
+                                      solution.inputs)
+        shifted = recovery.shifted_plan(model, mean, self._plan_inputs)
+        if shifted is not None:
+            candidates["shifted_plan"] = shifted
+        stop_states, stop_inputs = recovery.stop_plan(model, mean, n)
+        candidates[FALLBACK_ACTIONS[model.name]] = (stop_states, stop_inputs)
+        escape = recovery.turn_away(model, mean, stop_states, stop_inputs, collision)
+        if escape is not None:
+            candidates["turn_away"] = escape
+        limits = model.state_limits
+        if limits is not None:  # no recovery that leaves the operating limits (tilt, speed, z)
+            allowed = max(float(limits.violation(stop_states[1:]).max()), _LIMIT_TOLERANCE)
+            candidates = {
+                name: plan
+                for name, plan in candidates.items()
+                if name == FALLBACK_ACTIONS[model.name]
+                or limits.violation(plan[0][1:]).max() <= allowed
+            }
+        return recovery.least_risk(candidates, risk)
 
     def _checked_belief(self, belief: Any) -> tuple[np.ndarray, np.ndarray]:
         nx = self.model.state_dim

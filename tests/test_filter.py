@@ -9,6 +9,7 @@ import pcc_envs
 from agents.goal_seeking import GoalSeeking
 from pcc_envs.models import quadrotor, unicycle
 from pcc_envs.predictions import Belief, Neighbour
+from safety_filter import fallback
 from safety_filter.constraints import CONSTRAINT_METHODS
 from safety_filter.filter import SafetyFilter
 from safety_filter.mpc import ChanceConstrainedMPC
@@ -106,26 +107,34 @@ def test_goal_seeking_through_the_crossing_obstacle_never_collides(seed):
         (0.0, "turn_away", 1.5),  # facing the neighbour: "away" = +pi, turn left
         (-0.1, "turn_away", -1.5),  # leaning right: the shorter turn is to the right
         (0.1, "turn_away", 1.5),
-        (np.pi, "brake", 0.0),  # already facing away: plain brake
-        (np.pi - 1.0, "brake", 0.0),  # within 60 deg of "away"
+        (np.pi, "recovery", None),  # already facing away: the MPC's plan drives away
+        (np.pi - 1.0, "recovery", None),  # within 60 deg of "away"
     ],
 )
-def test_infeasible_problem_brakes_and_turns_away(safety_filter, heading, action, omega):
-    # a neighbour right on top of the robot (in front at heading 0): no plan can satisfy the
-    # chance constraint; the robot stops and, unless it already faces away, turns in place
-    u, info = safety_filter.certify_action(
-        _belief(theta=heading), np.array([0.5, 0.2]), [_static("r", [0.1, 0])]
-    )
+def test_infeasible_problem_turns_away_or_drives_away(safety_filter, heading, action, omega):
+    # a neighbour 5 cm from contact in front (at heading 0): no plan can satisfy the chance
+    # constraint; the fallback applies the least-risk candidate: a robot facing the neighbour
+    # can only turn in place (driving on is riskier, braking is as risky), one facing away
+    # drives away (the MPC's minimum-violation plan)
+    neighbour = _static("r", [0.45, 0])
+    u, info = safety_filter.certify_action(_belief(theta=heading), np.array([0.5, 0.2]),
+                                           [neighbour])
     assert info.fallback and info.status == "fallback"
     assert info.fallback_action == action and info.fallback_reason.startswith("slack")
     assert info.turned_away == (action == "turn_away")
     assert info.max_slack > 0
-    np.testing.assert_allclose(u, [0.0, omega], atol=1e-12)
+    risks = info.fallback_risks
+    assert risks[action] == pytest.approx(min(risks.values()), rel=1e-6)
     assert np.all(np.isfinite(info.plan_means)) and np.all(np.isfinite(info.plan_covs))
-    np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)  # it stays in place
-    if action == "turn_away":  # full-rate turn towards "away" (heading pi) for the horizon
+    if action == "turn_away":  # full-rate turn towards "away" (heading pi), in place
+        np.testing.assert_allclose(u, [0.0, omega], atol=1e-12)
+        np.testing.assert_allclose(info.plan_means, 0.0, atol=1e-12)
         headings = info.plan_states[:, 2]
         np.testing.assert_allclose(np.diff(headings), omega * 0.1, atol=1e-12)
+        assert risks["turn_away"] == pytest.approx(risks["brake"])
+    else:  # it moves away from the neighbour, and its first step is less risky than braking
+        distance = np.linalg.norm(info.plan_means - neighbour.means[0], axis=1)
+        assert distance[1] > distance[0] and risks["recovery"] < risks["brake"]
 
 
 @pytest.mark.parametrize("allocation", ["step", "horizon"])
@@ -159,7 +168,9 @@ def test_risk_allocation_bounds_each_step_or_the_whole_plan(allocation):
 
 
 def test_unknown_risk_allocation_is_rejected():
-    with pytest.raises(ValueError, match="step, horizon"):
+    with pytest.raises(ValueError, match="step, horizon, episode"):
+        SafetyFilter(unicycle(), risk_allocation="trajectory")
+    with pytest.raises(ValueError, match="episode_steps"):
         SafetyFilter(unicycle(), risk_allocation="episode")
 
 
@@ -184,14 +195,19 @@ def test_infeasible_quadrotor_levels_out_and_stops():
 
 
 def test_turn_away_stops_at_the_edge_of_the_escape_cone(safety_filter):
-    # facing 90 deg off "away": the plan turns 30 deg (to 60 deg off) and then stands still
-    u, info = safety_filter.certify_action(
-        _belief(theta=-np.pi / 2), np.array([0.5, 0.0]), [_static("r", [0.1, 0])]
-    )
-    assert info.fallback_action == "turn_away"
-    headings = info.plan_states[:, 2]
+    # facing 90 deg off "away": the turn-away plan turns 30 deg (to 60 deg off) and then
+    # stands still (the filter itself drives off tangentially here: that is less risky)
+    neighbour = _static("r", [0.45, 0])
+    safety_filter.certify_action(_belief(theta=-np.pi / 2), np.array([0.5, 0.0]), [neighbour])
+    problem = safety_filter.last_problem
+    mean = problem.x_init
+    states, inputs = fallback.stop_plan(safety_filter.model, mean, N)
+    escape = fallback.turn_away(safety_filter.model, mean, states, inputs, problem.collision)
+    assert escape is not None
+    headings = escape[0][:, 2]
     np.testing.assert_allclose(headings[-1], -np.pi / 2 - np.pi / 6, atol=1e-12)
-    assert np.all(np.diff(headings) <= 0) and abs(u[1]) == pytest.approx(1.5)
+    assert np.all(np.diff(headings) <= 0) and abs(escape[1][0, 1]) == pytest.approx(1.5)
+    np.testing.assert_allclose(escape[0][:, :2], 0.0, atol=1e-12)
 
 
 def test_robot_at_rest_inside_the_margin_turns_away_without_a_fallback():

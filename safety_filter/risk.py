@@ -1,0 +1,201 @@
+"""Episode risk budget: make ``epsilon`` a bound on "this robot collides at some step".
+
+The safety filter's chance constraints bound, for the Gaussian beliefs of one solve, the
+probability ``P_tj`` that the robot overlaps neighbour ``j`` at the next step ``t + 1``. With
+``risk_allocation="episode"`` (:class:`RiskBudget`) ``epsilon`` is instead the probability that
+the robot has *any* collision during an episode of ``T`` steps. By Boole's inequality
+
+    P(collision at some step) <= sum_t sum_j P(collision with j at step t + 1)
+
+and, writing ``F_t`` for what the robot knows when it plans step ``t`` (its belief and the
+neighbours' predictions), ``P(C_tj) = E[P(C_tj | F_t)]``. The filter keeps a pathwise account
+``c_t = sum_j p_tj`` of the believed risk of every executed step (``p_tj`` an upper bound of
+``P(C_tj | F_t)``, :func:`step_risk`) and plans step ``t`` with the budget
+
+    b_t = R_t / (T - t),        R_t = epsilon - sum_{s < t} c_s            (remaining budget),
+
+split over the neighbours (:func:`split_budget`) so that every row that holds gives
+``c_t <= b_t <= R_t``. Then ``sum_t c_t <= epsilon`` on every path, and taking expectations,
+``P(collision in the episode) <= epsilon``. The allocation never decreases while the robot
+spends less than it is given (``c_t <= b_t`` implies ``b_{t+1} >= b_t``), so a plan that is
+feasible now (e.g. standing still at a constant risk) stays feasible at the next budget for
+the same beliefs.
+
+Assumptions (the promise is only as good as these): the beliefs are Gaussian and consistent
+(the true relative position at ``t + 1`` is distributed as believed given ``F_t``; checked
+by the step calibration of ``experiments/calibration.py``); neighbours follow the prediction
+the robot planned against for the one step (a neighbour robot re-plans every step, see
+``docs/safety_filter.md`` for the measured consistency); the executed step satisfies its
+chance constraints (a fallback step that cannot is reported, ``SolveInfo.overspent``, and
+its risk is charged to the budget all the same). The bound is a union bound over strongly
+correlated events (a static obstacle's true position does not change during an episode), so
+the true episode risk is usually well below ``epsilon``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import special
+
+from safety_filter.probability import collision_probability
+
+EXACT_TOLERANCE = 1e-6
+"""Absolute error of ``collision_probability(method="exact")``; added to its value so that the
+accounted risk stays an upper bound of the believed probability."""
+_NEGLIGIBLE = 1e-9  # pcc_bound below this is charged as it is (no exact evaluation)
+MIN_BUDGET = 1e-12
+"""Smallest per-pair probability a chance-constraint row is planned with (an exhausted budget
+still gives a valid, very conservative row)."""
+
+
+class RiskBudget:
+    """Risk account of one robot over one episode (see the module docstring).
+
+    Args:
+        epsilon: episode budget in ``(0, 1)``: the allowed probability that the robot has any
+            collision in the episode.
+        episode_steps: ``T``, the number of control steps the budget is spread over (the
+            env's ``max_steps``). Steps beyond ``T`` are planned with all that is left.
+    """
+
+    def __init__(self, epsilon: float, episode_steps: int):
+        if not 0.0 < epsilon < 1.0:
+            raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
+        if isinstance(episode_steps, bool) or int(episode_steps) != episode_steps or (
+            episode_steps < 1
+        ):
+            raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
+        self.epsilon = float(epsilon)
+        self.episode_steps = int(episode_steps)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode: nothing consumed, step 0."""
+        self.step = 0
+        self.consumed = 0.0
+
+    @property
+    def remaining(self) -> float:
+        """``R_t = epsilon - consumed`` (negative once a fallback overspent it)."""
+        return self.epsilon - self.consumed
+
+    def allocation(self) -> float:
+        """The budget ``b_t = R_t / (T - t)`` of the coming step (at least :data:`MIN_BUDGET`)."""
+        steps_left = max(self.episode_steps - self.step, 1)
+        return max(self.remaining / steps_left, MIN_BUDGET)
+
+    def charge(self, risk: float) -> None:
+        """Account the believed risk of the executed step and advance to the next step."""
+        self.consumed += float(risk)
+        self.step += 1
+
+
+def split_budget(budget: float, relevance: np.ndarray, floor_fraction: float = 0.05) -> np.ndarray:
+    """Per-neighbour probabilities ``(M,)`` summing to at most ``budget``.
+
+    Neighbours whose ``relevance`` (an upper estimate of the probability they can reach
+    during the plan) is below ``floor_fraction * budget / M`` get that floor; the others share
+    the rest equally. Every neighbour keeps a row: a far one whose risk grows unexpectedly is
+    still bounded by its floor.
+    """
+    relevance = np.asarray(relevance, dtype=float)
+    m = len(relevance)
+    if m == 0:
+        return np.zeros(0)
+    floor = floor_fraction * budget / m
+    relevant = relevance >= floor
+    shares = np.full(m, floor)
+    if relevant.any():
+        shares[relevant] = (budget - floor * np.count_nonzero(~relevant)) / np.count_nonzero(
+            relevant
+        )
+    return np.maximum(shares, MIN_BUDGET)
+
+
+def reach_relevance(
+    robot_means: np.ndarray,
+    robot_covs: np.ndarray,
+    means: np.ndarray,
+    covs: np.ndarray,
+    radius: np.ndarray,
+    inflation: float = 2.0,
+) -> np.ndarray:
+    """Cheap upper estimate ``(M,)`` of how much collision probability a neighbour can carry.
+
+    ``robot_means (N, d)``, ``robot_covs (N, d, d)``: the warm start's planned steps;
+    ``means (M, N, d)``, ``covs (M, N, d, d)``: the neighbours'; ``radius (M,)`` combined radii.
+    The half-space tail ``Phi(-(|mu| - r) / (inflation sigma_a))`` along the mean direction
+    (``sigma_a`` the relative standard deviation along it), maximised over the steps. The
+    ``inflation`` of the standard deviation covers the plan moving during the solve.
+    """
+    rel = robot_means[None] - means  # (M, N, d)
+    dist = np.linalg.norm(rel, axis=-1)
+    direction = rel / np.maximum(dist, 1e-12)[..., None]
+    cov = robot_covs[None] + covs
+    sigma = np.sqrt(np.maximum(np.einsum("mka,mkab,mkb->mk", direction, cov, direction), 1e-18))
+    z = (dist - radius[:, None]) / (inflation * sigma)
+    return special.ndtr(-z).max(axis=1)
+
+
+def step_risk(
+    robot_mean: np.ndarray,
+    robot_cov: np.ndarray,
+    means: np.ndarray,
+    covs: np.ndarray,
+    robot_radius: float,
+    radii: np.ndarray,
+) -> np.ndarray:
+    """Believed collision probability ``(M,)`` with every neighbour at one step (upper bound).
+
+    ``robot_mean (d,)``, ``robot_cov (d, d)``; ``means (M, d)``, ``covs (M, d, d)``,
+    ``radii (M,)``. ``min(exact + EXACT_TOLERANCE, pcc_bound)``: both are valid upper bounds
+    of the probability under the beliefs; the exact value is computed only where
+    ``pcc_bound`` is not negligible (it is the expensive one).
+    """
+    m = len(radii)
+    if m == 0:
+        return np.zeros(0)
+    mu = np.broadcast_to(robot_mean, means.shape)
+    sigma = np.broadcast_to(robot_cov, covs.shape)
+    bound = np.atleast_1d(
+        collision_probability(mu, sigma, means, covs, robot_radius, radii, method="pcc_bound")
+    ).astype(float)
+    close = bound > _NEGLIGIBLE
+    if close.any():
+        exact = np.atleast_1d(
+            collision_probability(
+                mu[close], sigma[close], means[close], covs[close], robot_radius, radii[close],
+                method="exact",
+            )
+        )
+        bound[close] = np.minimum(bound[close], exact + EXACT_TOLERANCE)
+    return bound
+
+
+def plan_risk(
+    robot_means: np.ndarray,
+    robot_covs: np.ndarray,
+    means: np.ndarray,
+    covs: np.ndarray,
+    robot_radius: float,
+    radii: np.ndarray,
+) -> np.ndarray:
+    """``pcc_bound`` of every (planned step, neighbour) pair ``(N, M)``: the risk a plan
+    ``robot_means (N, d)``, ``robot_covs (N, d, d)`` runs against neighbours
+    ``means (M, N, d)``, ``covs (M, N, d, d)``, ``radii (M,)`` if it is followed."""
+    n, m = len(robot_means), len(radii)
+    if m == 0:
+        return np.zeros((n, 0))
+    d = robot_means.shape[-1]
+    mu = np.broadcast_to(robot_means[:, None], (n, m, d))
+    sigma = np.broadcast_to(robot_covs[:, None], (n, m, d, d))
+    values = collision_probability(
+        mu.reshape(-1, d),
+        sigma.reshape(-1, d, d),
+        np.swapaxes(means, 0, 1).reshape(-1, d),
+        np.swapaxes(covs, 0, 1).reshape(-1, d, d),
+        robot_radius,
+        np.broadcast_to(radii, (n, m)).reshape(-1),
+        method="pcc_bound",
+    )
+    return np.asarray(values, dtype=float).reshape(n, m)
