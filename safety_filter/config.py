@@ -18,9 +18,11 @@ from typing import Any
 from safety_filter.constraints import CONSTRAINT_METHODS
 from safety_filter.mpc import SOLVERS
 
-RISK_ALLOCATIONS = ("step", "horizon")
-"""What ``epsilon`` bounds: ``"step"`` -- one planned step (the paper's reading); ``"horizon"``
--- any of the ``N`` planned steps, by Boole's inequality: every step gets ``epsilon / N``."""
+RISK_ALLOCATIONS = ("step", "horizon", "episode")
+"""What ``epsilon`` bounds: ``"step"`` -- one planned step and one neighbour (the paper's
+reading); ``"horizon"`` -- any of the ``N`` planned steps, by Boole's inequality: every step
+gets ``epsilon / N``; ``"episode"`` -- any collision of this robot with anything during the
+episode (:mod:`safety_filter.risk`)."""
 
 MIN_EPSILON = 1e-9
 """Smallest accepted ``epsilon``: below it ``1 - epsilon`` is too close to 1 in double precision
@@ -58,7 +60,8 @@ class FilterConfig:
     slack_tolerance: float = field(default=1e-5, metadata={
         "help": "largest slack (m) still counted as zero"})
     risk_allocation: str = field(default="step", metadata={
-        "help": "what epsilon bounds: one planned step, or any step of the plan (eps / N each)",
+        "help": "what epsilon bounds: one planned step and neighbour (step), any step of the "
+                "plan (horizon), or any collision in the episode (episode)",
         "choices": RISK_ALLOCATIONS})
 
     def __post_init__(self) -> None:
