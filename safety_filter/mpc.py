@@ -424,7 +424,7 @@ class _Problem:
             sol = self.nlp(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
             w, lam_g, jac = sol["x"], sol["lam_g"], None
             stats = self.nlp.stats()
-        status = str(stats.get("return_status", ""))
+        status = _named_status(stats.get("return_status", ""))
         return (
             np.asarray(w).ravel(),
             np.asarray(lam_g).ravel(),
@@ -443,6 +443,26 @@ class _Problem:
         nx = self.layout.states.shape[1]
         flat = np.asarray(stacked).ravel(order="F")
         return flat.reshape(-1, nx, nx).transpose(0, 2, 1)
+
+
+_HPIPM_STATUS = {
+    0: "success",
+    1: "maximum iterations reached",
+    2: "minimum step length reached",
+    3: "NaN in the solution",
+    4: "inconsistent equality constraints",
+}
+
+
+def _named_status(status: object) -> str:
+    """The solver's status as text; HPIPM's integer codes (hpipm ``hpipm_status``) get their
+    name, e.g. ``"1 (maximum iterations reached)"``."""
+    text = str(status)
+    try:
+        code = int(text)
+    except ValueError:
+        return text
+    return f"{code} ({_HPIPM_STATUS[code]})" if code in _HPIPM_STATUS else text
 
 
 class _Buffered:

@@ -155,3 +155,12 @@ def test_copies_and_pickles_rebuild():
     for clone in (copy.deepcopy(mpc), pickle.loads(pickle.dumps(mpc))):
         assert (clone.horizon, clone.max_neighbours, clone.solver) == (10, 2, "piqp")
         np.testing.assert_allclose(clone.solve(problem).inputs, mpc.solve(problem).inputs)
+
+
+def test_solver_status_codes_are_named():
+    from safety_filter.mpc import _named_status
+
+    assert _named_status(1) == "1 (maximum iterations reached)"
+    assert _named_status("3") == "3 (NaN in the solution)"
+    assert _named_status("Solve_Succeeded") == "Solve_Succeeded"
+    assert _named_status(17) == "17"
