@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from train.env_spec import EnvSpec
 
+from agents.run import RunSpec
 from experiments.evaluation import run_episodes
 from pcc.cli import main
 
@@ -17,7 +18,7 @@ METRIC_KEYS = {"goal_rate", "collision_rate", "agent_collision_rate", "collision
                "agent_episodes", "agent_steps_per_s"}
 RATES = ("goal_rate", "collision_rate", "agent_collision_rate", "timeout_rate",
          "intervention_rate", "fallback_rate")
-SHORT = EnvSpec(options={"max_steps": 30})
+SHORT = RunSpec(env_options={"max_steps": 30})
 
 
 @pytest.fixture(scope="module")
@@ -51,15 +52,14 @@ def test_evaluate_json_schema_for_a_run_directory(run_dir, capsys):
     result = evaluate_cli(capsys, "--policy", str(run_dir), "--episodes", "3")
     check_metrics(result, episodes=3)
     assert result["filter"] is False and result["intervention_rate"] == 0.0
-    assert result["env"]["options"] == {"max_steps": 30}  # taken from training.json
+    assert result["env"]["env_options"] == {"max_steps": 30}  # taken from training.json
     assert result["policy"] == str(run_dir)
 
 
 def test_evaluation_is_seeded(run_dir):
-    from agents.ppo import PPOPolicy
-
     def metrics(seed: int) -> dict:
-        result = run_episodes(PPOPolicy(run_dir), SHORT, episodes=2, seed=seed, progress=False)
+        result = run_episodes(replace(SHORT, policy=str(run_dir)), episodes=2, seed=seed,
+                              progress=False)
         result.pop("agent_steps_per_s")
         return result
 

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
+from agents.episode import EpisodeRecord, belief_collision_probability
 from experiments.report import ReportPlan, build_report
-from experiments.runner import Episode, belief_collision_probability
 from pcc.cli import main
 from pcc_envs.history import EpisodeHistory
 from safety_filter.probability import collision_probability
@@ -156,8 +156,8 @@ def test_certified_steps_exclude_pairs_with_a_fallen_back_robot():
     fallback = np.zeros((3, 3), bool)
     fallback[1, 2] = True  # robot_2 fell back on the step leading to index 1
     empty = [[], [], []]
-    episode = Episode(0, _history(means, covs), np.ones(3, int), empty, empty, empty, fallback,
-                      np.full((3, 6), 0.5), [])
+    episode = EpisodeRecord(0, _history(means, covs), {}, np.ones(3, int), 2, 6, empty, empty,
+                            empty, fallback, pair_risk=np.full((3, 6), 0.5))
     names = ["0-1", "0-2", "1-2", "0-o", "1-o", "2-o"]
     certified = dict(zip(names, episode.certified().T.tolist(), strict=True))
     assert certified["0-1"] == [True, True, True] and certified["0-o"] == [True, True, True]

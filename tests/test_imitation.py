@@ -8,22 +8,22 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.logger import configure
-from train.env_spec import EnvSpec
 
 from agents.goal_seeking import GoalSeeking
 from agents.mpc_only import MPCOnly
+from agents.run import RunSpec
 from pcc.cli import main
 from train import imitation
 from train.config import load_config
 from train.masked_ppo import MaskedPPO
 from train.vec_env import ParallelVecEnv
 
-SHORT = EnvSpec(options={"max_steps": 25})
+SHORT = RunSpec(env_options={"max_steps": 25})
 
 
 def fresh_model(seed: int = 0) -> MaskedPPO:
     config = load_config(net_arch=[64, 64], n_steps=64, batch_size=64)
-    return MaskedPPO("MlpPolicy", ParallelVecEnv([SHORT.make]), seed=seed, device="cpu",
+    return MaskedPPO("MlpPolicy", ParallelVecEnv([SHORT.make_env]), seed=seed, device="cpu",
                      **config.ppo_kwargs())
 
 
@@ -37,7 +37,7 @@ def assert_labels(data: imitation.Demonstrations, observations: dict, expected: 
 
 
 def test_collect_labels_every_live_robot_step_and_is_seeded():
-    env = SHORT.make()
+    env = SHORT.make_env()
     first = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
     again = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
     assert 2 * 4 <= len(first) <= 2 * 4 * 25  # every robot, at most max_steps each
@@ -53,7 +53,7 @@ def test_collect_labels_every_live_robot_step_and_is_seeded():
 
 
 def test_returns_are_discounted_sums_of_the_rewards():
-    env = SHORT.make()
+    env = SHORT.make_env()
     gamma = 0.9
     data = imitation.collect(env, GoalSeeking(), episodes=1, seed=0, gamma=gamma)
     # replay: the same episode, one robot's rewards
@@ -68,7 +68,7 @@ def test_returns_are_discounted_sums_of_the_rewards():
 
 
 def test_dagger_round_executes_the_learner_but_records_expert_labels():
-    env = SHORT.make()
+    env = SHORT.make_env()
 
     def stand_still(observations: np.ndarray) -> np.ndarray:
         return np.tile([-1.0, 0.0], (len(observations), 1))  # v = v_min = 0
@@ -83,7 +83,7 @@ def test_dagger_round_executes_the_learner_but_records_expert_labels():
 
 
 def test_behaviour_cloning_fits_the_expert_on_its_data():
-    env = SHORT.make()
+    env = SHORT.make_env()
     data = imitation.collect(env, GoalSeeking(), episodes=6, seed=2)
     model = fresh_model()
     before = imitation.action_error(model.policy, data)
@@ -98,7 +98,7 @@ def test_behaviour_cloning_fits_the_expert_on_its_data():
 
 
 def test_cloning_steps_after_each_ppo_update_pull_the_policy_to_the_demonstrations():
-    data = imitation.collect(SHORT.make(), GoalSeeking(), episodes=3, seed=3)
+    data = imitation.collect(SHORT.make_env(), GoalSeeking(), episodes=3, seed=3)
     model = fresh_model()
     model.set_logger(configure(None, []))
     before = imitation.action_error(model.policy, data)
@@ -135,7 +135,7 @@ def test_pcc_train_with_imitation_clones_mpc_only_then_fine_tunes(tmp_path):
         actions, observations = saved["actions"], saved["observations"]
     assert np.all(np.abs(actions) <= 1)
     # round 0's labels are MPC-only's actions in the same seeded episode
-    env = EnvSpec(options={"max_steps": 15}).make()
+    env = RunSpec(env_options={"max_steps": 15}).make_env()
     obs, _ = env.reset(seed=imitation.imitation_seed(4, 0, 0))
     expert = MPCOnly()
     assert_labels(imitation.Demonstrations(observations, actions, np.zeros(len(actions))), obs,

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from train.env_spec import EnvSpec
 
+from agents.run import RunSpec
 from pcc.cli import main
 from train.config import default_values, load_config
 from train.training import TrainOptions, find_checkpoint, train
@@ -35,8 +35,8 @@ def test_smoke_run_writes_the_run_directory(run_dir):
         "ppo_1024_steps.zip", "ppo_2048_steps.zip", "ppo_3072_steps.zip", "ppo_4096_steps.zip"]
     assert list((run_dir / "tb").rglob("events.out.tfevents.*"))
     summary = json.loads((run_dir / "training.json").read_text())
-    assert summary["timesteps"] == 4096 and summary["env"]["filter"] is False
-    assert summary["env"]["options"] == {"max_steps": 40}
+    assert summary["timesteps"] == 4096 and summary["env"]["filter"] is None
+    assert summary["env"]["env_options"] == {"max_steps": 40}
     assert summary["env_steps_per_s"] > 0 and summary["agent_steps"] <= 4096
     history = json.loads((run_dir / "history.json").read_text())
     assert [row["timesteps"] for row in history] == [512 * k for k in range(1, 9)]
@@ -66,7 +66,7 @@ def test_ppo_policy_acts_like_the_saved_model(run_dir):
 
     from agents.ppo import PPOPolicy
 
-    env = EnvSpec().make()
+    env = RunSpec().make_env()
     observations, _ = env.reset(seed=0)
     actions = PPOPolicy(run_dir).act(observations, env)
     expected, _ = PPO.load(run_dir / "model.zip", device="cpu").predict(
@@ -81,7 +81,7 @@ def test_resume_continues_from_the_latest_checkpoint(run_dir, tmp_path):
     out = tmp_path / "resumed"
     out.mkdir()
     (out / "history.json").write_text((run_dir / "history.json").read_text())
-    options = TrainOptions(env=EnvSpec(), timesteps=5120, seed=3, out=out,
+    options = TrainOptions(env=RunSpec(), timesteps=5120, seed=3, out=out,
                            config=load_config(**TINY), resume=run_dir, progress=False)
     summary = train(options)
     assert summary["resumed_from"].endswith("ppo_4096_steps.zip")
@@ -113,8 +113,8 @@ def test_default_config_round_trips_and_bad_values_name_the_field(tmp_path):
 def test_proximity_penalty_grows_as_robots_close_in():
     from train.shaping import ProximityPenalty
 
-    swap = EnvSpec(scenario="swap", n_agents=2)  # head-on at full speed: they meet and collide
-    plain, shaped = swap.make(), ProximityPenalty(swap.make(), weight=0.5, distance=0.3)
+    swap = RunSpec(scenario="swap", n_agents=2)  # head-on at full speed: they meet and collide
+    plain, shaped = swap.make_env(), ProximityPenalty(swap.make_env(), weight=0.5, distance=0.3)
     plain.reset(seed=4)
     shaped.reset(seed=4)
     penalties = []
