@@ -88,3 +88,19 @@ def test_compare_runs_the_four_configurations(run_dir, capsys, tmp_path):
     for row in result["comparison"]:
         check_metrics(row, episodes=1)
     assert out.with_suffix(".png").is_file()
+
+
+def test_a_run_trained_with_the_filter_is_evaluated_with_its_filter(run_dir, capsys, tmp_path):
+    import shutil
+
+    trained = tmp_path / "filtered"
+    shutil.copytree(run_dir, trained)
+    record = json.loads((trained / "training.json").read_text())
+    record["env"]["filter"] = {"epsilon": 0.05, "method": "thomas2021"}
+    (trained / "training.json").write_text(json.dumps(record))
+    result = evaluate_cli(capsys, "--policy", str(trained), "--episodes", "1")
+    assert result["filter"] is True and result["epsilon"] == 0.05
+    assert result["method"] == "thomas2021"
+    assert result["filter_from"] == str(trained / "training.json")
+    result = evaluate_cli(capsys, "--policy", str(trained), "--episodes", "1", "--no-filter")
+    assert result["filter"] is False and result["filter_from"] is None
