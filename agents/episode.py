@@ -22,6 +22,7 @@ actions, rewards, infos)``) for records of its own (DAgger labels, solver compar
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -81,6 +82,8 @@ class EpisodeRecord:
     corrections: list[float] = field(default_factory=list)  # per filtered agent-step
     pair_risk: np.ndarray | None = None  # (steps + 1, pairs) belief collision probability
     pair_names: list[str] = field(default_factory=list)
+    wall_time_s: float = 0.0  # the episode's wall-clock time
+    cpu_time_s: float = 0.0  # the process CPU time it took (insensitive to other processes)
 
     def certified(self) -> np.ndarray:
         """``(steps + 1, pairs)``: no robot of the pair had fallen back on the step leading
@@ -104,11 +107,14 @@ def run_episode(spec: RunSpec | None, seed: int, *, env: Any = None, policy: Any
     own_env = env is None
     env = spec.make_env() if own_env else env
     policy = spec.make_policy() if policy is None else policy
+    wall, cpu = time.perf_counter(), time.process_time()
     try:
         record = _loop(env, policy, seed, observer)
     finally:
         if own_env:
             env.close()
+    record.wall_time_s = time.perf_counter() - wall
+    record.cpu_time_s = time.process_time() - cpu
     if spec is not None and spec.risk_samples:
         record.pair_risk, record.pair_names = belief_collision_probability(
             record.history, spec.risk_samples, np.random.default_rng(seed))

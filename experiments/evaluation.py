@@ -15,7 +15,9 @@ obstacles for all compared policies). Metrics (``goal_rate`` etc. are fractions 
   ``fallback_rate`` — filtered agent-steps that used the filter's fallback action. All three
   are 0 for an unfiltered configuration (``filtered_agent_steps`` = 0);
 * ``episodes_lost`` -- episodes a parallel executor could not finish (killed workers retried
-  too often; :mod:`experiments.parallel`), not counted in any rate.
+  too often; :mod:`experiments.parallel`), not counted in any rate;
+* ``wall_time_s`` of the whole evaluation and ``episode_cpu_time_s``, the process CPU time
+  summed over its episodes (wherever they ran).
 
 Every episode runs through :func:`agents.episode.run_episode` on a fresh env and policy built
 from the :class:`agents.run.RunSpec`, so the numbers do not depend on ``--workers``.
@@ -110,7 +112,9 @@ def run_episodes(spec: RunSpec, episodes: int, seed: int = 0, progress: bool = T
                           desc=label or "evaluate")
     for record in mapped.results:
         tally.add(record)
-    return {**tally.metrics(time.perf_counter() - start), "episodes_lost": len(mapped.lost)}
+    return {**tally.metrics(time.perf_counter() - start), "episodes_lost": len(mapped.lost),
+            "wall_time_s": time.perf_counter() - start,
+            "episode_cpu_time_s": sum(r.cpu_time_s for r in mapped.results)}
 
 
 def evaluate(spec: RunSpec, episodes: int, seed: int = 0, compare: bool = False,

@@ -60,7 +60,8 @@ def test_evaluation_is_seeded(run_dir):
     def metrics(seed: int) -> dict:
         result = run_episodes(replace(SHORT, policy=str(run_dir)), episodes=2, seed=seed,
                               progress=False)
-        result.pop("agent_steps_per_s")
+        for key in ("agent_steps_per_s", "wall_time_s", "episode_cpu_time_s"):
+            result.pop(key)
         return result
 
     assert metrics(5) == metrics(5)

@@ -17,7 +17,7 @@ from pcc.cli import main
 from safety_filter.config import FilterConfig
 
 SHORT = RunSpec(n_agents=2, env_options={"max_steps": 15}, filter=FilterConfig())
-TIMING = ("agent_steps_per_s", "wall_time_s")
+TIMING = ("agent_steps_per_s", "wall_time_s", "episode_cpu_time_s")
 
 
 def _numbers(summary: dict) -> dict:
