@@ -1,7 +1,9 @@
 """The paper's experiments, rerunnable: swaps (Fig. 2/3), Table 2, the epsilon sweep, the report.
 
-Every experiment runs seeded episodes through one loop, :func:`experiments.runner.run`,
-and returns JSON-serialisable dictionaries; the published numbers it is compared with live in
+Every experiment runs seeded episodes of an :class:`agents.run.RunSpec` through the one episode
+loop, :func:`agents.episode.run_episode` (aggregated by :func:`experiments.runner.run`, in
+parallel on Ray with an :class:`experiments.parallel.Executor`), and returns JSON-serialisable
+dictionaries; the published numbers it is compared with live in
 :mod:`experiments.paper`. The CLI front-end is :mod:`pcc.commands.experiments`
 (``pcc swap``, ``pcc table2``, ``pcc epsilon-sweep``, ``pcc report``).
 """

@@ -3,8 +3,8 @@
 Each module in :mod:`pcc.commands` (commands) and :mod:`benchmarks` (``pcc bench`` targets)
 contributes sub-commands through a function ``register(subparsers, bench_subparsers)``; this file
 only discovers and dispatches them. A ``ValueError`` raised by a command (bad input found by the
-library) and a usage error found by argparse are printed as one line ``pcc: <message>`` with
-exit status 2.
+library), a missing input file and a usage error found by argparse are printed as one line
+``pcc: <message>`` with exit status 2.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         result = args.func(args)
-    except ValueError as error:
+    except (ValueError, FileNotFoundError) as error:
         print(f"pcc: {error}", file=sys.stderr)
         return 2
     return int(result or 0)

@@ -35,6 +35,7 @@ def _refuses(capsys, *argv: str, match: str) -> None:
     (["epsilon-sweep", "--risk-samples", "0"], "risk_samples"),
     (["evaluate", "--policy", "goal_seeking", "--episodes", "0"], "episodes"),
     (["evaluate", "--policy", "goal_seeking", "--horizon", "2.5"], "--horizon"),
+    (["evaluate", "--policy", "no/such/run"], "no SB3 model"),
     (["train", "--timesteps", "0"], "timesteps"),
     (["train", "--timesteps", "-5"], "timesteps"),
     (["bench", "mpc", "--solver", "cplex"], "--solver"),
