@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from train.env_spec import EnvSpec
 
+from agents.run import RunSpec
 from experiments.evaluation import run_episodes
 from pcc.cli import main
 
@@ -17,7 +18,7 @@ METRIC_KEYS = {"goal_rate", "collision_rate", "agent_collision_rate", "collision
                "agent_episodes", "agent_steps_per_s"}
 RATES = ("goal_rate", "collision_rate", "agent_collision_rate", "timeout_rate",
          "intervention_rate", "fallback_rate")
-SHORT = EnvSpec(options={"max_steps": 30})
+SHORT = RunSpec(env_options={"max_steps": 30})
 
 
 @pytest.fixture(scope="module")
@@ -51,16 +52,16 @@ def test_evaluate_json_schema_for_a_run_directory(run_dir, capsys):
     result = evaluate_cli(capsys, "--policy", str(run_dir), "--episodes", "3")
     check_metrics(result, episodes=3)
     assert result["filter"] is False and result["intervention_rate"] == 0.0
-    assert result["env"]["options"] == {"max_steps": 30}  # taken from training.json
+    assert result["env"]["env_options"] == {"max_steps": 30}  # taken from training.json
     assert result["policy"] == str(run_dir)
 
 
 def test_evaluation_is_seeded(run_dir):
-    from agents.ppo import PPOPolicy
-
     def metrics(seed: int) -> dict:
-        result = run_episodes(PPOPolicy(run_dir), SHORT, episodes=2, seed=seed, progress=False)
-        result.pop("agent_steps_per_s")
+        result = run_episodes(replace(SHORT, policy=str(run_dir)), episodes=2, seed=seed,
+                              progress=False)
+        for key in ("agent_steps_per_s", "wall_time_s", "episode_cpu_time_s"):
+            result.pop(key)
         return result
 
     assert metrics(5) == metrics(5)
@@ -88,3 +89,19 @@ def test_compare_runs_the_four_configurations(run_dir, capsys, tmp_path):
     for row in result["comparison"]:
         check_metrics(row, episodes=1)
     assert out.with_suffix(".png").is_file()
+
+
+def test_a_run_trained_with_the_filter_is_evaluated_with_its_filter(run_dir, capsys, tmp_path):
+    import shutil
+
+    trained = tmp_path / "filtered"
+    shutil.copytree(run_dir, trained)
+    record = json.loads((trained / "training.json").read_text())
+    record["env"]["filter"] = {"epsilon": 0.05, "method": "thomas2021"}
+    (trained / "training.json").write_text(json.dumps(record))
+    result = evaluate_cli(capsys, "--policy", str(trained), "--episodes", "1")
+    assert result["filter"] is True and result["epsilon"] == 0.05
+    assert result["method"] == "thomas2021"
+    assert result["filter_from"] == str(trained / "training.json")
+    result = evaluate_cli(capsys, "--policy", str(trained), "--episodes", "1", "--no-filter")
+    assert result["filter"] is False and result["filter_from"] is None
