@@ -3,7 +3,8 @@
 When the MPC plan cannot satisfy every chance constraint (it needs slack) or the solver
 fails, no input is known to keep the step's risk within its budget. The filter then applies
 the candidate plan that runs the *least believed risk* (:func:`least_risk`): the sum over the
-planned steps and neighbours of the ``pcc_bound`` collision probability (a valid upper bound)
+planned steps and neighbours of the half-space collision bound (a valid upper bound,
+:func:`safety_filter.risk.halfspace_tail`)
 of the plan's rollout from the belief mean, with the covariances of the solve. Candidates:
 
 * ``"recovery"`` -- the MPC's own plan (rolled out through the model): the QP minimises the

@@ -105,12 +105,15 @@ class SolveInfo:
         step_budget: the sum over neighbours of the probabilities the first planned step's rows
             were planned with (``"episode"``: the budget ``b_t`` of this step).
         episode_risk: the risk consumed since :meth:`SafetyFilter.reset`, this step included.
-        risk_remaining: ``epsilon - episode_risk`` (``"episode"``: the budget left; other
-            allocations: for information).
-        overspent: ``step_risk`` exceeded ``step_budget`` (a fallback that could not keep the
-            budget; its risk is charged all the same).
+        risk_remaining: the budget left for the coming steps, ``epsilon - (episode_risk -
+            risk_excess)`` (meaningful for ``"episode"``; see :class:`safety_filter.risk.
+            RiskBudget`).
+        risk_excess: the sum since reset of every step's risk beyond its budget: the
+            ``"episode"`` account promises ``P(collision) <= epsilon + risk_excess``.
+        overspent: ``step_risk`` exceeded ``step_budget`` (a fallback that no candidate could
+            keep within budget; its risk is charged, as excess).
         fallback_risks: on a fallback, every candidate's believed plan risk (sum over planned
-            steps and neighbours of ``pcc_bound``), else empty.
+            steps and neighbours of the half-space bound), else empty.
     """
 
     status: str
@@ -134,6 +137,7 @@ class SolveInfo:
     step_budget: float = 0.0
     episode_risk: float = 0.0
     risk_remaining: float = 0.0
+    risk_excess: float = 0.0
     overspent: bool = False
     fallback_risks: dict[str, float] = field(default_factory=dict)
 
@@ -386,7 +390,7 @@ class SafetyFilter:
 
         u_safe = inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
-        consumed = self._charge(mean, cov, u_safe, radii, means, covs)
+        consumed, excess = self._charge(mean, cov, u_safe, radii, means, covs, step_budget)
         n_active = len(names)
         active = (values[:, :n_active] <= _ACTIVE_TOLERANCE) | (
             solution.multipliers[:, :n_active] > 1e-6
@@ -420,7 +424,8 @@ class SafetyFilter:
             step_budget=step_budget,
             episode_risk=self.budget.consumed,
             risk_remaining=self.budget.remaining,
-            overspent=consumed > step_budget * (1.0 + _OVERSPEND_TOLERANCE),
+            risk_excess=self.budget.excess,
+            overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
             fallback_risks=fallback_risks,
         )
         return u_safe, info
@@ -461,16 +466,18 @@ class SafetyFilter:
         radii: np.ndarray,
         means: np.ndarray,
         covs: np.ndarray,
-    ) -> float:
-        """Charge the believed risk of executing ``u_safe`` to the budget; returns it.
+        step_budget: float,
+    ) -> tuple[float, float]:
+        """Charge the believed risk of executing ``u_safe`` to the budget (allowed:
+        ``step_budget``); returns it and its excess over the budget.
 
         The robot's next state is believed ``N(f(mean, u), A cov A^T + Q)`` (the EKF
         prediction, ``A`` at the mean and ``u``); the neighbours are at index 1 of their
         predictions.
         """
         if len(radii) == 0:
-            self.budget.charge(0.0)
-            return 0.0
+            self.budget.charge(0.0, step_budget)
+            return 0.0, 0.0
         d = self.model.position_dim
         next_mean, jac = self.model.step_with_jacobian_batch(mean[None], u_safe[None])
         next_mean, jac = next_mean[0], jac[0]
@@ -481,8 +488,7 @@ class SafetyFilter:
                 self.robot_radius, radii,
             ).sum()
         )
-        self.budget.charge(risk)
-        return risk
+        return risk, self.budget.charge(risk, step_budget)
 
     def _mpc_for(self, n_neighbours: int) -> ChanceConstrainedMPC:
         if self._mpc is None or self._mpc.max_neighbours < n_neighbours:
@@ -553,16 +559,24 @@ class SafetyFilter:
             d_ref = guess_states[1:, None, :d] - centres[:, :k]
             cov_robot = np.broadcast_to(robot_covs[1:, None, :d, :d], (n, k, d, d))
             cov_obstacle = np.swapaxes(covs[:, 1 : n + 1], 0, 1)
-            coefficients = constraint_coefficients(
-                self.method,
-                d_ref,
-                cov_robot,
-                cov_obstacle,
-                self.robot_radius,
-                np.broadcast_to(radii, (n, k)),
-                pair_epsilon,
-            )
-            q, c, b = coefficients.quadratic, coefficients.linear, coefficients.offset
+            q, c, b = np.empty((n, k, d, d)), np.empty((n, k, d)), np.empty((n, k))
+            pair_radii = np.broadcast_to(radii, (n, k))
+            # one call per distinct probability: a uniform one uses the constraints' cached
+            # kappa table, a mixed one a slow per-value inversion
+            for value in np.unique(pair_epsilon):
+                rows = pair_epsilon == value
+                coefficients = constraint_coefficients(
+                    self.method,
+                    d_ref[rows],
+                    cov_robot[rows],
+                    cov_obstacle[rows],
+                    self.robot_radius,
+                    pair_radii[rows],
+                    float(value),
+                )
+                q[rows] = coefficients.quadratic
+                c[rows] = coefficients.linear
+                b[rows] = coefficients.offset
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
             scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
             quadratic[:, :k] = q * scale[..., None, None]
@@ -579,7 +593,7 @@ class SafetyFilter:
     ) -> tuple[str, np.ndarray, np.ndarray, dict[str, float]]:
         """The least-risk plan among the candidates of :mod:`safety_filter.fallback`.
 
-        ``risk`` maps planned states to the ``pcc_bound`` of every (step, neighbour) pair. For
+        ``risk`` maps planned states to the risk bound of every (step, neighbour) pair. For
         a model with state limits, candidates whose rollout violates them by more than the
         stop does (or ``_LIMIT_TOLERANCE``) are not considered: a recovery must not tumble.
         """

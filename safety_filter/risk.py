@@ -43,9 +43,13 @@ EXACT_TOLERANCE = 1e-6
 """Absolute error of ``collision_probability(method="exact")``; added to its value so that the
 accounted risk stays an upper bound of the believed probability."""
 _NEGLIGIBLE = 1e-9  # pcc_bound below this is charged as it is (no exact evaluation)
-MIN_BUDGET = 1e-12
+MIN_BUDGET = 1e-9
 """Smallest per-pair probability a chance-constraint row is planned with (an exhausted budget
 still gives a valid, very conservative row)."""
+GRID_PER_DECADE = 8
+"""Per-pair probabilities are rounded *down* to ``10^(i / GRID_PER_DECADE)``: a smaller
+probability is still within budget, and the constraint's ``kappa`` tables
+(:mod:`safety_filter.constraints`, cached per probability) are reused instead of rebuilt."""
 
 
 class RiskBudget:
@@ -73,21 +77,37 @@ class RiskBudget:
         """Start a new episode: nothing consumed, step 0."""
         self.step = 0
         self.consumed = 0.0
+        self.excess = 0.0
+        self._last_allocation = 0.0
 
     @property
     def remaining(self) -> float:
-        """``R_t = epsilon - consumed`` (negative once a fallback overspent it)."""
-        return self.epsilon - self.consumed
+        """``R_t = epsilon - (consumed - excess)``: the budget left for the coming steps."""
+        return self.epsilon - (self.consumed - self.excess)
 
     def allocation(self) -> float:
         """The budget ``b_t = R_t / (T - t)`` of the coming step (at least :data:`MIN_BUDGET`)."""
         steps_left = max(self.episode_steps - self.step, 1)
-        return max(self.remaining / steps_left, MIN_BUDGET)
+        self._last_allocation = max(self.remaining / steps_left, MIN_BUDGET)
+        return self._last_allocation
 
-    def charge(self, risk: float) -> None:
-        """Account the believed risk of the executed step and advance to the next step."""
-        self.consumed += float(risk)
+    def charge(self, risk: float, budget: float | None = None) -> float:
+        """Account the believed risk of the executed step and advance to the next step.
+
+        ``budget``: what the step was allowed (default: the last :meth:`allocation`). Risk
+        beyond it is *excess* (a fallback that no plan could keep within budget, e.g. the
+        first steps of an episode under a wide initial belief): it is charged to
+        :attr:`consumed` and to :attr:`excess`, and not taken from the later steps' budget,
+        so the account promises ``P(collision) <= epsilon + excess`` with the excess
+        reported instead of starving the rest of the episode. Returns this step's excess.
+        """
+        risk = float(risk)
+        budget = self._last_allocation if budget is None else float(budget)
+        excess = max(risk - budget, 0.0)
+        self.consumed += risk
+        self.excess += excess
         self.step += 1
+        return excess
 
 
 def split_budget(budget: float, relevance: np.ndarray, floor_fraction: float = 0.05) -> np.ndarray:
@@ -109,7 +129,27 @@ def split_budget(budget: float, relevance: np.ndarray, floor_fraction: float = 0
         shares[relevant] = (budget - floor * np.count_nonzero(~relevant)) / np.count_nonzero(
             relevant
         )
-    return np.maximum(shares, MIN_BUDGET)
+    return grid_floor(np.maximum(shares, MIN_BUDGET))
+
+
+def grid_floor(probability: np.ndarray) -> np.ndarray:
+    """``probability`` rounded down to the grid of :data:`GRID_PER_DECADE` (in ``(0, 1)``)."""
+    exponent = np.floor(np.log10(probability) * GRID_PER_DECADE + 1e-9) / GRID_PER_DECADE
+    return np.minimum(10.0**exponent, probability)
+
+
+def halfspace_tail(rel_mean: np.ndarray, cov: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Zhu's half-space bound ``Phi((r - |mu|) / sigma_a)`` (``sigma_a^2 = a^T S a``,
+    ``a = mu / |mu|``), a valid upper bound of the overlap probability, vectorised.
+
+    ``rel_mean (..., d)`` relative mean, ``cov (..., d, d)`` relative covariance, ``radius
+    (...)`` combined radius; returns ``(...)``.
+    """
+    dist = np.linalg.norm(rel_mean, axis=-1)
+    direction = rel_mean / np.maximum(dist, 1e-12)[..., None]
+    sigma = np.sqrt(np.maximum(np.einsum("...a,...ab,...b->...", direction, cov, direction),
+                               1e-18))
+    return special.ndtr((radius - dist) / sigma)
 
 
 def reach_relevance(
@@ -124,17 +164,12 @@ def reach_relevance(
 
     ``robot_means (N, d)``, ``robot_covs (N, d, d)``: the warm start's planned steps;
     ``means (M, N, d)``, ``covs (M, N, d, d)``: the neighbours'; ``radius (M,)`` combined radii.
-    The half-space tail ``Phi(-(|mu| - r) / (inflation sigma_a))`` along the mean direction
-    (``sigma_a`` the relative standard deviation along it), maximised over the steps. The
-    ``inflation`` of the standard deviation covers the plan moving during the solve.
+    :func:`halfspace_tail` with the relative covariance scaled by ``inflation^2``, maximised
+    over the steps; the inflation covers the plan moving during the solve.
     """
     rel = robot_means[None] - means  # (M, N, d)
-    dist = np.linalg.norm(rel, axis=-1)
-    direction = rel / np.maximum(dist, 1e-12)[..., None]
-    cov = robot_covs[None] + covs
-    sigma = np.sqrt(np.maximum(np.einsum("mka,mkab,mkb->mk", direction, cov, direction), 1e-18))
-    z = (dist - radius[:, None]) / (inflation * sigma)
-    return special.ndtr(-z).max(axis=1)
+    cov = inflation**2 * (robot_covs[None] + covs)
+    return halfspace_tail(rel, cov, radius[:, None]).max(axis=1)
 
 
 def step_risk(
@@ -148,27 +183,25 @@ def step_risk(
     """Believed collision probability ``(M,)`` with every neighbour at one step (upper bound).
 
     ``robot_mean (d,)``, ``robot_cov (d, d)``; ``means (M, d)``, ``covs (M, d, d)``,
-    ``radii (M,)``. ``min(exact + EXACT_TOLERANCE, pcc_bound)``: both are valid upper bounds
-    of the probability under the beliefs; the exact value is computed only where
-    ``pcc_bound`` is not negligible (it is the expensive one).
+    ``radii (M,)``. The least of ``exact + EXACT_TOLERANCE``, ``pcc_bound`` (what the filter's
+    rows bound) and :func:`halfspace_tail`: all are valid upper bounds of the probability
+    under the beliefs; the first two (the expensive ones) are computed only where the
+    half-space bound is not negligible.
     """
     m = len(radii)
     if m == 0:
         return np.zeros(0)
-    mu = np.broadcast_to(robot_mean, means.shape)
-    sigma = np.broadcast_to(robot_cov, covs.shape)
-    bound = np.atleast_1d(
-        collision_probability(mu, sigma, means, covs, robot_radius, radii, method="pcc_bound")
-    ).astype(float)
+    bound = halfspace_tail(robot_mean - means, robot_cov + covs, robot_radius + radii)
     close = bound > _NEGLIGIBLE
     if close.any():
-        exact = np.atleast_1d(
-            collision_probability(
-                mu[close], sigma[close], means[close], covs[close], robot_radius, radii[close],
-                method="exact",
-            )
+        pairs = (
+            np.broadcast_to(robot_mean, means.shape)[close],
+            np.broadcast_to(robot_cov, covs.shape)[close],
+            means[close], covs[close], robot_radius, radii[close],
         )
-        bound[close] = np.minimum(bound[close], exact + EXACT_TOLERANCE)
+        exact = np.atleast_1d(collision_probability(*pairs, method="exact"))
+        pcc = np.atleast_1d(collision_probability(*pairs, method="pcc_bound"))
+        bound[close] = np.minimum(np.minimum(bound[close], pcc), exact + EXACT_TOLERANCE)
     return bound
 
 
@@ -180,22 +213,9 @@ def plan_risk(
     robot_radius: float,
     radii: np.ndarray,
 ) -> np.ndarray:
-    """``pcc_bound`` of every (planned step, neighbour) pair ``(N, M)``: the risk a plan
-    ``robot_means (N, d)``, ``robot_covs (N, d, d)`` runs against neighbours
+    """:func:`halfspace_tail` of every (planned step, neighbour) pair ``(N, M)``: the risk a
+    plan ``robot_means (N, d)``, ``robot_covs (N, d, d)`` runs against neighbours
     ``means (M, N, d)``, ``covs (M, N, d, d)``, ``radii (M,)`` if it is followed."""
-    n, m = len(robot_means), len(radii)
-    if m == 0:
-        return np.zeros((n, 0))
-    d = robot_means.shape[-1]
-    mu = np.broadcast_to(robot_means[:, None], (n, m, d))
-    sigma = np.broadcast_to(robot_covs[:, None], (n, m, d, d))
-    values = collision_probability(
-        mu.reshape(-1, d),
-        sigma.reshape(-1, d, d),
-        np.swapaxes(means, 0, 1).reshape(-1, d),
-        np.swapaxes(covs, 0, 1).reshape(-1, d, d),
-        robot_radius,
-        np.broadcast_to(radii, (n, m)).reshape(-1),
-        method="pcc_bound",
-    )
-    return np.asarray(values, dtype=float).reshape(n, m)
+    rel = robot_means[:, None] - np.swapaxes(means, 0, 1)  # (N, M, d)
+    cov = robot_covs[:, None] + np.swapaxes(covs, 0, 1)
+    return halfspace_tail(rel, cov, robot_radius + np.asarray(radii)[None])

@@ -1,0 +1,109 @@
+"""experiments.calibration: intervals, rows, step bins, strict JSON, the diagram, a short run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments.calibration import (
+    ROW_KEYS,
+    EpisodeRecord,
+    calibrate,
+    clopper_pearson,
+    make_episode_runner,
+    plot_reliability,
+    step_calibration,
+    strict_json,
+    summarise,
+)
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "low", "high"),
+    [
+        (0, 10, 0.0, 1 - 0.025 ** (1 / 10)),  # closed form for zero successes
+        (10, 10, 0.025 ** (1 / 10), 1.0),
+        (5, 10, 0.187086, 0.812914),
+        (1, 300, 1 - 0.975 ** (1 / 300), 0.0184313),  # lower: 1 - (1 - p)^n = 0.025
+        (0, 0, 0.0, 1.0),
+    ],
+)
+def test_clopper_pearson_known_values(k, n, low, high):
+    got = clopper_pearson(k, n)
+    assert got == pytest.approx((low, high), rel=1e-4, abs=1e-9)
+
+
+def test_clopper_pearson_rejects_bad_counts():
+    with pytest.raises(ValueError):
+        clopper_pearson(3, 2)
+
+
+def _record(collided: bool, goals: int, fallbacks: int = 0) -> EpisodeRecord:
+    return EpisodeRecord(collided=collided, agents=2, collided_agents=int(collided), goals=goals,
+                         times_to_goal=[5.0] * goals, filtered_steps=10, interventions=4,
+                         fallbacks=fallbacks, step_risk=np.array([0.0, 0.02]),
+                         step_collided=np.array([False, collided]))
+
+
+def test_summarise_row_keys_and_rates():
+    records = [_record(True, 1, 2), _record(False, 2), _record(False, 2), _record(False, 0)]
+    row = summarise("pcc_bound", 0.05, records)
+    assert tuple(row)[: len(ROW_KEYS)] == ROW_KEYS
+    assert row["episodes"] == 4 and row["collision_episodes"] == 1
+    assert row["collision_episode_rate"] == 0.25
+    assert (row["ci_low"], row["ci_high"]) == pytest.approx(clopper_pearson(1, 4))
+    assert row["goal_rate"] == 5 / 8 and row["mean_time_to_goal"] == 5.0
+    assert row["intervention_rate"] == 0.4 and row["fallback_rate"] == 2 / 40
+    assert row["agent_collision_rate"] == 1 / 8
+
+
+def test_calibrate_uses_the_same_seeds_for_every_budget():
+    seen = []
+
+    def run(method, budget, seed):
+        seen.append((method, budget, seed))
+        return _record(seed % 2 == 0, 1)
+
+    rows, records = calibrate(run, ["a", "b"], [0.01, 0.1], episodes=3, seed=7)
+    assert [(r["method"], r["budget"]) for r in rows] == [
+        ("a", 0.01), ("a", 0.1), ("b", 0.01), ("b", 0.1)]
+    assert {s for _, _, s in seen} == {7, 8, 9} and len(seen) == 12
+    assert all(r["collision_episodes"] == 1 for r in rows)  # seed 8, in every row
+    assert len(records[("a", 0.1)]) == 3
+
+
+def test_step_calibration_bins():
+    risk = np.array([1e-8, 5e-4, 6e-4, 0.05, 0.2, 1.0])
+    hit = np.array([False, False, True, False, True, True])
+    bins = step_calibration(risk, hit, edges=(0.0, 1e-3, 0.1, 1.0))
+    assert [b["steps"] for b in bins] == [3, 1, 2]
+    assert bins[0]["collisions"] == 1 and bins[0]["frequency"] == pytest.approx(1 / 3)
+    assert bins[2]["mean_believed"] == pytest.approx(0.6)
+    assert bins[0]["ci_low"] < 1 / 3 < bins[0]["ci_high"]
+
+
+def test_strict_json_has_no_nan_or_inf():
+    value = strict_json({"a": np.float64("nan"), "b": [np.inf, np.int64(3)], "c": np.bool_(True),
+                         "d": np.array([1.5, -np.inf])})
+    text = json.dumps(value, allow_nan=False)
+    assert json.loads(text) == {"a": None, "b": [None, 3], "c": True, "d": [1.5, None]}
+
+
+def test_reliability_diagram_is_written(tmp_path):
+    rows = [summarise(m, b, [_record(b > 0.05, 1), _record(False, 1)])
+            for m in ("pcc_bound", "thomas2021") for b in (0.01, 0.1)]
+    path = tmp_path / "reliability.png"
+    plot_reliability(rows, path)
+    assert path.stat().st_size > 1000 and path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_short_calibration_run_on_the_crossing():
+    run = make_episode_runner("unicycle", 1, "crossing", env_options={"max_steps": 25},
+                              margin=0.0)
+    rows, records = calibrate(run, ["pcc_bound"], [0.05], episodes=2, seed=0)
+    row = rows[0]
+    assert row["episodes"] == 2 and row["collision_episodes"] == 0
+    record = records[("pcc_bound", 0.05)][0]
+    assert record.filtered_steps == 25 and len(record.step_risk) == 25
+    assert record.max_episode_risk <= 0.05 + record.max_excess
+    json.dumps(strict_json(rows), allow_nan=False)

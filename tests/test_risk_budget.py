@@ -1,0 +1,157 @@
+"""The episode risk budget (risk_allocation="episode"), its accounting and the recovery."""
+
+import numpy as np
+import pytest
+
+import pcc_envs
+from agents.goal_seeking import GoalSeeking
+from pcc_envs.models import unicycle
+from pcc_envs.predictions import Belief, Neighbour
+from pcc_envs.scenarios import Scenario
+from safety_filter.filter import SafetyFilter
+from safety_filter.probability import collision_probability
+from safety_filter.risk import RiskBudget, grid_floor, split_budget, step_risk
+from safety_filter.wrappers import SafetyFilterWrapper
+
+N = 10
+Q = np.diag([1e-4, 1e-4, 3e-4])
+
+
+def _obstacle(centre, variance=0.01) -> Neighbour:
+    centre = np.asarray(centre, dtype=float)
+    return Neighbour("obstacle_0", "obstacle", 0.2, np.tile(centre, (N + 1, 1)),
+                     np.tile(variance * np.eye(2), (N + 1, 1, 1)))
+
+
+def test_budget_allocation_never_spends_more_than_epsilon():
+    budget = RiskBudget(0.01, episode_steps=50)
+    rng = np.random.default_rng(0)
+    spent = []
+    for _ in range(60):  # beyond the episode length too
+        allowed = budget.allocation()
+        assert allowed <= budget.remaining + 1e-15
+        risk = allowed * rng.uniform(0.0, 1.0)
+        assert budget.charge(risk, allowed) == 0.0
+        spent.append(risk)
+    assert sum(spent) <= 0.01 + 1e-12 and budget.consumed == pytest.approx(sum(spent))
+    # an overspent step is charged, reported as excess, and not taken from later steps
+    budget.reset()
+    allowed = budget.allocation()
+    assert budget.charge(0.5, allowed) == pytest.approx(0.5 - allowed)
+    assert budget.excess == pytest.approx(0.5 - allowed)
+    assert budget.remaining == pytest.approx(0.01 - allowed)
+    assert budget.allocation() >= allowed  # unspent budget rolls forward
+
+
+def test_split_budget_sums_to_at_most_the_budget_and_favours_the_near_neighbours():
+    shares = split_budget(1e-4, np.array([0.3, 1e-20, 1e-3, 1e-30]))
+    assert shares.sum() <= 1e-4
+    assert shares[0] == shares[2] and shares[0] > 0.4e-4  # the two near ones share it
+    assert shares[1] == shares[3] and shares[1] < 0.05e-4
+    np.testing.assert_array_equal(grid_floor(shares), shares)  # on the grid, rounded down
+    assert np.all(grid_floor(np.array([0.3, 7e-5])) <= [0.3, 7e-5])
+
+
+def test_step_risk_is_an_upper_bound_of_the_exact_probability():
+    means = np.array([[0.5, 0.0], [0.0, 0.9], [3.0, 3.0]])
+    covs = np.tile(0.01 * np.eye(2), (3, 1, 1))
+    risk = step_risk(np.zeros(2), 0.004 * np.eye(2), means, covs, 0.2, np.full(3, 0.2))
+    exact = collision_probability(np.zeros((3, 2)), np.tile(0.004 * np.eye(2), (3, 1, 1)),
+                                  means, covs, 0.2, np.full(3, 0.2), method="exact")
+    assert np.all(risk >= exact - 1e-12) and np.all(risk <= exact + 2e-6)
+    assert risk[0] > 0.01 and risk[2] < 1e-12
+
+
+def test_episode_budget_accounting_against_the_exact_probability():
+    """Driving past an uncertain obstacle at the edge of the safe set for a 40-step episode:
+    the exact believed probability of every executed step sums to at most eps, the filter's
+    account is an upper bound of it, and the budget binds (the robot spends a good part)."""
+    eps, steps = 0.01, 40
+    model = unicycle()
+    sf = SafetyFilter(model, epsilon=eps, margin=0.0, process_cov=Q,
+                      risk_allocation="episode", episode_steps=steps)
+    obstacle = _obstacle([1.2, 0.3])
+    cov = np.diag([0.004, 0.004, 1e-4])
+    belief = Belief(np.zeros(3), cov)
+    exact_total, reported, closest = 0.0, 0.0, np.inf
+    for _ in range(steps):
+        u, info = sf.certify_action(belief, np.array([0.5, 0.0]), [obstacle])
+        assert info.step_budget <= info.risk_remaining + info.step_risk + 1e-12
+        next_mean, jac = model.step_with_jacobian_batch(belief.mean[None], u[None])
+        next_cov = jac[0] @ cov @ jac[0].T + Q
+        exact = collision_probability(next_mean[0, :2], next_cov[:2, :2], obstacle.means[1],
+                                      obstacle.covs[1], 0.2, 0.2, method="exact")
+        assert info.step_risk >= exact - 1e-12
+        exact_total += exact
+        reported += info.step_risk
+        belief = Belief(next_mean[0], cov)
+        closest = min(closest, np.linalg.norm(belief.mean[:2] - [1.2, 0.3]))
+    # plans hold their rows; the executed step differs from the linearised plan by second-order
+    # terms only, so the excess over the budget is negligible
+    assert info.risk_excess < 1e-4 * eps
+    assert info.episode_risk == pytest.approx(reported)
+    assert exact_total <= reported <= eps + info.risk_excess
+    assert reported > 0.2 * eps  # the budget binds: it is spent, not wasted
+    assert belief.mean[0] > 1.5 and closest > 0.4  # it got past, without contact
+
+
+def test_far_from_everything_the_episode_budget_changes_nothing():
+    sf = SafetyFilter(unicycle(), epsilon=0.01, margin=0.0, risk_allocation="episode",
+                      episode_steps=100)
+    u, info = sf.certify_action(Belief(np.zeros(3), 0.004 * np.eye(3)), np.array([0.4, 0.2]),
+                                [_obstacle([4.0, 4.0])])
+    np.testing.assert_allclose(u, [0.4, 0.2], atol=1e-4)
+    assert info.status == "ok" and info.step_risk < 1e-12
+    assert info.risk_remaining == pytest.approx(0.01 - info.step_risk)
+
+
+def _jam(v_min: float, **options) -> SafetyFilterWrapper:
+    """Two unicycles nose to nose (22 cm apart), robot_0 next to an uncertain obstacle on
+    its left (16 cm gap), both pushed at each other by their goal-seeking nominal."""
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=2, scenario="swap", max_steps=60,
+                                model_options={"v_min": v_min})
+    return SafetyFilterWrapper(env, **options)
+
+
+def _play_jam(env: SafetyFilterWrapper, seed: int) -> tuple[bool, list[float], list[dict]]:
+    env.reset(seed=seed)
+    base = env.unwrapped
+    base._true[:] = [[-0.31, 0.0, 0.0], [0.31, 0.0, np.pi]]
+    base._mean[:] = base._true
+    base._cov[:] = np.diag([0.004, 0.004, 1e-4])
+    base._goals[:] = [[2.0, 0.0], [-2.0, 0.0]]
+    obstacle = np.array([[-0.31, 0.56]])
+    base._scenario = Scenario(base._true.copy(), base._goals.copy(), obstacle,
+                              np.array([0.01 * np.eye(2)]), np.array([0.2]))
+    base._obstacle_true = obstacle.copy()
+    base._gap_radius = base.robot_radius + np.full(3, 0.2)
+    base._gaps, base._distance = base._true_gaps()
+    policy, distances, reports = GoalSeeking(), [], []
+    while env.agents:
+        _, _, _, _, infos = env.step(policy.act({a: None for a in env.agents}, env))
+        if "robot_0" in infos:
+            distances.append(float(np.linalg.norm(base._true[0, :2] - base._true[1, :2])))
+            reports.append(infos["robot_0"]["filter"])
+        if any(info["collided"] for info in infos.values()):
+            return True, distances, reports
+    return False, distances, reports
+
+
+def test_recorded_jam_used_to_collide_with_the_per_step_bound():
+    # the per-step reading (eps per step and neighbour, no margin): the robots sit in the
+    # jam at a per-step risk near eps, which accumulates to contact (seed 2 at step 35)
+    collided, _, reports = _play_jam(_jam(0.0, epsilon=0.1, margin=0.0), seed=2)
+    assert collided
+    assert max(r["step_risk"] for r in reports) > 0.1
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_recorded_jam_backs_off_with_a_reversing_unicycle_and_the_episode_budget(seed):
+    env = _jam(-0.25, epsilon=0.01, margin=0.0, risk_allocation="episode")
+    collided, distances, reports = _play_jam(env, seed)
+    assert not collided
+    assert min(r["plan_inputs"][0][0] for r in reports[:10]) < -0.05  # it reverses
+    assert max(distances[:15]) > distances[0] + 0.1  # and backs off
+    for report in reports:  # every step reports what it did and what it cost
+        assert report["step_risk"] >= 0.0 and np.isfinite(report["episode_risk"])
+        assert (report["fallback_action"] is not None) == report["fallback"]
