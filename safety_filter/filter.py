@@ -11,7 +11,11 @@ for the Gaussian beliefs used in the solve (robot: EKF covariance propagated alo
 plan; neighbour: its communicated plan or prediction). By default ``epsilon`` is a per-step,
 per-neighbour bound, not a bound over the whole horizon; ``risk_allocation="horizon"`` splits
 it over the ``N`` planned steps (``epsilon / N`` each), which bounds the probability of an
-overlap with that neighbour anywhere in the plan by ``epsilon`` (union bound).
+overlap with that neighbour anywhere in the plan by ``epsilon`` (union bound);
+``risk_allocation="episode"`` makes ``epsilon`` the probability that this robot has any
+collision during the episode: every executed step's believed risk is charged to a budget and
+each step is planned with the remaining budget spread over the remaining steps
+(:mod:`safety_filter.risk`, derivation in ``docs/safety_filter.md``).
 
 Beliefs over the horizon ("last loop", as in the paper): the robot's covariance is propagated by
 the EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` with the Jacobians ``A_k`` of the previous
@@ -22,14 +26,14 @@ row is scaled by the inverse norm of its gradient there, so constraint values an
 approximately distances to the constraint boundary in metres.
 
 Fallback (never raised, never NaN): when the solver fails or the plan needs a slack above
-``slack_tolerance``, the filter applies, in this order,
-
-1. ``"shifted_plan"`` -- the previous plan shifted by one step (its last input repeated), if its
-   rollout from the current belief mean satisfies every chance constraint of this step;
-2. stop: ``"brake"`` (unicycle, ``v = omega = 0``; ``"turn_away"`` instead when it is stuck
-   facing a neighbour, :meth:`SafetyFilter._turn_away`) or ``"level_out"`` (quadrotor: the
-   closed-loop :func:`pcc_envs.scripted.level_out_inputs`, which decelerates to rest and turns
-   body z back to vertical; plain hover would keep the velocity and the tilt it has).
+``slack_tolerance``, the filter applies the candidate plan with the least believed risk
+(:mod:`safety_filter.fallback`): the MPC's own minimum-violation plan (``"recovery"``, it
+moves away as far as the linearisation sees), the previous plan shifted by one step
+(``"shifted_plan"``), the stop (``"brake"`` for the unicycle, ``"level_out"`` for the
+quadrotor: decelerate to rest and turn body z back to vertical) or, for a unicycle at rest
+facing what it is too close to, turning in place away from it (``"turn_away"``). Every step
+reports the believed risk it ran (``SolveInfo.step_risk``) and, on a fallback, every
+candidate's risk.
 
 Every call reports a :class:`SolveInfo`; the plan it reports (and that the wrappers publish to
 the other robots) is the one the robot follows.

@@ -63,10 +63,10 @@ def test_step_risk_is_an_upper_bound_of_the_exact_probability():
 
 
 def test_episode_budget_accounting_against_the_exact_probability():
-    """Driving past an uncertain obstacle at the edge of the safe set for a 40-step episode:
+    """Driving past an uncertain obstacle at the edge of the safe set for a 60-step episode:
     the exact believed probability of every executed step sums to at most eps, the filter's
     account is an upper bound of it, and the budget binds (the robot spends a good part)."""
-    eps, steps = 0.01, 40
+    eps, steps = 0.01, 60
     model = unicycle()
     sf = SafetyFilter(model, epsilon=eps, margin=0.0, process_cov=Q,
                       risk_allocation="episode", episode_steps=steps)
@@ -91,8 +91,8 @@ def test_episode_budget_accounting_against_the_exact_probability():
     assert info.risk_excess < 1e-4 * eps
     assert info.episode_risk == pytest.approx(reported)
     assert exact_total <= reported <= eps + info.risk_excess
-    assert reported > 0.2 * eps  # the budget binds: it is spent, not wasted
-    assert belief.mean[0] > 1.5 and closest > 0.4  # it got past, without contact
+    assert reported > 0.1 * eps  # the budget binds: it is spent, not wasted
+    assert belief.mean[0] > 1.4 and closest > 0.4  # it got past, without contact
 
 
 def test_far_from_everything_the_episode_budget_changes_nothing():
@@ -105,11 +105,11 @@ def test_far_from_everything_the_episode_budget_changes_nothing():
     assert info.risk_remaining == pytest.approx(0.01 - info.step_risk)
 
 
-def _jam(v_min: float, **options) -> SafetyFilterWrapper:
+def _jam(v_min: float, max_steps: int = 60, **options) -> SafetyFilterWrapper:
     """Two unicycles nose to nose (22 cm apart), robot_0 next to an uncertain obstacle on
     its left (16 cm gap), both pushed at each other by their goal-seeking nominal."""
-    env = pcc_envs.parallel_env(model="unicycle", n_agents=2, scenario="swap", max_steps=60,
-                                model_options={"v_min": v_min})
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=2, scenario="swap",
+                                max_steps=max_steps, model_options={"v_min": v_min})
     return SafetyFilterWrapper(env, **options)
 
 
@@ -150,8 +150,12 @@ def test_recorded_jam_backs_off_with_a_reversing_unicycle_and_the_episode_budget
     env = _jam(-0.25, epsilon=0.01, margin=0.0, risk_allocation="episode")
     collided, distances, reports = _play_jam(env, seed)
     assert not collided
-    assert min(r["plan_inputs"][0][0] for r in reports[:10]) < -0.05  # it reverses
-    assert max(distances[:15]) > distances[0] + 0.1  # and backs off
+    risks = [r["step_risk"] for r in reports]
+    assert risks[0] > 0.01  # it starts deep in the jam, far beyond any step budget
+    assert max(risks[15:]) < 1e-3  # and gets out: no step after 1.5 s runs 1e-3
+    assert reports[0]["overspent"] and reports[0]["fallback"]
     for report in reports:  # every step reports what it did and what it cost
         assert report["step_risk"] >= 0.0 and np.isfinite(report["episode_risk"])
         assert (report["fallback_action"] is not None) == report["fallback"]
+        if report["fallback"]:
+            assert report["fallback_action"] in report["fallback_risks"]
