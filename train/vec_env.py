@@ -40,7 +40,7 @@ import multiprocessing
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from gymnasium import spaces
@@ -168,6 +168,19 @@ class AgentSlots:
         return obs
 
 
+class EnvCopy(Protocol):
+    """Where one copy's :class:`AgentSlots` lives: ``request`` starts a call of one of its
+    methods, ``result`` waits for that call's value (re-raising its error); calls are served in
+    order. Implemented in-process, by worker processes and by Ray actors
+    (:mod:`train.ray_vec_env`)."""
+
+    def request(self, method: str, *args: Any) -> None: ...
+
+    def result(self) -> Any: ...
+
+    def close(self) -> None: ...
+
+
 class _LocalCopy:
     """An in-process :class:`AgentSlots` behind the request/result interface of a worker."""
 
@@ -260,15 +273,10 @@ class ParallelVecEnv(VecEnv):
                  start_method: str | None = None, success_key: str | None = None) -> None:
         if not env_fns:
             raise ValueError("env_fns: need at least one env factory")
-        if subprocess:
-            if start_method is None:
-                methods = multiprocessing.get_all_start_methods()
-                start_method = "forkserver" if "forkserver" in methods else "spawn"
-            context = multiprocessing.get_context(start_method)
-            self._copies: list[_LocalCopy | _RemoteCopy] = [
-                _RemoteCopy(fn, success_key, context) for fn in env_fns]
-        else:
-            self._copies = [_LocalCopy(fn, success_key) for fn in env_fns]
+        self._closed = True  # until the copies exist: close() has nothing to close
+        self._copies: list[EnvCopy] = []
+        self._copies = self._start_copies(env_fns, success_key, subprocess, start_method)
+        self._closed = False
         shapes = self._call_all("spaces")
         n_agents, observation_space, action_space = shapes[0]
         if any(shape != shapes[0] for shape in shapes[1:]):
@@ -279,8 +287,21 @@ class ParallelVecEnv(VecEnv):
         self.env_steps = 0
         self.agent_steps = 0
         self._actions: np.ndarray | None = None
-        self._closed = False
         super().__init__(len(env_fns) * n_agents, observation_space, action_space)
+
+    def _start_copies(self, env_fns: Sequence[EnvFactory], success_key: str | None,
+                      subprocess: bool, start_method: str | None) -> list[EnvCopy]:
+        """One :class:`EnvCopy` per factory, in-process or in worker processes.
+
+        The backend hook: :class:`train.ray_vec_env.RayVecEnv` overrides it with Ray actors.
+        """
+        if not subprocess:
+            return [_LocalCopy(fn, success_key) for fn in env_fns]
+        if start_method is None:
+            methods = multiprocessing.get_all_start_methods()
+            start_method = "forkserver" if "forkserver" in methods else "spawn"
+        context = multiprocessing.get_context(start_method)
+        return [_RemoteCopy(fn, success_key, context) for fn in env_fns]
 
     def reset(self) -> np.ndarray:
         """Reset every copy (with the seeds/options set by ``seed``/``set_options``)."""
@@ -351,7 +372,7 @@ class ParallelVecEnv(VecEnv):
         return [values[k] for k in slot_copies]
 
 
-def _collect(copies: Sequence[_LocalCopy | _RemoteCopy]) -> list[Any]:
+def _collect(copies: Sequence[EnvCopy]) -> list[Any]:
     """Every copy's pending result; the first error is raised after all are read (the pipes
     stay in step)."""
     results, first_error = [], None
