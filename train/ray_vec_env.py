@@ -4,7 +4,8 @@ SB3 (the policy, PPO's updates) stays in this process; every env copy — safety
 as the env factory builds it — lives in a Ray actor. ``step_wait`` sends each copy its rows of
 the actions, the actors step their copies concurrently, and the results are gathered in copy
 order, so the VecEnv's slots, padding, automatic resets, seeding and attribute access are those
-of :class:`ParallelVecEnv` (the same :class:`~train.vec_env.AgentSlots` code runs in the actor).
+of :class:`ParallelVecEnv` (the same :class:`~train.agent_slots.AgentSlots` code runs in the
+actor, which imports neither torch nor stable-baselines3).
 With the same seeds, a run gives the same transitions as the in-process VecEnv.
 
 What is sent to the workers: the env factories once (pickled with cloudpickle: use a picklable
@@ -28,27 +29,13 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from train.vec_env import AgentSlots, EnvCopy, EnvFactory, ParallelVecEnv
-
-
-class CopyHost:
-    """The body of one Ray actor: the :class:`AgentSlots` of the copies placed on it."""
-
-    def __init__(self) -> None:
-        self._slots: dict[int, AgentSlots] = {}
-
-    def add(self, index: int, factory: EnvFactory, success_key: str | None) -> None:
-        self._slots[index] = AgentSlots(factory(), success_key)
-
-    def call(self, index: int, method: str, *args: Any) -> Any:
-        return getattr(self._slots[index], method)(*args)
-
-    def pid(self) -> int:
-        return os.getpid()
+from train.agent_slots import SlotsHost
+from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv
 
 
 class _RayCopy:
-    """One env copy on a :class:`CopyHost` actor (an :class:`~train.vec_env.EnvCopy`).
+    """One env copy on a :class:`~train.agent_slots.SlotsHost` actor (a
+    :class:`~train.vec_env.EnvCopy`).
 
     Calls of one caller on one actor run in submission order, so several copies can share an
     actor and a copy's requests are served in order.
@@ -126,7 +113,7 @@ class RayVecEnv(ParallelVecEnv):
         options: dict[str, Any] = {"num_cpus": self._cpus_per_worker}
         if self._runtime_env is not None:
             options["runtime_env"] = self._runtime_env
-        host = ray.remote(CopyHost).options(**options)
+        host = ray.remote(SlotsHost).options(**options)
         self._actors = [host.remote() for _ in range(self.workers)]
         added = [self._actors[k % self.workers].add.remote(k, fn, success_key)
                  for k, fn in enumerate(env_fns)]

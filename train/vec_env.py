@@ -37,13 +37,11 @@ Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
 from __future__ import annotations
 
 import multiprocessing
-import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
-from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import (
@@ -52,120 +50,10 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
+from train.agent_slots import AgentSlots, CopyStep
+
 EnvFactory = Callable[[], ParallelEnv]
-CopyStep = tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], np.ndarray]
-
-
-class AgentSlots:
-    """One ParallelEnv copy seen as a fixed array of agent slots (padding and auto-reset).
-
-    This is the per-copy logic of :class:`ParallelVecEnv`; it runs in-process or in a worker.
-    """
-
-    def __init__(self, env: ParallelEnv, success_key: str | None = None) -> None:
-        self.env = env
-        self.success_key = success_key
-        self.agents: list[str] = list(env.possible_agents)
-        self.observation_space = env.observation_space(self.agents[0])
-        self.action_space = env.action_space(self.agents[0])
-        for agent in self.agents[1:]:
-            if (env.observation_space(agent) != self.observation_space
-                    or env.action_space(agent) != self.action_space):
-                raise ValueError(f"agent {agent!r} has different spaces from {self.agents[0]!r}; "
-                                 "parameter sharing needs identical spaces")
-        n = len(self.agents)
-        self.alive = np.zeros(n, dtype=bool)
-        self._returns = np.zeros(n)
-        self._lengths = np.zeros(n, dtype=np.int64)
-        self._start_time = time.perf_counter()
-
-    def spaces(self) -> tuple[int, spaces.Space, spaces.Space]:
-        """``(n_agents, observation_space, action_space)``."""
-        return len(self.agents), self.observation_space, self.action_space
-
-    def reset(self, seed: int | None, options: dict[str, Any]) -> tuple[np.ndarray, list[dict]]:
-        """Reset the copy; returns observations ``(n_agents, *obs_shape)`` and reset infos."""
-        observations, infos = self.env.reset(seed=seed, options=options or None)
-        self.alive[:] = [agent in self.env.agents for agent in self.agents]
-        self._returns[:] = 0.0
-        self._lengths[:] = 0
-        self._start_time = time.perf_counter()
-        return self._stack(observations), [dict(infos.get(a, {})) for a in self.agents]
-
-    def step(self, actions: np.ndarray) -> CopyStep:
-        """Step the live agents with their rows of ``actions`` ``(n_agents, *action_shape)``.
-
-        Returns ``(observations, rewards, dones, infos, acted)`` per slot; ``acted`` marks the
-        slots whose agent was alive, i.e. whose transition is real (not padding).
-        """
-        acted = self.alive.copy()
-        index = {agent: i for i, agent in enumerate(self.agents)}
-        observations, rewards, terminations, truncations, infos = self.env.step(
-            {agent: actions[index[agent]] for agent in self.env.agents}
-        )
-        n = len(self.agents)
-        obs = np.zeros((n, *self.observation_space.shape), dtype=self.observation_space.dtype)
-        reward = np.zeros(n, dtype=np.float32)
-        done = np.zeros(n, dtype=bool)
-        slot_infos: list[dict[str, Any]] = [{"padded": True} for _ in range(n)]
-        for i in np.flatnonzero(acted):
-            agent = self.agents[i]
-            info = dict(infos.get(agent, {}))
-            reward[i] = rewards[agent]
-            self._returns[i] += rewards[agent]
-            self._lengths[i] += 1
-            terminated = bool(terminations[agent])
-            ended = terminated or bool(truncations[agent]) or agent not in self.env.agents
-            if ended:
-                done[i] = True
-                self.alive[i] = False
-                info["terminal_observation"] = np.asarray(observations[agent])
-                info["TimeLimit.truncated"] = not terminated and bool(truncations[agent])
-                info["episode"] = {"r": float(self._returns[i]), "l": int(self._lengths[i]),
-                                   "t": round(time.perf_counter() - self._start_time, 6)}
-                if self.success_key is not None and self.success_key in info:
-                    info["is_success"] = bool(info[self.success_key])
-            else:
-                obs[i] = observations[agent]
-            slot_infos[i] = info
-        if not self.env.agents:
-            obs, reset_infos = self.reset(seed=None, options={})
-            done[:] = True
-            for info, reset_info in zip(slot_infos, reset_infos, strict=True):
-                info["reset_info"] = reset_info
-        return obs, reward, done, slot_infos, acted
-
-    def get_attr(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def set_attr(self, name: str, value: Any) -> None:
-        setattr(self.env, name, value)
-
-    def env_method(self, name: str, args: tuple, kwargs: dict[str, Any]) -> Any:
-        return getattr(self.env, name)(*args, **kwargs)
-
-    def is_wrapped(self, wrapper_class: type) -> bool:
-        """Whether ``wrapper_class`` occurs in the copy's chain of ``.env`` wrappers."""
-        env = self.env
-        while env is not None:
-            if isinstance(env, wrapper_class):
-                return True
-            env = getattr(env, "env", None)
-        return False
-
-    def render(self) -> Any:
-        return self.env.render()
-
-    def close(self) -> None:
-        self.env.close()
-
-    def _stack(self, observations: dict[str, np.ndarray]) -> np.ndarray:
-        obs = np.zeros((len(self.agents), *self.observation_space.shape),
-                       dtype=self.observation_space.dtype)
-        for i, agent in enumerate(self.agents):
-            if agent in observations:
-                obs[i] = observations[agent]
-        return obs
+__all__ = ["AgentSlots", "CopyStep", "EnvCopy", "EnvFactory", "ParallelVecEnv"]
 
 
 class EnvCopy(Protocol):

@@ -1,0 +1,160 @@
+"""RayVecEnv: env copies in Ray actors behave as the in-process ParallelVecEnv, PPO included."""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+
+from train.env_spec import EnvSpec  # noqa: E402
+from train.masked_ppo import MaskedPPO  # noqa: E402
+from train.ray_vec_env import RayVecEnv  # noqa: E402
+from train.training import training_env  # noqa: E402
+from train.vec_env import ParallelVecEnv  # noqa: E402
+
+# tests reserve a fraction of a CPU per actor, so they run on whatever the shared instance has
+CPUS = 0.25
+PLAIN = EnvSpec(model="unicycle", n_agents=2, scenario="random", options={"max_steps": 12})
+FILTERED = PLAIN.replace(filter=True, options={"max_steps": 16})
+
+
+@pytest.fixture(scope="module")
+def ray_instance(request):
+    """The session's shared local Ray (``ray_local`` of conftest.py when there is one), else
+    one started here for this module (and shut down after it); never shuts down another's."""
+    try:
+        request.getfixturevalue("ray_local")
+    except pytest.FixtureLookupError:
+        pass
+    if ray.is_initialized():
+        yield
+        return
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", configure_logging=True)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+def rollout(venv, seed: int, n_steps: int) -> list[np.ndarray]:
+    """Observations, rewards, dones and acting masks of ``n_steps`` seeded random steps."""
+    rng = np.random.default_rng(seed)
+    venv.seed(seed)
+    trace = [venv.reset()]
+    for _ in range(n_steps):
+        actions = rng.uniform(-1, 1, (venv.num_envs, *venv.action_space.shape))
+        obs, rewards, dones, _ = venv.step(actions)
+        trace += [obs, rewards, dones, venv.acting_mask.copy()]
+    return trace
+
+
+def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance):
+    fns = [PLAIN.make] * 3
+    local = ParallelVecEnv(fns)
+    expected = rollout(local, seed=5, n_steps=30)  # max_steps 12: auto-resets on the way
+    venv = RayVecEnv(fns, workers=2, cpus_per_worker=CPUS)
+    try:
+        assert venv.workers == 2 and len(set(venv.worker_pids())) == 2  # copies 0, 2 share one
+        assert venv.num_envs == 6 and venv.observation_space == local.observation_space
+        got = rollout(venv, seed=5, n_steps=30)
+        assert len(got) == len(expected)
+        for a, b in zip(expected, got, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert venv.env_steps == local.env_steps and venv.agent_steps == local.agent_steps
+        assert venv.get_attr("possible_agents", indices=[0, 5]) == [["robot_0", "robot_1"]] * 2
+        venv.set_attr("render_mode", "rgb_array", indices=[2])
+        assert venv.get_attr("render_mode") == [None, None, "rgb_array", "rgb_array", None, None]
+        with pytest.raises(AttributeError):  # the actor's error, as its own type
+            venv.get_attr("no_such_attribute")
+        np.testing.assert_array_equal(rollout(venv, seed=5, n_steps=3)[0], expected[0])
+    finally:
+        venv.close()
+        local.close()
+    assert ray.is_initialized()  # not started by the VecEnv, so not shut down by it
+
+
+def test_factory_error_is_raised_and_actors_are_released(ray_instance):
+    with pytest.raises(ValueError, match="max_steps"):
+        RayVecEnv([PLAIN.make, PLAIN.replace(options={"max_steps": 0}).make],
+                  cpus_per_worker=CPUS)
+    with pytest.raises(ValueError, match="workers"):
+        RayVecEnv([PLAIN.make], workers=0)
+
+
+class _Recorder(BaseCallback):
+    """Each rollout's buffer arrays and the episode returns seen so far."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rollouts: list[dict[str, np.ndarray]] = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        self.rollouts.append({
+            name: np.array(getattr(buffer, name), copy=True)
+            for name in ("observations", "actions", "rewards", "episode_starts", "values",
+                         "log_probs", "advantages", "returns", "valid")})
+        self.rollouts[-1]["episodes"] = np.array([(e["r"], e["l"])
+                                                  for e in self.model.ep_info_buffer])
+
+
+def _learn(venv) -> tuple[_Recorder, np.ndarray, list]:
+    recorder = _Recorder()
+    infos: list = []
+    model = MaskedPPO("MlpPolicy", venv, n_steps=24, batch_size=48, n_epochs=2, seed=11,
+                      device="cpu", policy_kwargs={"net_arch": [16, 16]})
+    original = venv.step_wait
+
+    def step_wait():
+        result = original()
+        infos.extend(result[3])
+        return result
+
+    venv.step_wait = step_wait
+    try:
+        model.learn(3 * 24 * venv.num_envs, callback=recorder)
+    finally:
+        venv.close()
+    params = np.concatenate([p.detach().numpy().ravel() for p in model.policy.parameters()])
+    return recorder, params, infos
+
+
+def test_same_seed_same_masked_ppo_learning_curve_with_the_filter(ray_instance):
+    """Three rollouts of 2 copies x 2 filtered unicycles: buffers, episodes and the final
+    parameters of the Ray run equal the in-process run's bit for bit."""
+    factory = functools.partial(training_env, FILTERED, 0.1, 0.3)
+    local, local_params, local_infos = _learn(ParallelVecEnv([factory] * 2,
+                                                             success_key="goal_reached"))
+    remote, remote_params, remote_infos = _learn(
+        RayVecEnv([factory] * 2, workers=2, success_key="goal_reached", cpus_per_worker=CPUS))
+    assert len(local.rollouts) == len(remote.rollouts) == 3
+    for a, b in zip(local.rollouts, remote.rollouts, strict=True):
+        assert a.keys() == b.keys()
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert len(local.rollouts[-1]["episodes"]) > 0  # max_steps 16: episodes did end
+    np.testing.assert_array_equal(local_params, remote_params)
+    # the filter ran in the actors and its infos came back
+    reports = [[info["filter"] for info in infos if "filter" in info]
+               for infos in (local_infos, remote_infos)]
+    assert len(reports[0]) == len(reports[1]) > 0
+    for a, b in zip(*reports, strict=True):
+        assert (a["status"], a["correction_norm"]) == (b["status"], b["correction_norm"])
+        np.testing.assert_array_equal(a["plan_inputs"], b["plan_inputs"])
+    assert any(report["correction_norm"] > 0 for report in reports[1])
+
+
+def test_importing_train_does_not_import_ray():
+    code = ("import sys, train, train.vec_env, train.ray_vec_env, train.training, "
+            "train.masked_ppo; assert 'ray' not in sys.modules, 'ray imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
