@@ -7,6 +7,7 @@ copies (the Ray actors of :mod:`train.ray_vec_env`) stay light.
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -145,6 +146,8 @@ class SlotsHost:
         return getattr(self._slots[index], method)(*args)
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()
+
+    def cpu_time(self) -> float:
+        """CPU seconds this worker process has used (user + system)."""
+        return time.process_time()

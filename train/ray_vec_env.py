@@ -124,6 +124,10 @@ class RayVecEnv(ParallelVecEnv):
         """The process id of every actor (e.g. to check that the copies are spread out)."""
         return self._ray.get([actor.pid.remote() for actor in self._actors])
 
+    def worker_cpu_times(self) -> list[float]:
+        """CPU seconds used so far by every actor's process (for throughput accounting)."""
+        return self._ray.get([actor.cpu_time.remote() for actor in self._actors])
+
     def close(self) -> None:
         if self._closed:
             return
