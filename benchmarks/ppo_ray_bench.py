@@ -90,7 +90,11 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     factory = functools.partial(training_env, spec, config.proximity_weight,
                                 config.proximity_distance)
     started = not ray.is_initialized()
-    if started:  # one Ray instance for all repeats
+    if started:  # one Ray instance for all repeats, workers at normal priority (RayVecEnv)
+        import os
+
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+        os.environ.setdefault("RAY_worker_niceness", "0")
         if ray_address is None:
             ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR",
                      configure_logging=True)

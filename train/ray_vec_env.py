@@ -18,7 +18,9 @@ with ``runtime_env={"working_dir": ...}``).
 Ray: if it is already initialised in this process it is used as is; otherwise ``ray_address``
 joins a running cluster (``ray start --head`` prints the address; ``"auto"`` finds one on this
 machine) or, without it, a local instance with ``workers * cpus_per_worker`` CPUs (at least 1)
-is started — and shut down again by :meth:`RayVecEnv.close`. Ray is optional: this module
+is started — and shut down again by :meth:`RayVecEnv.close`; its workers then run at normal
+priority (``RAY_worker_niceness=0`` unless set; Ray's default is nice 15, which starves the
+actors when other processes load the machine). Ray is optional: this module
 imports it only when a :class:`RayVecEnv` is built.
 """
 
@@ -94,6 +96,9 @@ class RayVecEnv(ParallelVecEnv):
         self._ray = _import_ray()
         if not self._ray.is_initialized():
             os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+            # Ray lowers its workers' priority (nice 15) by default; here the actors do the bulk
+            # of the work while this process waits, so they run at normal priority
+            os.environ.setdefault("RAY_worker_niceness", "0")
             if ray_address is None:
                 self._ray.init(num_cpus=max(math.ceil(self.workers * self._cpus_per_worker), 1),
                                include_dashboard=False, logging_level="ERROR",
@@ -102,6 +107,12 @@ class RayVecEnv(ParallelVecEnv):
                 self._ray.init(address=ray_address, logging_level="ERROR")
             self.started_ray = True
         try:
+            cpus = self._ray.cluster_resources().get("CPU", 0.0)
+            if self.workers * self._cpus_per_worker > cpus:
+                raise ValueError(
+                    f"workers: {self.workers} actors x {self._cpus_per_worker:g} CPUs exceed the "
+                    f"Ray cluster's {cpus:g} CPUs (the actors would never start); lower "
+                    "workers or cpus_per_worker")
             super().__init__(env_fns, success_key=success_key)
         except BaseException:
             self._stop()
