@@ -2,7 +2,9 @@
 
 ``parallel_env(model="unicycle", n_agents=None, scenario="swap", **config)`` builds the
 :class:`~pcc_envs.multi_robot.MultiRobotEnv` from validated :class:`~pcc_envs.config.EnvConfig`
-fields; ``env(...)`` is the same environment through PettingZoo's AEC conversion.
+fields; ``env(...)`` is the same environment through PettingZoo's AEC conversion. Both take
+PettingZoo's ``max_cycles`` as an alias of ``max_steps`` (so ``pettingzoo.test.max_cycles_test``
+runs on this module).
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from pcc_envs.multi_robot import MultiRobotEnv
 def parallel_env(
     model: str = "unicycle", n_agents: int | None = None, scenario: str = "swap", **config
 ) -> MultiRobotEnv:
-    """The PettingZoo ``ParallelEnv``; ``config`` takes any other ``EnvConfig`` field.
+    """The PettingZoo ``ParallelEnv``; ``config`` takes any other ``EnvConfig`` field (and
+    ``max_cycles``, the alias of ``max_steps``).
 
     Raises:
         ValueError: naming the field, on an unknown or invalid configuration value.
