@@ -96,7 +96,7 @@ class RunSpec:
         if self.filtered:
             from safety_filter.wrappers import SafetyFilterWrapper
 
-            env = SafetyFilterWrapper(env, self.filter)
+            env = SafetyFilterWrapper(env, self.filter, timings=True)
         return env
 
     def make_policy(self) -> Any:
