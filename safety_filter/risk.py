@@ -12,14 +12,16 @@ neighbours' predictions), ``P(C_tj) = E[P(C_tj | F_t)]``. The filter keeps a pat
 ``c_t = sum_j p_tj`` of the believed risk of every executed step (``p_tj`` an upper bound of
 ``P(C_tj | F_t)``, :func:`step_risk`) and plans step ``t`` with the budget
 
-    b_t = R_t / (T - t),        R_t = epsilon - sum_{s < t} c_s            (remaining budget),
+    b_t = R_t / (T - t),        R_t = epsilon - sum_{s < t} min(c_s, b_s)   (remaining budget),
 
 split over the neighbours (:func:`split_budget`) so that every row that holds gives
-``c_t <= b_t <= R_t``. Then ``sum_t c_t <= epsilon`` on every path, and taking expectations,
-``P(collision in the episode) <= epsilon``. The allocation never decreases while the robot
-spends less than it is given (``c_t <= b_t`` implies ``b_{t+1} >= b_t``), so a plan that is
-feasible now (e.g. standing still at a constant risk) stays feasible at the next budget for
-the same beliefs.
+``c_t <= b_t <= R_t``. Then ``sum_t c_t <= epsilon + sum_t max(c_t - b_t, 0)`` on every path
+(the second sum, the *excess*, is zero unless a fallback could not keep a step within its
+budget; it is reported, :attr:`RiskBudget.excess`), and taking expectations,
+``P(collision in the episode) <= epsilon + E[excess]``. The allocation never decreases
+while the robot spends less than it is given (``c_t <= b_t`` implies ``b_{t+1} >= b_t``), so
+a plan that is feasible now (e.g. standing still at a constant risk) stays feasible at the
+next budget for the same beliefs.
 
 Assumptions (the promise is only as good as these): the beliefs are Gaussian and consistent
 (the true relative position at ``t + 1`` is distributed as believed given ``F_t``; checked
@@ -27,9 +29,10 @@ by the step calibration of ``experiments/calibration.py``); neighbours follow th
 the robot planned against for the one step (a neighbour robot re-plans every step, see
 ``docs/safety_filter.md`` for the measured consistency); the executed step satisfies its
 chance constraints (a fallback step that cannot is reported, ``SolveInfo.overspent``, and
-its risk is charged to the budget all the same). The bound is a union bound over strongly
-correlated events (a static obstacle's true position does not change during an episode), so
-the true episode risk is usually well below ``epsilon``.
+its risk beyond the budget is charged as excess, not taken from the later steps' budget).
+The bound is a union bound over strongly correlated events (a static obstacle's true
+position does not change during an episode), so the true episode risk is usually well below
+``epsilon``.
 """
 
 from __future__ import annotations
