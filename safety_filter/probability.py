@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -410,27 +411,152 @@ def _axis_order(m: np.ndarray, std: np.ndarray) -> np.ndarray:
 
 
 def _exact(pairs: Pairs) -> np.ndarray:
-    """Exact probability (generalized chi-square CDF), absolute error <= 1e-6.
+    """Exact probability (generalized chi-square CDF), absolute error <= 1e-8.
 
     Source: the definition, ``P(||w||^2 <= r^2)`` for ``w ~ N(mu, S)``, integrated in the
     eigenbasis of ``S`` by nested tanh-sinh quadrature over the probability-integral
     transformed axes with a closed-form innermost axis (see :func:`_ball_probability`; axis
-    order from :func:`_axis_order`). Handles anisotropic, singular and zero covariances and
-    coincident means. The reference value, counted as a valid upper bound (it is the truth to
-    1e-6). (The paper's "numerical integral" gives 0.1728 on Table 1; the truth is 0.4325.)
+    order from :func:`_axis_order`); for isotropic ``S = l I`` by its closed form, the
+    non-central chi-square CDF ``F(r^2 / l; d, ||mu||^2 / l)``. Handles anisotropic, singular
+    and zero covariances and coincident means. The reference value, counted as a valid upper
+    bound (it is the truth to 1e-8). (The paper's "numerical integral" gives 0.1728 on
+    Table 1; the truth is 0.4325.)
     """
-    m = np.abs(pairs.m)  # the ball is symmetric under sign flips of any eigen-axis
-    std = np.sqrt(pairs.eigval)
-    nodes = _EXACT_NODES[pairs.dim]
-    block = max(1, _EXACT_BLOCK_POINTS // len(nodes[0]) ** (pairs.dim - 1))
+    eigval = pairs.eigval
+    isotropic = (eigval[:, 0] > 0) & (
+        eigval[:, -1] - eigval[:, 0] <= _ISOTROPIC_RTOL * eigval[:, -1])
+    if isotropic.all():
+        return _isotropic(pairs.m, eigval[:, -1], pairs.radius)
+    if not isotropic.any():
+        return _quadrature(pairs.m, eigval, pairs.radius)
+    values = np.empty(len(eigval))
+    values[isotropic] = _isotropic(pairs.m[isotropic], eigval[isotropic, -1],
+                                   pairs.radius[isotropic])
+    rest = ~isotropic
+    values[rest] = _quadrature(pairs.m[rest], eigval[rest], pairs.radius[rest])
+    return values
+
+
+# relative eigenvalue spread of S below which _exact uses the closed form of S = l_max I: the
+# probability changes by about this relative amount between the two
+_ISOTROPIC_RTOL = 1e-12
+
+
+def _isotropic(m: np.ndarray, variance: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """``P(||m + sqrt(variance) z||^2 <= r^2)``: the non-central chi-square CDF."""
+    values = special.chndtr(radius**2 / variance, m.shape[-1], (m * m).sum(-1) / variance)
+    return np.clip(values, 0.0, 1.0)
+
+
+def _quadrature(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """The nested quadrature of :func:`_exact` for eigenbasis means ``m`` and eigenvalues."""
+    m = np.abs(m)  # the ball is symmetric under sign flips of any eigen-axis
+    std = np.sqrt(eigval)
+    dim = m.shape[-1]
+    nodes = _EXACT_NODES[dim]
+    block = max(1, _EXACT_BLOCK_POINTS // len(nodes[0]) ** (dim - 1))
     values = []
     for i in range(0, len(m), block):
         part = slice(i, i + block)
         order = _axis_order(m[part], std[part])
         values.append(_ball_probability(
-            pairs.radius[part], np.take_along_axis(m[part], order, -1),
+            radius[part], np.take_along_axis(m[part], order, -1),
             np.take_along_axis(std[part], order, -1), nodes))
     return np.clip(np.concatenate(values), 0.0, 1.0) if values else np.zeros(0)
+
+
+def _exact_single(
+    mu_robot: Any, cov_robot: Any, mu_obstacle: Any, cov_obstacle: Any, radius_robot: Any,
+    radius_obstacle: Any,
+) -> float | None:
+    """:func:`_exact` of one pair without the batch machinery, or ``None`` if the inputs are
+    not plainly one valid pair (the caller then takes the general, fully validated path).
+
+    "Plainly valid": numeric, finite, of the core shapes, radii >= 0, covariances exactly
+    symmetric with non-negative principal minors (so positive semi-definite; anything this
+    accepts the general path accepts too, and the numbers are the same).
+    """
+    if np.ndim(radius_robot) or np.ndim(radius_obstacle):
+        return None
+    try:
+        mean_r = np.asarray(mu_robot, dtype=float)
+        mean_o = np.asarray(mu_obstacle, dtype=float)
+        cov_r = np.asarray(cov_robot, dtype=float)
+        cov_o = None if cov_obstacle is None else np.asarray(cov_obstacle, dtype=float)
+        radius = float(radius_robot) + float(radius_obstacle)
+        radii_ok = float(radius_robot) >= 0 and float(radius_obstacle) >= 0
+    except (TypeError, ValueError):
+        return None
+    dim = mean_r.shape[-1] if mean_r.ndim == 1 else 0
+    shape = (dim, dim)
+    if (dim not in (2, 3) or mean_o.shape != (dim,) or cov_r.shape != shape
+            or (cov_o is not None and cov_o.shape != shape) or not radii_ok):
+        return None
+    cov = cov_r if cov_o is None else cov_r + cov_o
+    if not (np.isfinite(mean_r).all() and np.isfinite(mean_o).all() and np.isfinite(cov).all()
+            and np.isfinite(radius) and _plainly_psd(cov_r)
+            and (cov_o is None or _plainly_psd(cov_o))):
+        return None
+    mean = mean_r - mean_o
+    if dim == 2:  # the closed form of symmetric_eigh, in scalars
+        a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+        half_gap = math.hypot(0.5 * (a - c), b)
+        big = 0.5 * (a + c) + half_gap
+        small = (a * c - b * b) / big if big > 0 else 0.5 * (a + c) - half_gap
+        angle = 0.5 * math.atan2(2.0 * b, a - c)
+        cos, sin = math.cos(angle), math.sin(angle)
+        eigval = np.array([small, big])
+        m = np.array([cos * mean[1] - sin * mean[0], cos * mean[0] + sin * mean[1]])
+    else:
+        eigval, eigvec = np.linalg.eigh(cov)
+        m = eigvec.T @ mean
+    scale = max(eigval[-1], radius**2)
+    eigval = np.where(eigval > _ZERO_EIGENVALUE_RTOL * scale, eigval, 0.0)
+    if eigval[0] > 0 and eigval[-1] - eigval[0] <= _ISOTROPIC_RTOL * eigval[-1]:
+        return float(_isotropic(m, eigval[-1], radius))
+    std = np.sqrt(eigval)
+    m = np.abs(m)
+    key = std * (m + std)  # the order of _axis_order (a stable sort)
+    order = sorted(range(dim), key=key.__getitem__)
+    value = _ball_single(radius, m[order], std[order], _EXACT_NODES[dim])
+    return min(max(value, 0.0), 1.0)
+
+
+def _ball_single(
+    half: float, m: np.ndarray, std: np.ndarray, nodes: tuple[np.ndarray, np.ndarray]
+) -> float:
+    """:func:`_ball_probability` of one pair, with its outermost level in scalars."""
+    x, w = nodes
+    m0, s0 = float(m[0]), float(std[0])
+    if s0 > 0:
+        lower, upper = special.ndtr((-half - m0) / s0), special.ndtr((half - m0) / s0)
+    else:
+        lower, upper = 0.0, float(abs(m0) <= half)
+    width = max(upper - lower, 0.0)
+    if width == 0:
+        return 0.0
+    chord = _chord(half, m0 + s0 * special.ndtri(lower + width * x))
+    if len(m) == 2:
+        inner = _interval_probability(m[1], std[1], chord)
+    else:
+        rest = (len(x), len(m) - 1)
+        inner = _ball_probability(chord, np.broadcast_to(m[1:], rest),
+                                  np.broadcast_to(std[1:], rest), nodes)
+    return float((inner * w).sum()) * float(width)
+
+
+def _plainly_psd(cov: np.ndarray) -> bool:
+    """Exactly symmetric with all principal minors >= 0 (2 x 2 or 3 x 3)."""
+    c = cov.tolist()
+    if len(c) == 2:
+        (a, b), (b2, d) = c
+        return b == b2 and a >= 0 and d >= 0 and a * d - b * b >= 0
+    (a, b, e), (b2, d, f), (e2, f2, g) = c
+    if not (b == b2 and e == e2 and f == f2 and a >= 0 and d >= 0 and g >= 0):
+        return False
+    if min(a * d - b * b, a * g - e * e, d * g - f * f) < 0:
+        return False
+    return a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e) >= 0
 
 
 def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:
@@ -680,6 +806,11 @@ def collision_probability(
     else an array of the batch shape. Raises ``ValueError`` for invalid input.
     """
     check_method(method, METHODS)
+    if method == "exact" and not options:
+        value = _exact_single(mu_robot, cov_robot, mu_obstacle, cov_obstacle, radius_robot,
+                              radius_obstacle)
+        if value is not None:
+            return value
     pairs = make_pairs(mu_robot, cov_robot, mu_obstacle, cov_obstacle, radius_robot,
                        radius_obstacle)
     values = evaluate(pairs, method, **options).reshape(pairs.batch_shape)

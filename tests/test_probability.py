@@ -132,6 +132,72 @@ def test_exact_quadrature_rule_is_converged(dim, monkeypatch):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_exact_is_within_1e8_of_the_adaptive_quadrature_reference(dim):
+    """The accuracy claim of ``exact`` (1e-8) against the independent nested adaptive
+    quadrature (requested accuracy 1e-10), on rotated anisotropic cases near the boundary."""
+    count = 30 if dim == 2 else 3
+    mean, cov, radius = random_cases(np.random.default_rng(40 + dim), count, dim,
+                                     max_log_ratio=2)
+    expected = [quadrature_reference(m, c, r) for m, c, r in zip(mean, cov, radius, strict=True)]
+    np.testing.assert_allclose(probability(mean, cov, radius), expected, atol=1e-8, rtol=0)
+
+
+def _single_pair_cases(dim):
+    rng = np.random.default_rng(50 + dim)
+    mean, cov, radius = random_cases(rng, 40, dim, max_log_ratio=4)
+    cases = [(m, 0.6 * c, np.zeros(dim), 0.4 * c, 0.5 * r, 0.5 * r)
+             for m, c, r in zip(mean, cov, radius, strict=True)]
+    vector = rng.normal(size=dim)
+    cases += [
+        (mean[0], np.zeros((dim, dim)), np.zeros(dim), None, 0.3, 0.1),  # no uncertainty
+        (mean[1], np.outer(vector, vector) * 0.01, np.zeros(dim), None, 0.3, 0.1),  # rank 1
+        (np.ones(dim), np.eye(dim) * 0.04, np.ones(dim), None, 0.2, 0.2),  # coincident
+        (mean[2], np.eye(dim) * 0.04, mean[3], np.eye(dim) * 0.01, 0.2, 0.0),  # isotropic
+        (mean[4], cov[4], mean[5], None, 0.0, 0.0),  # point robots
+    ]
+    return cases
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_single_pair_path_gives_the_batched_numbers(dim):
+    """A single pair takes a fast path without the batch machinery: same numbers."""
+    cases = _single_pair_cases(dim)
+    singles = [collision_probability(*case) for case in cases]
+    assert all(isinstance(value, float) for value in singles)
+    for case, single in zip(cases, singles, strict=True):
+        batched = collision_probability(*(
+            None if value is None else np.asarray(value)[None] for value in case))
+        np.testing.assert_allclose(single, batched[0], atol=1e-14, rtol=0)
+
+
+def test_single_pair_path_leaves_borderline_input_to_the_validating_path():
+    # asymmetric within the validation tolerance, and a PSD matrix whose rounding makes a
+    # minor slightly negative: both accepted (symmetrised) by the general path
+    nearly = np.array([[0.04, 0.01 + 1e-14], [0.01, 0.02]])
+    args = ([0.3, 0.1], nearly, [0, 0], None, 0.2, 0.2)
+    symmetric = 0.5 * (nearly + nearly.T)
+    assert collision_probability(*args) == pytest.approx(
+        collision_probability([0.3, 0.1], symmetric, [0, 0], None, 0.2, 0.2), abs=1e-12)
+    assert probability_module._exact_single(*args) is None
+    # arrays of shape (1,) are a batch of one, not a single pair
+    assert collision_probability(**{**TABLE1, "radius_robot": [0.2]}).shape == (1,)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_isotropic_closed_form_joins_the_quadrature(dim):
+    """Exactly isotropic S uses the non-central chi-square CDF; a relative eigenvalue spread
+    just above the switch uses the quadrature: the two agree."""
+    rng = np.random.default_rng(60 + dim)
+    mean, _, radius = random_cases(rng, 50, dim)
+    sigma2 = 10 ** rng.uniform(-3, 0, size=50)
+    isotropic = sigma2[:, None, None] * np.eye(dim)
+    spread = isotropic.copy()
+    spread[:, 0, 0] *= 1 + 1e-11
+    np.testing.assert_allclose(probability(mean, spread, radius),
+                               probability(mean, isotropic, radius), atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_exact_matches_monte_carlo_within_four_standard_errors(dim):
     mean, cov, radius = random_cases(np.random.default_rng(20 + dim), 30, dim, max_log_ratio=1.5)
     n_samples = 100_000
