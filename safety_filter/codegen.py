@@ -23,6 +23,9 @@ Environment:
   ``~/.cache/pcc``); libraries live in its ``codegen`` sub-directory.
 * ``CC``: the C compiler (default ``gcc``, else ``cc``).
 
+At most one compiler process runs per cache directory at a time (the others wait their turn),
+so building several shapes takes one core, not all of them.
+
 Whenever something fails -- no compiler, a compiler error, a library that does not load or
 does not match -- the interpreted function stays in use and :attr:`Build.reason` says why;
 nothing here raises. Builds are safe under concurrency: a lock file makes one process compile
@@ -53,6 +56,7 @@ CFLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared", "-Wl,--no-undefined")
 LIBS = ("-lm",)
 COMPILE_TIMEOUT = 900.0  # s; also the age after which another process's lock counts as stale
 _POLL_INTERVAL = 0.5  # s between checks for a library another process is building
+_SLOT = "compiling.lock"  # one compiler process at a time per cache directory (per machine)
 _CHECK_RTOL = 1e-9
 
 
@@ -183,8 +187,12 @@ class Build:
         another process holds the lock, it is left to build; :meth:`poll` waits for it."""
         if self._done or self._process is not None or self.library.exists():
             return
+        slot = self.library.with_name(_SLOT)
+        if not _acquire(slot):
+            return  # another compiler is running on this cache: poll starts this one later
         lock = Path(f"{self.library}.lock")
         if not _acquire(lock):
+            _release(slot)
             return
         self._started = time.perf_counter()
         stem = f"tmp_{os.getpid()}_{self.library.stem}"  # the generator wants a C identifier
@@ -200,16 +208,18 @@ class Build:
             script = (f"{compile_} 2> {shlex.quote(str(self._log))} && "
                       f"mv -f {shlex.quote(str(partial))} {shlex.quote(str(self.library))}; "
                       f"code=$?; rm -f {shlex.quote(str(source))} {shlex.quote(str(partial))} "
-                      f"{shlex.quote(str(lock))}; [ $code = 0 ] && rm -f "
+                      f"{shlex.quote(str(lock))} {shlex.quote(str(slot))}; [ $code = 0 ] && rm -f "
                       f"{shlex.quote(str(self._log))}; exit $code")
             self._process = subprocess.Popen(
                 ["sh", "-c", f"ulimit -t {int(COMPILE_TIMEOUT)}; {script}"],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 start_new_session=True)
             lock.write_text(str(self._process.pid))
+            slot.write_text(str(self._process.pid))
         except (OSError, RuntimeError) as error:
             source.unlink(missing_ok=True)
             _release(lock)
+            _release(slot)
             self._finish(None, f"build failed to start: {error}")
 
     def _error(self) -> str:
@@ -236,13 +246,17 @@ class Build:
         return compiled
 
 
-def build(function: ca.Function) -> Build:
+def build(function: ca.Function, min_instructions: int = 0) -> Build:
     """Start compiling ``function`` (see the module docstring); :meth:`Build.poll` gives the
     compiled function when it is ready. With ``PCC_CODEGEN=sync`` it is ready (or failed) on
-    return; with ``PCC_CODEGEN=0`` or without a compiler it never is."""
+    return; with ``PCC_CODEGEN=0``, without a compiler, or for a function of fewer than
+    ``min_instructions`` instructions (where interpreting costs less than compiling is worth)
+    it never is."""
     how = mode()
     if how == "off":
         return Build(function, None, "off")
+    if function.n_instructions() < min_instructions:
+        return Build(function, None, "small")
     cc = compiler()
     if cc is None:
         return Build(function, None, "no C compiler found")

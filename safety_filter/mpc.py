@@ -84,6 +84,9 @@ _QP_OPTIONS = {
     "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 1}},
     "piqp": {"piqp": {}},
 }
+# QP-data functions smaller than this are not compiled: their interpretation is a small part of
+# the RTI (the QP solver dominates), so the compiler's time would not pay back
+_CODEGEN_MIN_INSTRUCTIONS = 20_000
 _IPOPT_OPTIONS = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False}
 
 
@@ -491,7 +494,7 @@ class _RTI:
 
     def __init__(self, make: Callable[[ca.Function], ca.Function], qp_data: ca.Function):
         self._make = make
-        self.build = codegen.build(qp_data)
+        self.build = codegen.build(qp_data, _CODEGEN_MIN_INSTRUCTIONS)
         compiled = self.build.poll()
         self._call = _Buffered(make(compiled if compiled is not None else qp_data))
         self._pending = compiled is None and self.build.reason == "pending"

@@ -65,6 +65,12 @@ def test_disabled_and_missing_compiler_fall_back(cache, monkeypatch):
     assert missing.reason == "no C compiler found" and missing.poll() is None
 
 
+def test_small_functions_are_not_compiled(cache):
+    function = _function()
+    small = codegen.build(function, min_instructions=function.n_instructions() + 1)
+    assert small.reason == "small" and small.poll() is None and not cache.exists()
+
+
 def test_compiler_error_falls_back(cache, monkeypatch):
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
     result = codegen.build(_function("pcc_test_failing"))
@@ -115,6 +121,7 @@ def test_compiled_qp_data_gives_the_same_plans(cache, monkeypatch, model, n_agen
     """Recorded closed-loop problems solved with the interpreted and the compiled QP data
     (small horizons: the compiler's time grows with the problem)."""
     arguments, problems = _recorded_problems(model, n_agents, horizon, steps)
+    monkeypatch.setattr(mpc, "_CODEGEN_MIN_INSTRUCTIONS", 0)  # compile even these small ones
     solvers = {}
     for how in ("0", "sync"):
         monkeypatch.setenv("PCC_CODEGEN", how)
