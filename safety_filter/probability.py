@@ -31,6 +31,8 @@ import numpy as np
 from scipy import special
 
 from safety_filter.validation import (
+    _ATOL,
+    SYMMETRY_RTOL,
     broadcast_batch,
     check_covariance,
     check_method,
@@ -472,9 +474,10 @@ def _exact_single(
     """:func:`_exact` of one pair without the batch machinery, or ``None`` if the inputs are
     not plainly one valid pair (the caller then takes the general, fully validated path).
 
-    "Plainly valid": numeric, finite, of the core shapes, radii >= 0, covariances exactly
-    symmetric with non-negative principal minors (so positive semi-definite; anything this
-    accepts the general path accepts too, and the numbers are the same).
+    "Plainly valid": numeric, finite, of the core shapes, radii >= 0, covariances symmetric
+    to the validation's tolerance (and symmetrised as it does) with non-negative principal
+    minors (so positive semi-definite; anything this accepts the general path accepts too, and
+    the numbers are the same).
     """
     if np.ndim(radius_robot) or np.ndim(radius_obstacle):
         return None
@@ -492,11 +495,13 @@ def _exact_single(
     if (dim not in (2, 3) or mean_o.shape != (dim,) or cov_r.shape != shape
             or (cov_o is not None and cov_o.shape != shape) or not radii_ok):
         return None
-    cov = cov_r if cov_o is None else cov_r + cov_o
-    if not (np.isfinite(mean_r).all() and np.isfinite(mean_o).all() and np.isfinite(cov).all()
-            and np.isfinite(radius) and _plainly_psd(cov_r)
-            and (cov_o is None or _plainly_psd(cov_o))):
+    if not (np.isfinite(mean_r).all() and np.isfinite(mean_o).all() and np.isfinite(radius)):
         return None
+    cov_r = _plainly_psd(cov_r)
+    cov_o = None if cov_o is None else _plainly_psd(cov_o)
+    if cov_r is None or (cov_obstacle is not None and cov_o is None):
+        return None
+    cov = cov_r if cov_o is None else cov_r + cov_o
     mean = mean_r - mean_o
     if dim == 2:  # the closed form of symmetric_eigh, in scalars
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
@@ -545,18 +550,24 @@ def _ball_single(
     return float((inner * w).sum()) * float(width)
 
 
-def _plainly_psd(cov: np.ndarray) -> bool:
-    """Exactly symmetric with all principal minors >= 0 (2 x 2 or 3 x 3)."""
+def _plainly_psd(cov: np.ndarray) -> np.ndarray | None:
+    """``cov`` symmetrised as :func:`~safety_filter.validation.check_covariance` does, if it is
+    finite, symmetric to that check's tolerance and has all principal minors >= 0 (so it is
+    positive semi-definite); else ``None``."""
+    if not np.isfinite(cov).all():
+        return None
+    scale = float(np.abs(cov).max())
+    if float(np.abs(cov - cov.T).max()) > SYMMETRY_RTOL * scale + _ATOL:
+        return None
+    cov = 0.5 * (cov + cov.T)
     c = cov.tolist()
     if len(c) == 2:
-        (a, b), (b2, d) = c
-        return b == b2 and a >= 0 and d >= 0 and a * d - b * b >= 0
-    (a, b, e), (b2, d, f), (e2, f2, g) = c
-    if not (b == b2 and e == e2 and f == f2 and a >= 0 and d >= 0 and g >= 0):
-        return False
-    if min(a * d - b * b, a * g - e * e, d * g - f * f) < 0:
-        return False
-    return a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e) >= 0
+        (a, b), (_, d) = c
+        return cov if a >= 0 and d >= 0 and a * d - b * b >= 0 else None
+    (a, b, e), (_, d, f), (_, _, g) = c
+    if min(a, d, g, a * d - b * b, a * g - e * e, d * g - f * f) < 0:
+        return None
+    return cov if a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e) >= 0 else None
 
 
 def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:

@@ -171,14 +171,18 @@ def test_single_pair_path_gives_the_batched_numbers(dim):
 
 
 def test_single_pair_path_leaves_borderline_input_to_the_validating_path():
-    # asymmetric within the validation tolerance, and a PSD matrix whose rounding makes a
-    # minor slightly negative: both accepted (symmetrised) by the general path
+    # asymmetric within the validation tolerance: symmetrised, as by the general path
     nearly = np.array([[0.04, 0.01 + 1e-14], [0.01, 0.02]])
-    args = ([0.3, 0.1], nearly, [0, 0], None, 0.2, 0.2)
     symmetric = 0.5 * (nearly + nearly.T)
-    assert collision_probability(*args) == pytest.approx(
-        collision_probability([0.3, 0.1], symmetric, [0, 0], None, 0.2, 0.2), abs=1e-12)
-    assert probability_module._exact_single(*args) is None
+    assert collision_probability([0.3, 0.1], nearly, [0, 0], None, 0.2, 0.2) == (
+        collision_probability([0.3, 0.1], symmetric[None], [0, 0], None, 0.2, 0.2)[0])
+    # a slightly negative eigenvalue within the PSD tolerance: the general path accepts it
+    tolerated = ([0.3, 0.1], np.diag([0.04, -1e-14]), [0, 0], None, 0.2, 0.2)
+    assert probability_module._exact_single(*tolerated) is None
+    assert 0.0 <= collision_probability(*tolerated) <= 1.0
+    # asymmetric beyond it: the general path raises
+    with pytest.raises(ValueError, match="not symmetric"):
+        collision_probability([0.3, 0.1], [[0.04, 0.011], [0.01, 0.02]], [0, 0], None, 0.2, 0.2)
     # arrays of shape (1,) are a batch of one, not a single pair
     assert collision_probability(**{**TABLE1, "radius_robot": [0.2]}).shape == (1,)
 
