@@ -54,8 +54,9 @@ the same problems; PIQP is as fast on the unicycle and 1.5x slower on the quadro
 options that matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit),
 ``mode = speed`` with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The
 RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
-dynamics and rows, the part of the RTI outside the QP solver) is compiled to C once per problem
-size and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
+dynamics and rows, the part of the RTI outside the QP solver) of large problems (the
+quadrotor's; small ones are dominated by the QP solver) is compiled to C once per problem size
+and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
 ``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
 ready, and wherever there is no C compiler, the interpreted function is used, with the same
 results.
