@@ -54,8 +54,9 @@ the same problems; PIQP is as fast on the unicycle and 1.5x slower on the quadro
 options that matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit),
 ``mode = speed`` with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The
 RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
-dynamics and rows, the part of the RTI outside the QP solver) is compiled to C once per problem
-size and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
+dynamics and rows, the part of the RTI outside the QP solver) of large problems (the
+quadrotor's; small ones are dominated by the QP solver) is compiled to C once per problem size
+and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
 ``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
 ready, and wherever there is no C compiler, the interpreted function is used, with the same
 results.
@@ -84,6 +85,9 @@ _QP_OPTIONS = {
     "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 1}},
     "piqp": {"piqp": {}},
 }
+# QP-data functions smaller than this are not compiled: their interpretation is a small part of
+# the RTI (the QP solver dominates), so the compiler's time would not pay back
+_CODEGEN_MIN_INSTRUCTIONS = 20_000
 _IPOPT_OPTIONS = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False}
 
 
@@ -504,7 +508,7 @@ class _RTI:
 
     def __init__(self, make: Callable[[ca.Function], ca.Function], qp_data: ca.Function):
         self._make = make
-        self.build = codegen.build(qp_data)
+        self.build = codegen.build(qp_data, _CODEGEN_MIN_INSTRUCTIONS)
         compiled = self.build.poll()
         self._call = _Buffered(make(compiled if compiled is not None else qp_data))
         self._pending = compiled is None and self.build.reason == "pending"
