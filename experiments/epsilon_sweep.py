@@ -45,7 +45,8 @@ def run_epsilon_sweep(base: RunSpec, runs: int, seed: int = 0,
     (the mean peak divided by eps), the same peaks over *certified* steps only
     (``certified_peak_collision_probability_mean``, ``certified_step_collision_probability_max``:
     steps where neither robot of the pair had fallen back, so the constraint was in force;
-    :meth:`agents.episode.EpisodeRecord.certified`) and ``mpc_ms_mean``.
+    :meth:`agents.episode.EpisodeRecord.certified`), ``mpc_ms_mean`` and ``runs_lost``
+    (episodes a parallel executor lost).
     """
     if not base.risk_samples:
         raise ValueError("risk_samples: the epsilon sweep needs Monte Carlo samples (> 0)")
@@ -70,6 +71,7 @@ def run_epsilon_sweep(base: RunSpec, runs: int, seed: int = 0,
                 s["certified_step_collision_probability_max"],
             "min_separation": s["min_separation"],
             "mpc_ms_mean": s["mpc_ms_mean"],
+            "runs_lost": s["runs_lost"],
         })
     return {"spec": base.describe(), "runs": runs, "seed": seed, "rows": rows,
             "paper": paper.EPSILON_SWEEP.get(base.model)}

@@ -43,7 +43,8 @@ def run_table2(base: RunSpec, runs: int, seed: int = 0,
     cell).
 
     Returns ``{"spec", "runs", "rows", "ordering"}``: ``rows`` as in the module docstring (each
-    with ``paper``: the published ``d, l, T`` or ``None``), ``ordering`` per noise scale whether
+    with ``paper``: the published ``d, l, T`` or ``None``, and ``runs_lost``: episodes a
+    parallel executor lost), ``ordering`` per noise scale whether
     ``pcc_bound``'s ``l`` and ``T`` are below ``bounding_volume``'s (the paper's claim for its
     method), when both were run.
     """
@@ -67,6 +68,7 @@ def run_table2(base: RunSpec, runs: int, seed: int = 0,
             "certified_step_collision_probability_max":
                 s.get("certified_step_collision_probability_max"),
             "mpc_ms_mean": s["mpc_ms_mean"],
+            "runs_lost": s["runs_lost"],
             "d_std": float(np.std([r["min_distance"] for r in s["per_run"]])),
             "paper": paper.table2(method, scale),
         })
