@@ -160,3 +160,33 @@ def test_importing_train_does_not_import_ray():
     code = ("import sys, train, train.vec_env, train.ray_vec_env, train.training, "
             "train.masked_ppo; assert 'ray' not in sys.modules, 'ray imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_rllib_trains_shared_ppo_on_the_filtered_env_and_reads_filter_infos(ray_instance):
+    """One RLlib PPO iteration (new API stack, one policy for both robots) on
+    ``ParallelPettingZooEnv(SafetyFilterWrapper(...))``; skipped without ``ray[rllib]``."""
+    pytest.importorskip("ray.rllib")
+    from train.rllib_env import SHARED_POLICY, make_env, ppo_config
+
+    env_config = {"model": "unicycle", "n_agents": 2, "scenario": "random",
+                  "options": {"max_steps": 25}}
+    env = make_env(env_config)
+    obs, _ = env.reset(seed=0)
+    assert sorted(obs) == ["robot_0", "robot_1"]
+    _, _, _, _, infos = env.step({agent: np.ones(2, np.float32) for agent in obs})
+    assert {"correction_norm", "fallback"} <= set(infos["robot_0"]["filter"])
+    env.close()
+    algo = ppo_config(env_config, num_env_runners=1, train_batch_size=200, minibatch_size=100,
+                      num_epochs=1, seed=0).build_algo()
+    try:
+        result = algo.train()
+        module = algo.get_module(SHARED_POLICY)
+    finally:
+        algo.stop()
+    assert module is not None and list(algo.config.policies) == [SHARED_POLICY]
+    runners = result["env_runners"]
+    assert runners["num_env_steps_sampled_lifetime"] >= 200
+    assert runners["filter_correction_norm"] >= 0
+    assert 0 <= runners["filter_fallback_rate"] <= 1
+    assert runners["filter_robot_steps"] > 0  # episodes of max_steps 25 ended
+    assert SHARED_POLICY in result["learners"]
