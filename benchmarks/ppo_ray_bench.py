@@ -16,7 +16,15 @@ Per run:
 * ``rollout_env_steps_per_s`` -- the same over the rollout phases only (SB3's
   ``collect_rollouts``), where the workers run in parallel;
 * ``cpu_ms_per_env_step`` -- CPU time of this process plus the Ray actors' processes per env
-  step: it stays put when other processes load the machine, while wall-clock rates drop.
+  step (``driver_cpu_ms_per_env_step`` + ``workers_cpu_ms_per_env_step``): it stays put when
+  other processes load the machine, while wall-clock rates drop (and, with the kernel's
+  per-session CPU sharing (autogroup), a loaded machine gives the run about the same CPU share
+  whether it has one busy process or three).
+
+``cpu_bound_speedup`` turns the CPU times into the speed-up on otherwise idle cores with at
+least ``--workers`` of them: the in-process CPU per env step over this process's CPU plus the
+actors' CPU divided by ``--workers`` (the actors step in parallel while this process waits; the
+policy runs while they wait). It assumes the copies split evenly over the actors.
 
 The ``speedup`` is the ratio of the medians, Ray over in-process. Both runs must produce the same
 final policy parameters (``same_parameters``), as they are seeded alike.
@@ -64,8 +72,12 @@ def run(args: argparse.Namespace) -> int:
         row = report[name]
         print(f"{name:<14}{row['env_steps_per_s']:>13.1f}{row['rollout_env_steps_per_s']:>21.1f}"
               f"{row['cpu_ms_per_env_step']:>17.2f}")
+    ray_row = report["ray"]
+    print(f"Ray CPU ms/env-step: {ray_row['driver_cpu_ms_per_env_step']:.2f} in this process, "
+          f"{ray_row['workers_cpu_ms_per_env_step']:.2f} in the actors")
     print(f"speed-up (Ray {args.workers} workers over one process): {report['speedup']:.2f}x "
-          f"whole learn, {report['rollout_speedup']:.2f}x rollouts; medians of {args.repeats}; "
+          f"whole learn, {report['rollout_speedup']:.2f}x rollouts, "
+          f"{report['cpu_bound_speedup']:.2f}x from CPU times; medians of {args.repeats}; "
           f"same parameters: {report['same_parameters']}")
     return 0
 
@@ -125,6 +137,9 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     report["speedup"] = report["ray"]["env_steps_per_s"] / report["in_process"]["env_steps_per_s"]
     report["rollout_speedup"] = (report["ray"]["rollout_env_steps_per_s"]
                                  / report["in_process"]["rollout_env_steps_per_s"])
+    ray_row = report["ray"]
+    report["cpu_bound_speedup"] = report["in_process"]["cpu_ms_per_env_step"] / (
+        ray_row["driver_cpu_ms_per_env_step"] + ray_row["workers_cpu_ms_per_env_step"] / workers)
     report["same_parameters"] = bool((parameters["ray"] == parameters["in_process"]).all())
     return report
 
@@ -166,7 +181,8 @@ def _timed_learn(venv: Any, config: Any, n_steps: int,
         steps_before, start = venv.env_steps, time.perf_counter()
         model.learn(rollouts * n_steps * venv.num_envs, callback=clock)
         wall = time.perf_counter() - start
-        cpu = time.process_time() - cpu0 + sum(workers_cpu()) - actors0
+        driver_cpu = time.process_time() - cpu0
+        actors_cpu = sum(workers_cpu()) - actors0
         steps = venv.env_steps - steps_before
     finally:
         venv.close()
@@ -174,4 +190,6 @@ def _timed_learn(venv: Any, config: Any, n_steps: int,
     return {"env_steps": steps, "wall_time_s": wall, "rollout_time_s": clock.rollout_time,
             "env_steps_per_s": steps / wall,
             "rollout_env_steps_per_s": steps / clock.rollout_time,
-            "cpu_ms_per_env_step": 1000 * cpu / steps}, parameters
+            "cpu_ms_per_env_step": 1000 * (driver_cpu + actors_cpu) / steps,
+            "driver_cpu_ms_per_env_step": 1000 * driver_cpu / steps,
+            "workers_cpu_ms_per_env_step": 1000 * actors_cpu / steps}, parameters
