@@ -8,6 +8,7 @@ copies (the Ray actors of :mod:`train.ray_vec_env`) stay light.
 from __future__ import annotations
 
 import os
+import pickle
 import time
 from typing import Any
 
@@ -144,6 +145,11 @@ class SlotsHost:
     def call(self, index: int, method: str, *args: Any) -> Any:
         """``AgentSlots.<method>(*args)`` of copy ``index``."""
         return getattr(self._slots[index], method)(*args)
+
+    def call_pickled(self, index: int, method: str, *args: Any) -> bytes:
+        """:meth:`call`, its value pickled here: one bytes object crosses to the caller, which
+        is cheaper for Ray than its own serialisation of the many small arrays of an info."""
+        return pickle.dumps(self.call(index, method, *args), protocol=pickle.HIGHEST_PROTOCOL)
 
     def pid(self) -> int:
         return os.getpid()

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 from collections.abc import Sequence
 from typing import Any
 
@@ -48,11 +49,12 @@ class _RayCopy:
         self._pending: Any = None
 
     def request(self, method: str, *args: Any) -> None:
-        self._pending = self._actor.call.remote(self._index, method, *args)
+        self._pending = self._actor.call_pickled.remote(self._index, method, *args)
 
     def result(self) -> Any:
         pending, self._pending = self._pending, None
-        return self._ray.get(pending)  # an error of the call is re-raised as its own type
+        # an error of the call is re-raised as its own type
+        return pickle.loads(self._ray.get(pending))
 
     def close(self) -> None:
         self.request("close")
