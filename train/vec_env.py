@@ -144,7 +144,8 @@ class ParallelVecEnv(VecEnv):
     Args:
         env_fns: one factory per env copy, each returning a fresh ``ParallelEnv``.
         subprocess: run each copy in its own worker process (worth it when stepping is
-            expensive, e.g. with the safety filter; the policy runs in the main process).
+            expensive, e.g. with the safety filter; the policy runs in the main process). For
+            Ray actors (local cores or a cluster) use :class:`train.ray_vec_env.RayVecEnv`.
         start_method: ``multiprocessing`` start method for the workers (default: ``forkserver``
             where available, else ``spawn``; ``fork`` is unsafe with torch threads).
         success_key: per-agent info entry copied to ``info["is_success"]`` at episode end.
@@ -162,8 +163,8 @@ class ParallelVecEnv(VecEnv):
         if not env_fns:
             raise ValueError("env_fns: need at least one env factory")
         self._closed = True  # until the copies exist: close() has nothing to close
-        self._copies: list[EnvCopy] = []
-        self._copies = self._start_copies(env_fns, success_key, subprocess, start_method)
+        self._copies: list[EnvCopy] = self._start_copies(env_fns, success_key, subprocess,
+                                                         start_method)
         self._closed = False
         shapes = self._call_all("spaces")
         n_agents, observation_space, action_space = shapes[0]
