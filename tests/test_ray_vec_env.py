@@ -189,4 +189,5 @@ def test_rllib_trains_shared_ppo_on_the_filtered_env_and_reads_filter_infos(ray_
     assert runners["filter_correction_norm"] >= 0
     assert 0 <= runners["filter_fallback_rate"] <= 1
     assert runners["filter_robot_steps"] > 0  # episodes of max_steps 25 ended
+    assert np.isfinite(runners["episode_return_mean"])
     assert SHARED_POLICY in result["learners"]
