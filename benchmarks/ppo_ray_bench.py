@@ -89,9 +89,9 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     import functools
 
     import ray
+    from train.env_spec import EnvSpec
 
     from train.config import load_config
-    from train.env_spec import EnvSpec
     from train.ray_vec_env import RayVecEnv
     from train.training import training_env
     from train.vec_env import ParallelVecEnv

@@ -23,6 +23,7 @@ what the per-robot ``"episode"`` budget bounds.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -31,6 +32,9 @@ from typing import Any
 
 import numpy as np
 from scipy import stats
+
+from agents.episode import filter_readout, run_episode
+from agents.run import RunSpec
 
 ROW_KEYS = (
     "method",
@@ -48,7 +52,6 @@ ROW_KEYS = (
 """The keys of every :func:`summarise` row, in order (further keys follow them)."""
 
 DEFAULT_BIN_EDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0)
-INTERVENTION_TOLERANCE = 1e-3  # action units: a correction above this is an intervention
 
 
 @dataclass
@@ -152,27 +155,39 @@ def calibrate(
     budgets: Iterable[float],
     episodes: int,
     seed: int = 0,
-    progress: Callable[[], None] | None = None,
+    executor: Any = None,
 ) -> tuple[list[dict[str, Any]], dict[tuple[str, float], list[EpisodeRecord]]]:
     """Run ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``, the same for
     every method and budget) per (method, budget).
 
-    Returns the :func:`summarise` rows and the records by ``(method, budget)``. ``progress``
-    is called after every episode (e.g. a progress bar's ``update``).
+    ``executor`` (an :class:`experiments.parallel.Executor`; default: in this process, no
+    progress bar) runs every episode of every row as one item, so that ``--workers`` spreads
+    the whole calibration; results do not depend on it. Returns the :func:`summarise` rows
+    (with ``lost_episodes``, episodes a failed worker never returned) and the records by
+    ``(method, budget)``.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    rows, records = [], {}
-    for method in methods:
-        for budget in budgets:
-            done = []
-            for episode in range(episodes):
-                done.append(run(method, float(budget), seed + episode))
-                if progress is not None:
-                    progress()
-            records[(method, float(budget))] = done
-            rows.append(summarise(method, budget, done))
-    return rows, records
+    from experiments.parallel import Executor
+
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    cells = [(method, float(budget)) for method in methods for budget in budgets]
+    items = [(method, budget, seed + i) for method, budget in cells for i in range(episodes)]
+    executor = executor if executor is not None else Executor(1, progress=False)
+    mapped = executor.map(functools.partial(_run_item, run), items, "calibration")
+    done: dict[tuple[str, float], list[EpisodeRecord]] = {cell: [] for cell in cells}
+    for (method, budget, _), record in zip(mapped.items, mapped.results, strict=True):
+        done[(method, budget)].append(record)
+    lost = {cell: 0 for cell in cells}
+    for method, budget, _ in mapped.lost:
+        lost[(method, budget)] += 1
+    rows = [summarise(method, budget, done[(method, budget)])
+            | {"lost_episodes": lost[(method, budget)]} for method, budget in cells]
+    return rows, done
+
+
+def _run_item(run: Callable[[str, float, int], EpisodeRecord],
+              item: tuple[str, float, int]) -> EpisodeRecord:
+    return run(*item)
 
 
 def step_calibration(
@@ -266,93 +281,66 @@ def plot_reliability(rows: Sequence[dict[str, Any]], path: str | Path, title: st
     plt.close(fig)
 
 
-def make_episode_runner(
-    model: str = "unicycle",
-    n_agents: int = 4,
-    scenario: str = "random",
-    policy: Any = "goal_seeking",
-    env_options: dict[str, Any] | None = None,
-    risk_allocation: str = "episode",
-    **filter_options: Any,
-) -> Callable[[str, float, int], EpisodeRecord]:
-    """A ``run(method, budget, seed)`` for :func:`calibrate` over ``pcc_envs`` episodes.
+@dataclass(frozen=True)
+class EpisodeRunner:
+    """``run(method, budget, seed) -> EpisodeRecord`` over :func:`agents.run_episode` (the one
+    episode loop): the episode of ``spec`` with the filter's ``method`` and ``epsilon = budget``.
+    Frozen and picklable, so that Ray tasks can run it (``docs/scaling.md``)."""
 
-    Args:
-        model, n_agents, scenario, env_options: the env (``pcc_envs.parallel_env``).
-        policy: ``"goal_seeking"`` or any object with ``reset(seed)`` and ``act(obs, env)``
-            (the :class:`agents.policy.Policy` protocol).
-        risk_allocation, filter_options: :class:`safety_filter.filter.SafetyFilter` keywords
-            (``margin``, ...); ``method`` and ``epsilon = budget`` come from the call.
+    spec: RunSpec
 
-    One env and filter set is built per (method, budget) and reused across seeds.
-    """
-    import pcc_envs
-    from safety_filter.wrappers import SafetyFilterWrapper
-
-    if policy == "goal_seeking":
-        from agents.goal_seeking import GoalSeeking
-
-        policy = GoalSeeking()
-    env_options = dict(env_options or {})
-    cache: dict[tuple[str, float], Any] = {}
-
-    def run(method: str, budget: float, seed: int) -> EpisodeRecord:
-        key = (method, budget)
-        if key not in cache:
-            cache.clear()  # one env at a time
-            cache[key] = SafetyFilterWrapper(
-                pcc_envs.parallel_env(model=model, n_agents=n_agents, scenario=scenario,
-                                      **env_options),
-                epsilon=budget, method=method, risk_allocation=risk_allocation,
-                **filter_options,
-            )
-        return play_episode(cache[key], policy, seed)
-
-    return run
+    def __call__(self, method: str, budget: float, seed: int) -> EpisodeRecord:
+        if self.spec.filter is None:
+            raise ValueError("calibration needs a spec with a filter configuration")
+        spec = self.spec.replace(filter=self.spec.filter.replace(method=method, epsilon=budget))
+        recorder = _Recorder()
+        run_episode(spec, seed, observer=recorder)
+        return recorder.record
 
 
-def play_episode(env: Any, policy: Any, seed: int) -> EpisodeRecord:
-    """One seeded episode of a :class:`~safety_filter.wrappers.SafetyFilterWrapper` env."""
-    observations, _ = env.reset(seed=seed)
-    policy.reset(seed=seed)
-    dt = env.unwrapped.dt
-    outcome: dict[str, str] = {}
-    times: list[float] = []
-    risks: list[float] = []
-    hits: list[bool] = []
-    record = EpisodeRecord(collided=False, agents=len(env.possible_agents),
-                           collided_agents=0, goals=0)
-    episode_risk: dict[str, float] = {}
-    step = 0
-    while env.agents:
-        observations, _, terminations, truncations, infos = env.step(
-            policy.act(observations, env)
-        )
-        step += 1
+def make_episode_runner(spec: RunSpec) -> EpisodeRunner:
+    """The :class:`EpisodeRunner` of ``spec`` (whose filter sets everything but ``method`` and
+    ``epsilon``)."""
+    return EpisodeRunner(spec)
+
+
+class _Recorder:
+    """:func:`agents.run_episode` observer that fills an :class:`EpisodeRecord`."""
+
+    def __init__(self) -> None:
+        self.record = EpisodeRecord(collided=False, agents=0, collided_agents=0, goals=0)
+        self._outcome: dict[str, str] = {}
+        self._episode_risk: dict[str, float] = {}
+        self._risks: list[float] = []
+        self._hits: list[bool] = []
+        self._step = 0
+
+    def __call__(self, env: Any, _observations: Any, _actions: Any, _rewards: Any,
+                 infos: dict[str, Any]) -> None:
+        record = self.record
+        record.agents = len(env.possible_agents)
+        self._step += 1
         for agent, info in infos.items():
-            report = info.get("filter")
-            if report is not None:
+            readout = filter_readout(info)
+            if readout is not None:
+                report = info["filter"]
                 record.filtered_steps += 1
-                record.interventions += report["correction_norm"] > INTERVENTION_TOLERANCE
-                record.fallbacks += bool(report["fallback"])
+                record.interventions += readout.intervened
+                record.fallbacks += readout.fallback
                 record.overspent_steps += bool(report.get("overspent", False))
                 record.max_excess = max(record.max_excess, float(report.get("risk_excess", 0.0)))
-                risks.append(float(report.get("step_risk", 0.0)))
-                hits.append(bool(info.get("collided")))
-                episode_risk[agent] = float(report.get("episode_risk", 0.0))
+                self._risks.append(float(report.get("step_risk", 0.0)))
+                self._hits.append(bool(info.get("collided")))
+                self._episode_risk[agent] = float(report.get("episode_risk", 0.0))
             if info.get("collided"):
-                outcome[agent] = "collided"
-            elif info.get("goal_reached"):
-                outcome[agent] = "goal"
-                times.append(step * dt)
-            elif terminations.get(agent) or truncations.get(agent):
-                outcome.setdefault(agent, "timeout")
-    kinds = list(outcome.values())
-    record.collided_agents = kinds.count("collided")
-    record.collided = record.collided_agents > 0
-    record.goals = kinds.count("goal")
-    record.times_to_goal = times
-    record.step_risk = np.array(risks)
-    record.step_collided = np.array(hits, dtype=bool)
-    record.max_episode_risk = max(episode_risk.values(), default=0.0)
-    return record
+                self._outcome[agent] = "collided"
+            elif info.get("goal_reached") and agent not in self._outcome:
+                self._outcome[agent] = "goal"
+                record.times_to_goal.append(self._step * env.unwrapped.dt)
+        kinds = list(self._outcome.values())
+        record.collided_agents = kinds.count("collided")
+        record.collided = record.collided_agents > 0
+        record.goals = kinds.count("goal")
+        record.step_risk = np.array(self._risks)
+        record.step_collided = np.array(self._hits, dtype=bool)
+        record.max_episode_risk = max(self._episode_risk.values(), default=0.0)

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from agents.run import RunSpec
 from experiments.calibration import (
     ROW_KEYS,
     EpisodeRecord,
@@ -16,6 +17,7 @@ from experiments.calibration import (
     strict_json,
     summarise,
 )
+from safety_filter.config import FilterConfig
 
 
 @pytest.mark.parametrize(
@@ -98,8 +100,9 @@ def test_reliability_diagram_is_written(tmp_path):
 
 
 def test_short_calibration_run_on_the_crossing():
-    run = make_episode_runner("unicycle", 1, "crossing", env_options={"max_steps": 25},
-                              margin=0.0)
+    run = make_episode_runner(RunSpec(
+        model="unicycle", n_agents=1, scenario="crossing", env_options={"max_steps": 25},
+        filter=FilterConfig(margin=0.0, risk_allocation="episode")))
     rows, records = calibrate(run, ["pcc_bound"], [0.05], episodes=2, seed=0)
     row = rows[0]
     assert row["episodes"] == 2 and row["collision_episodes"] == 0
@@ -107,3 +110,34 @@ def test_short_calibration_run_on_the_crossing():
     assert record.filtered_steps == 25 and len(record.step_risk) == 25
     assert record.max_episode_risk <= 0.05 + record.max_excess
     json.dumps(strict_json(rows), allow_nan=False)
+
+
+def test_pcc_calibrate_writes_rows_and_the_diagram(tmp_path, capsys):
+    from pcc.cli import main
+
+    argv = ["calibrate", "--model", "unicycle", "--agents", "1", "--scenario", "crossing",
+            "--budgets", "0.05", "0.1", "--methods", "pcc_bound", "--episodes", "2",
+            "--env", "max_steps=15", "--margin", "0", "--json", "--no-progress",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert [row["budget"] for row in result["rows"]] == [0.05, 0.1]
+    for row in result["rows"]:
+        assert list(row)[: len(ROW_KEYS)] == list(ROW_KEYS)
+        assert row["episodes"] == 2 and row["lost_episodes"] == 0
+        assert 0.0 <= row["ci_low"] <= row["collision_episode_rate"] <= row["ci_high"] <= 1.0
+    assert result["spec"]["filter"]["risk_allocation"] == "episode"
+    assert (tmp_path / "reliability.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((tmp_path / "calibration.json").read_text())["rows"] == result["rows"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--budgets", "0"], "epsilon must be a probability"),
+    (["--methods", "exact"], "unknown method 'exact'"),
+    (["--episodes", "0"], "--episodes must be a positive integer"),
+])
+def test_pcc_calibrate_bad_arguments_exit_2(argv, message, capsys):
+    from pcc.cli import main
+
+    assert main(["calibrate", *argv]) == 2
+    assert message in capsys.readouterr().err

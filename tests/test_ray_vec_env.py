@@ -12,8 +12,8 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-
 from train.env_spec import EnvSpec  # noqa: E402
+
 from train.masked_ppo import MaskedPPO  # noqa: E402
 from train.ray_vec_env import RayVecEnv  # noqa: E402
 from train.training import training_env  # noqa: E402
