@@ -85,13 +85,14 @@ def env_options(args: argparse.Namespace) -> dict[str, Any]:
     return options
 
 
-def add_parallel_options(parser: argparse.ArgumentParser) -> None:
+def add_parallel_options(parser: argparse.ArgumentParser, what: str = "episodes") -> None:
+    """``--workers`` and ``--ray-address``; ``what`` names what is spread (help text)."""
     parser.add_argument("--workers", type=int, default=1,
-                        help="episodes run at once; > 1 runs them as Ray tasks on a local Ray "
-                        "with that many CPUs (needs pip install -e '.[distributed]'; default 1: "
-                        "in this process)")
+                        help=f"{what} run at once; > 1 runs them on a local Ray with that many "
+                        "CPUs (needs pip install -e '.[distributed]'; default 1: in this "
+                        "process)")
     parser.add_argument("--ray-address", metavar="ADDR",
-                        help="run the episodes on this running Ray cluster (e.g. auto, or "
+                        help=f"run the {what} on this running Ray cluster (e.g. auto, or "
                         "ray://HOST:10001; see docs/scaling.md)")
 
 

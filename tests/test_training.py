@@ -150,3 +150,13 @@ def test_observation_norm_merges_moments_and_counts_real_transitions(run_dir):
     summary = json.loads((run_dir / "training.json").read_text())
     assert int(extractor.count) == summary["agent_steps"]  # padding is not counted
 
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_train_refuses_a_bad_worker_count(workers, tmp_path):
+    with pytest.raises(ValueError, match="workers: must be an integer >= 1"):
+        TrainOptions(env=RunSpec(), timesteps=8, seed=0, out=tmp_path,
+                     config=load_config(None), workers=workers)
+    if workers == 0:
+        assert main(["train", "--workers", "0", "--timesteps", "8", "--out",
+                     str(tmp_path / "run")]) == 2

@@ -52,6 +52,10 @@ class TrainOptions:
         progress: show the progress bar.
         force: overwrite an existing ``out/model.zip`` (without it, and without ``resume``,
             training into a run directory that holds a model is refused).
+        workers: Ray actors stepping the env copies (:class:`train.ray_vec_env.RayVecEnv`,
+            ``docs/scaling.md``); ``1`` (and no ``ray_address``): the env copies run in this
+            process (or in worker processes with the config's ``subprocess``).
+        ray_address: a running Ray cluster for the actors (``"auto"``, ``"ray://host:10001"``).
     """
 
     env: RunSpec
@@ -62,11 +66,16 @@ class TrainOptions:
     resume: Path | None = None
     progress: bool = True
     force: bool = False
+    workers: int = 1
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) \
                 or self.timesteps < 1:
             raise ValueError(f"timesteps: must be an integer >= 1, got {self.timesteps!r}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) \
+                or self.workers < 1:
+            raise ValueError(f"workers: must be an integer >= 1, got {self.workers!r}")
         if self.env.policy == "mpc_only":
             raise ValueError("env: the training spec's policy must not be mpc_only")
         model = Path(self.out) / "model.zip"
@@ -91,8 +100,14 @@ def train(options: TrainOptions) -> dict[str, Any]:
     spec = options.env.replace(env_options={**config.env, **options.env.env_options})
     factory = functools.partial(training_env, spec, config.proximity_weight,
                                 config.proximity_distance)
-    venv = ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
-                          success_key="goal_reached")
+    if options.workers > 1 or options.ray_address is not None:
+        from train.ray_vec_env import RayVecEnv
+
+        venv = RayVecEnv([factory] * config.n_copies, workers=options.workers,
+                         ray_address=options.ray_address, success_key="goal_reached")
+    else:
+        venv = ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
+                              success_key="goal_reached")
     checkpoint = find_checkpoint(options.resume) if options.resume is not None else None
     try:
         if checkpoint is None:

@@ -41,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction,
                        help="step env copies in worker processes (overrides the config)")
     train.add_argument("--force", action="store_true",
                        help="overwrite an existing OUT/model.zip")
+    options.add_parallel_options(train, what="env copies (Ray actors)")
     _add_output_arguments(train)
     train.set_defaults(func=_train)
 
@@ -118,7 +119,8 @@ def _train(args: argparse.Namespace) -> int:
                  if v is not None}
     run = TrainOptions(env=_run_spec(args, RunSpec()), timesteps=args.timesteps,
                        seed=args.seed, out=args.out, config=load_config(args.config, **overrides),
-                       resume=args.resume, progress=not args.no_progress, force=args.force)
+                       resume=args.resume, progress=not args.no_progress, force=args.force,
+                       workers=args.workers, ray_address=args.ray_address)
     summary = train(run)
     if args.json:
         options.print_json(summary)
