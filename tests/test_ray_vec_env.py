@@ -86,6 +86,8 @@ def test_factory_error_is_raised_and_actors_are_released(ray_instance):
                   cpus_per_worker=CPUS)
     with pytest.raises(ValueError, match="workers"):
         RayVecEnv([PLAIN.make], workers=0)
+    with pytest.raises(ValueError, match="env_fns"):
+        RayVecEnv([])
     with pytest.raises(ValueError, match="exceed the Ray cluster"):
         RayVecEnv([PLAIN.make] * 2, cpus_per_worker=1e6)
 

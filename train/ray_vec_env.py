@@ -84,13 +84,15 @@ class RayVecEnv(ParallelVecEnv):
                  ray_address: str | None = None, success_key: str | None = None,
                  cpus_per_worker: float = 1.0,
                  runtime_env: dict[str, Any] | None = None) -> None:
+        if not env_fns:
+            raise ValueError("env_fns: need at least one env factory")
         if workers is None:
             workers = len(env_fns)
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
         if not cpus_per_worker >= 0:
             raise ValueError(f"cpus_per_worker: must be >= 0, got {cpus_per_worker!r}")
-        self.workers = min(workers, max(len(env_fns), 1))
+        self.workers = min(workers, len(env_fns))
         self._cpus_per_worker = float(cpus_per_worker)
         self._runtime_env = runtime_env
         self._actors: list[Any] = []
