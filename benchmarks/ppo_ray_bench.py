@@ -89,16 +89,17 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     import functools
 
     import ray
-    from train.env_spec import EnvSpec
 
+    from agents.run import RunSpec
+    from safety_filter.config import FilterConfig
     from train.config import load_config
     from train.ray_vec_env import RayVecEnv
     from train.training import training_env
     from train.vec_env import ParallelVecEnv
 
     config = load_config(None)
-    spec = EnvSpec(model="unicycle", n_agents=agents, scenario="random", filter=filtered,
-                   options=dict(config.env))
+    spec = RunSpec(model="unicycle", n_agents=agents, scenario="random",
+                   filter=FilterConfig() if filtered else None, env_options=dict(config.env))
     factory = functools.partial(training_env, spec, config.proximity_weight,
                                 config.proximity_distance)
     started = not ray.is_initialized()

@@ -12,8 +12,9 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-from train.env_spec import EnvSpec  # noqa: E402
 
+from agents.run import RunSpec  # noqa: E402
+from safety_filter.config import FilterConfig  # noqa: E402
 from train.masked_ppo import MaskedPPO  # noqa: E402
 from train.ray_vec_env import RayVecEnv  # noqa: E402
 from train.training import training_env  # noqa: E402
@@ -21,8 +22,8 @@ from train.vec_env import ParallelVecEnv  # noqa: E402
 
 # tests reserve a fraction of a CPU per actor, so they run on whatever the shared instance has
 CPUS = 0.25
-PLAIN = EnvSpec(model="unicycle", n_agents=2, scenario="random", options={"max_steps": 12})
-FILTERED = PLAIN.replace(filter=True, options={"max_steps": 16})
+PLAIN = RunSpec(model="unicycle", n_agents=2, scenario="random", env_options={"max_steps": 12})
+FILTERED = PLAIN.replace(filter=FilterConfig(), env_options={"max_steps": 16})
 
 
 @pytest.fixture(scope="module")
@@ -171,7 +172,7 @@ def test_rllib_trains_shared_ppo_on_the_filtered_env_and_reads_filter_infos(ray_
     from train.rllib_env import SHARED_POLICY, make_env, ppo_config
 
     env_config = {"model": "unicycle", "n_agents": 2, "scenario": "random",
-                  "options": {"max_steps": 25}}
+                  "env_options": {"max_steps": 25}}
     env = make_env(env_config)
     obs, _ = env.reset(seed=0)
     assert sorted(obs) == ["robot_0", "robot_1"]

@@ -10,7 +10,7 @@ With the same seeds, a run gives the same transitions as the in-process VecEnv.
 
 What is sent to the workers: the env factories once (pickled with cloudpickle: use a picklable
 factory such as ``functools.partial(train.training.training_env, spec, ...)`` or an
-``EnvSpec``'s ``make``), then per step each copy's action rows; back come observations,
+``RunSpec``'s ``make_env``), then per step each copy's action rows; back come observations,
 rewards, dones, infos (the filter's ``info["filter"]`` included) and the live-agent mask. The
 workers import ``pcc`` themselves, so on a cluster it must be installed on every node (or shipped
 with ``runtime_env={"working_dir": ...}``).

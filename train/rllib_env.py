@@ -1,8 +1,9 @@
 """RLlib recipe: the ``pcc_envs`` PettingZoo env, safety filter inside, as an RLlib multi-agent env.
 
 RLlib (``pip install 'ray[rllib]'``) trains PettingZoo ``ParallelEnv`` s through its
-``ParallelPettingZooEnv`` wrapper. :func:`make_env` builds one from an :class:`EnvSpec`
-dict (default: the filtered env), :func:`register` registers it under :data:`ENV_NAME`, and
+``ParallelPettingZooEnv`` wrapper. :func:`make_env` builds one from a
+:class:`agents.run.RunSpec` dict (default: the filtered env), :func:`register` registers it
+under :data:`ENV_NAME`, and
 :func:`ppo_config` is multi-agent PPO on RLlib's new API stack with one policy shared by every
 robot (parameter sharing, as ``pcc train``) and :class:`FilterInfoCallback`, which reads the
 filter's per-robot ``info["filter"]`` back into RLlib's metrics::
@@ -12,7 +13,7 @@ filter's per-robot ``info["filter"]`` back into RLlib's metrics::
 
     ray.init()                                   # or ray.init(address="auto") on a cluster
     algo = ppo_config({"model": "unicycle", "n_agents": 4, "scenario": "random",
-                       "filter": True, "options": {"max_steps": 200}},
+                       "env_options": {"max_steps": 200}},
                       num_env_runners=2).build_algo()
     result = algo.train()
     result["env_runners"]["filter_correction_norm"]  # mean ||a_safe - a_nominal|| per robot-step
@@ -32,18 +33,19 @@ from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.tune.registry import register_env
 
-from train.env_spec import EnvSpec
+from agents.run import RunSpec
 
 ENV_NAME = "pcc_filtered"
 SHARED_POLICY = "shared"
-DEFAULT_ENV = {"filter": True}
+DEFAULT_ENV: dict[str, Any] = {"filter": {}}
 
 
 def make_env(env_config: dict[str, Any] | None = None) -> ParallelPettingZooEnv:
-    """``ParallelPettingZooEnv`` around ``EnvSpec(**env_config).make()`` (filter on unless
-    ``env_config`` says ``"filter": False``)."""
-    spec = EnvSpec.from_dict({**DEFAULT_ENV, **dict(env_config or {})})
-    return ParallelPettingZooEnv(spec.make())
+    """``ParallelPettingZooEnv`` around ``RunSpec.from_dict(env_config).make_env()`` (the
+    filter at its defaults unless ``env_config`` says ``"filter": None`` or gives its
+    fields)."""
+    spec = RunSpec.from_dict({**DEFAULT_ENV, **dict(env_config or {})})
+    return ParallelPettingZooEnv(spec.make_env())
 
 
 def register(name: str = ENV_NAME) -> str:
