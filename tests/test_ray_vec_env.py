@@ -57,7 +57,7 @@ def rollout(venv, seed: int, n_steps: int) -> list[np.ndarray]:
 
 
 def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance):
-    fns = [PLAIN.make] * 3
+    fns = [PLAIN.make_env] * 3
     local = ParallelVecEnv(fns)
     expected = rollout(local, seed=5, n_steps=30)  # max_steps 12: auto-resets on the way
     venv = RayVecEnv(fns, workers=2, cpus_per_worker=CPUS)
@@ -83,14 +83,14 @@ def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance):
 
 def test_factory_error_is_raised_and_actors_are_released(ray_instance):
     with pytest.raises(ValueError, match="max_steps"):
-        RayVecEnv([PLAIN.make, PLAIN.replace(options={"max_steps": 0}).make],
+        RayVecEnv([PLAIN.make_env, PLAIN.replace(env_options={"max_steps": 0}).make_env],
                   cpus_per_worker=CPUS)
     with pytest.raises(ValueError, match="workers"):
-        RayVecEnv([PLAIN.make], workers=0)
+        RayVecEnv([PLAIN.make_env], workers=0)
     with pytest.raises(ValueError, match="env_fns"):
         RayVecEnv([])
     with pytest.raises(ValueError, match="exceed the Ray cluster"):
-        RayVecEnv([PLAIN.make] * 2, cpus_per_worker=1e6)
+        RayVecEnv([PLAIN.make_env] * 2, cpus_per_worker=1e6)
 
 
 class _Recorder(BaseCallback):
