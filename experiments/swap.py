@@ -19,6 +19,7 @@ from experiments import RISK_SAMPLES, paper
 from experiments.parallel import Executor
 from experiments.runner import ExperimentResult, run
 from experiments.tables import cell, markdown_table, percent, versus
+from pcc_envs.kinematics import kinematics
 from pcc_envs.rendering import draw_episode
 from safety_filter.config import FilterConfig
 
@@ -94,7 +95,7 @@ def plot_swap(result: ExperimentResult, path: str | Path) -> Path:
     without a filter)."""
     summary = result.summary
     history = result.episodes[0].history
-    panels = 1 if history.model == "unicycle" else 2
+    panels = kinematics(history.model).view_panels
     solved = summary["mpc_ms_mean"] is not None
     figure = Figure(figsize=(5.0 * panels + 4.0 * solved, 5.4), layout="constrained")
     left, right = figure.subfigures(1, 2, width_ratios=[5.0 * panels, 4.0]) if solved else (

@@ -41,11 +41,16 @@ class Kinematics:
         position_dim: ``d``, 2 (planar) or 3.
         state_dim: ``nx``.
         pose_size: length of the observation's ``own_state`` block (:meth:`pose_features`).
+        turns_in_place: input 0 is a forward speed and input 1 a yaw rate, so that the robot
+            can turn without moving (the safety filter's turn-away recovery).
+        view_panels: panels of a trajectory picture (x-y; quadrotors add a side view).
     """
 
     position_dim: int
     state_dim: int
     pose_size: int
+    turns_in_place: bool = False
+    view_panels: int = 1
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         """Rotation matrices body -> world ``(n, d, d)`` of states ``(n, nx)``."""
@@ -109,6 +114,7 @@ class PlanarKinematics(Kinematics):
     """The unicycle: pose ``(x, y, theta)``, forward speed from the last input."""
 
     position_dim, state_dim, pose_size = 2, 3, 4
+    turns_in_place = True
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
@@ -156,6 +162,7 @@ class RigidBodyKinematics(Kinematics):
     """The quadrotor: position, unit quaternion ``(w, x, y, z)`` and world velocity."""
 
     position_dim, state_dim, pose_size = 3, 10, 10
+    view_panels = 2
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         w, x, y, z = states[:, 3], states[:, 4], states[:, 5], states[:, 6]

@@ -34,7 +34,6 @@ from pcc_envs.models import RobotModel
 from pcc_envs.scripted import level_out_rollout
 from safety_filter.mpc import CollisionParameters
 
-STOP_ACTIONS = {"unicycle": "brake", "quadrotor": "level_out"}
 PRIORITY = ("turn_away", "recovery", "shifted_plan", "brake", "level_out")
 STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see turn_away)
 ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away"
@@ -85,7 +84,7 @@ def turn_away(
     move the robot, so it runs exactly the risk of braking. ``None`` for other models, a robot
     already facing away or outside every constraint.
     """
-    if model.name != "unicycle" or abs(inputs[0, 0]) > STUCK_SPEED:
+    if not model.kinematics.turns_in_place or abs(inputs[0, 0]) > STUCK_SPEED:
         return None
     d = model.position_dim
     depth = -(collision.values(states[1:2, :d])[0] + offset)  # (M,) m inside, > 0
