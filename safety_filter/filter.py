@@ -81,8 +81,11 @@ class SolveInfo:
         solve_cpu_time: its process CPU time (s), insensitive to other processes' load.
         total_time: wall time of the whole call, covariances and coefficients included (s).
         iterations: solver iterations (QP iterations for RTI; -1 if the solver does not say).
-        max_slack: largest slack or constraint violation of the MPC plan (m, see the module
-            docstring); 0 means every chance constraint holds at every planned step.
+        max_slack: largest slack or constraint violation of the MPC solution (m, see the module
+            docstring); 0 means every chance constraint holds at every planned step. It decides
+            whether the filter falls back.
+        applied_slack: the same for the plan the robot follows (after a fallback: the
+            fallback's plan, whose violation may be smaller or, when nothing is safe, larger).
         active_constraints: ``(neighbour name, step)`` of the collision rows the MPC pushes
             against (positive multiplier) or that are at the chance-constraint boundary.
         correction_norm: ``||a_safe - a_nominal||_2`` in action units (the env's ``[-1, 1]`` box).
@@ -131,6 +134,7 @@ class SolveInfo:
     fallback_reason: str | None
     fallback_action: str | None
     turned_away: bool
+    applied_slack: float = 0.0
     step_risk: float = 0.0
     step_budget: float = 0.0
     episode_risk: float = 0.0
@@ -374,6 +378,8 @@ class SafetyFilter:
             states, inputs = escape
             self._jacobians = None
         self._plan_states, self._plan_inputs = states, inputs
+        applied_slack = max_slack if reason is None and escape is None else float(
+            max(-(collision.values(states[1:, :d]) + self.margin).min(), 0.0))
 
         u_safe = inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
@@ -395,6 +401,7 @@ class SafetyFilter:
             total_time=time.perf_counter() - start,
             iterations=solution.iterations,
             max_slack=max_slack,
+            applied_slack=applied_slack,
             active_constraints=tuple(
                 (names[j], int(k) + 1) for k, j in zip(steps, slots, strict=True)
             ),

@@ -46,7 +46,7 @@ def test_far_neighbours_leave_the_nominal_input_unchanged(safety_filter):
         u, info = safety_filter.certify_action(_belief(), u_nominal, neighbours)
         assert info.status == "ok" and not info.fallback
         np.testing.assert_allclose(u, u_nominal, atol=1e-4)
-        assert info.correction_norm < 1e-3 and info.max_slack == 0.0
+        assert info.correction_norm < 1e-3 and info.max_slack == 0.0 == info.applied_slack
         assert info.active_constraints == ()
     assert info.plan_means.shape == (N + 1, 2) and info.plan_covs.shape == (N + 1, 2, 2)
     assert np.all(np.diff(info.plan_covs[:, 0, 0]) > 0)  # process noise grows the covariance
@@ -123,6 +123,7 @@ def test_infeasible_problem_turns_away_or_drives_away(safety_filter, heading, ac
     assert info.fallback_action == action and info.fallback_reason.startswith("slack")
     assert info.turned_away == (action == "turn_away")
     assert info.max_slack > 0
+    assert np.isfinite(info.applied_slack) and info.applied_slack >= 0.0
     risks = info.fallback_risks
     assert risks[action] == pytest.approx(min(risks.values()), rel=1e-6)
     assert np.all(np.isfinite(info.plan_means)) and np.all(np.isfinite(info.plan_covs))
