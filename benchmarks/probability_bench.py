@@ -7,11 +7,11 @@ error) in the same run.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from typing import Any
 
 from agents.run import dumps
+from pcc.options import positive, progress
 
 _SAMPLING = ("monte_carlo", "lambert2008")
 
@@ -30,20 +30,6 @@ def register(subparsers: argparse._SubParsersAction,
     bench.add_argument("--mc-samples", type=int, default=1_000_000,
                        help="samples of monte_carlo (default 1000000)")
     bench.set_defaults(func=_bench)
-
-
-def _positive(name: str, value: int) -> int:
-    if value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value}")
-    return value
-
-
-def _progress(iterable: Any, total: int, description: str) -> Any:
-    """tqdm progress on stderr (silent when stderr is not a terminal)."""
-    from tqdm import tqdm
-
-    return tqdm(iterable, total=total, desc=description, file=sys.stderr, leave=False,
-                disable=None)
 
 
 
@@ -96,7 +82,7 @@ def bench_result(pairs: int = 10_000, mc_samples: int = 1_000_000) -> dict[str, 
 
     rows = []
     jobs = [(dim, method) for dim in (2, 3) for method in METHODS]
-    for dim, method in _progress(jobs, len(jobs), "bench probability"):
+    for dim, method in progress(jobs, len(jobs), "bench probability"):
         options = {"n_samples": mc_samples} if method == "monte_carlo" else {}
         count = max(1, pairs // 100) if method in _SAMPLING else pairs
         batch = _bench_pairs(dim, count, seed=dim)
@@ -146,7 +132,7 @@ def _format_bench(result: dict[str, Any]) -> str:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    result = bench_result(_positive("--pairs", args.pairs),
-                          _positive("--mc-samples", args.mc_samples))
+    result = bench_result(positive("--pairs", args.pairs),
+                          positive("--mc-samples", args.mc_samples))
     print(dumps(result, indent=2) if args.json else _format_bench(result))
     return 0

@@ -106,3 +106,20 @@ def executor(args: argparse.Namespace, progress: bool = True) -> Any:
 
 def print_json(value: Any) -> None:
     print(dumps(value, indent=2))
+
+
+def positive(name: str, value: int) -> int:
+    """``value`` if it is a positive integer, else a ``ValueError`` naming the option."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value}")
+    return value
+
+
+def progress(iterable: Any, total: int, description: str) -> Any:
+    """tqdm progress on stderr (silent when stderr is not a terminal)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=description, file=sys.stderr, leave=False,
+                disable=None)

@@ -9,12 +9,12 @@ scipy and matplotlib are imported inside the command functions.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from agents.run import dumps
+from pcc.options import positive, progress
 
 # Table 1 of the paper: robot (0.38, 0) m, radius 0.2 m, covariance diag(0.04, 0.04) m^2;
 # obstacle at the origin, radius 0.2 m, deterministic. Paper values per method (None: no row).
@@ -64,20 +64,6 @@ def register(subparsers: argparse._SubParsersAction,
     validity.set_defaults(func=_validity)
 
 
-def _positive(name: str, value: int) -> int:
-    if value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value}")
-    return value
-
-
-def _progress(iterable: Any, total: int, description: str) -> Any:
-    """tqdm progress on stderr (silent when stderr is not a terminal)."""
-    from tqdm import tqdm
-
-    return tqdm(iterable, total=total, desc=description, file=sys.stderr, leave=False,
-                disable=None)
-
-
 # --- table1 -----------------------------------------------------------------------------------
 
 
@@ -91,7 +77,7 @@ def table1_rows(repeats: int = 20, obstacle_cov: float = 0.0) -> list[dict[str, 
         raise ValueError(f"--obstacle-cov must be >= 0, got {obstacle_cov}")
     case = ([0.38, 0.0], np.diag([0.04, 0.04]), [0.0, 0.0], obstacle_cov * np.eye(2), 0.2, 0.2)
     rows = []
-    for method in _progress(METHODS, len(METHODS), "table1"):
+    for method in progress(METHODS, len(METHODS), "table1"):
         times, value = [], collision_probability(*case, method=method)  # warm-up
         for _ in range(repeats):
             start = time.perf_counter()
@@ -144,7 +130,7 @@ def _format_table1(rows: list[dict[str, Any]], obstacle_cov: float) -> str:
 
 
 def _table1(args: argparse.Namespace) -> int:
-    rows = table1_rows(_positive("--repeats", args.repeats), args.obstacle_cov)
+    rows = table1_rows(positive("--repeats", args.repeats), args.obstacle_cov)
     print(dumps(rows, indent=2) if args.json else _format_table1(rows, args.obstacle_cov))
     return 0
 
@@ -187,7 +173,7 @@ def validity_rows(seed: int = 0) -> tuple[list[dict[str, Any]], dict[str, Any]]:
 
     methods = [method for method in METHODS if method != "exact"]
     results: dict[int, dict[str, Any]] = {}
-    for dim in _progress((2, 3), 2, "validity"):
+    for dim in progress((2, 3), 2, "validity"):
         case = validity_cases(dim, seed)
         args = (case["mu"], case["cov_robot"], np.zeros(dim), case["cov_obstacle"],
                 0.5 * case["radius"], 0.5 * case["radius"])
