@@ -205,7 +205,9 @@ class Build:
             generator.generate(f"{source.parent}{os.sep}")
             compile_ = shlex.join([compiler() or "cc", *CFLAGS, str(source), "-o", str(partial),
                                    *LIBS])
-            script = (f"{compile_} 2> {shlex.quote(str(self._log))} && "
+            # the script writes its pid into the locks (for _stale) and removes them at the end
+            script = (f"echo $$ > {shlex.quote(str(lock))}; echo $$ > {shlex.quote(str(slot))}; "
+                      f"{compile_} 2> {shlex.quote(str(self._log))} && "
                       f"mv -f {shlex.quote(str(partial))} {shlex.quote(str(self.library))}; "
                       f"code=$?; rm -f {shlex.quote(str(source))} {shlex.quote(str(partial))} "
                       f"{shlex.quote(str(lock))} {shlex.quote(str(slot))}; [ $code = 0 ] && rm -f "
@@ -214,8 +216,6 @@ class Build:
                 ["sh", "-c", f"ulimit -t {int(COMPILE_TIMEOUT)}; {script}"],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 start_new_session=True)
-            lock.write_text(str(self._process.pid))
-            slot.write_text(str(self._process.pid))
         except (OSError, RuntimeError) as error:
             source.unlink(missing_ok=True)
             _release(lock)
