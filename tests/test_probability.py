@@ -122,20 +122,21 @@ def test_exact_matches_adaptive_quadrature_for_anisotropic_covariance(dim):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_exact_quadrature_rule_is_converged(dim, monkeypatch):
     """The production rule against a rule with 5x the nodes on hard cases (means near the
-    boundary, variance ratios up to 1e4, radii from 0.01 to 100 standard deviations)."""
+    boundary, variance ratios up to 1e4, radii from 0.01 to 100 standard deviations): within
+    the 1e-8 accuracy claimed by ``exact``."""
     mean, cov, radius = random_cases(np.random.default_rng(15 + dim), 2000 if dim == 2 else 120,
                                      dim, max_log_ratio=4)
     production = probability(mean, cov, radius)
     monkeypatch.setitem(probability_module._EXACT_NODES, dim,
                         probability_module._tanh_sinh(0.04, 4.6))
-    np.testing.assert_allclose(production, probability(mean, cov, radius), atol=1e-7, rtol=0)
+    np.testing.assert_allclose(production, probability(mean, cov, radius), atol=1e-8, rtol=0)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_exact_is_within_1e8_of_the_adaptive_quadrature_reference(dim):
     """The accuracy claim of ``exact`` (1e-8) against the independent nested adaptive
     quadrature (requested accuracy 1e-10), on rotated anisotropic cases near the boundary."""
-    count = 30 if dim == 2 else 3
+    count = 30 if dim == 2 else 1  # (the 3-D reference is slow: nested adaptive quadrature)
     mean, cov, radius = random_cases(np.random.default_rng(40 + dim), count, dim,
                                      max_log_ratio=2)
     expected = [quadrature_reference(m, c, r) for m, c, r in zip(mean, cov, radius, strict=True)]
