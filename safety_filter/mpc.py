@@ -47,12 +47,10 @@ previous plan that holds a large body rate) is replaced, as the linearisation po
 the closed-loop rollout :func:`pcc_envs.scripted.level_out_rollout`
 (``MPCSolution.relinearised``).
 
-Measured choice (``pcc bench mpc``; figures and method in ``docs/safety_filter.md``): RTI with
-HPIPM is the default. Median solve per robot per step: unicycle (N = 10, 3 neighbours) 0.37 ms,
-quadrotor (N = 20, 5 neighbours, state limits) 2.84 ms, against 4.9 ms and 85 ms for IPOPT on
-the same problems; PIQP is as fast on the unicycle and 1.5x slower on the quadrotor. HPIPM
-options that matter: ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit),
-``mode = speed`` with ``iter_max = 50`` and ``warm_start = 1`` (20 -> 8.5 QP iterations). The
+Measured choice (``pcc bench mpc`` against IPOPT on the same problems; figures and method in
+``docs/safety_filter.md``): RTI with HPIPM is the default. HPIPM options that matter:
+``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit), ``mode = speed`` with
+``iter_max = 50`` and ``warm_start = 1`` (fewer QP iterations from the shifted plan). The
 RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
 dynamics and rows, the part of the RTI outside the QP solver) of large problems (the
 quadrotor's; small ones are dominated by the QP solver) is compiled to C once per problem size

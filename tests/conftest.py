@@ -1,4 +1,7 @@
-"""Shared fixtures: one local Ray instance for every test marked ``ray``.
+"""Shared fixtures: one local Ray instance for every test marked ``ray``; no background C
+compilation of MPC functions (``PCC_CODEGEN=0``) unless a test asks for it
+(``tests/test_codegen.py`` does): the interpreted and compiled functions give the same numbers,
+and compilation is a benchmark concern, not a test's.
 
 Tests marked ``ray`` are put in one pytest-xdist group (``--dist loadgroup`` in pyproject), so
 under ``pytest -n 2`` they all run in the same worker process and share the instance that
@@ -12,6 +15,7 @@ import os
 import pytest
 
 RAY_CPUS = 8
+os.environ.setdefault("PCC_CODEGEN", "0")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
