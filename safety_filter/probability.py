@@ -23,6 +23,8 @@ from __future__ import annotations
 import functools
 import inspect
 import math
+import numbers
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -43,6 +45,9 @@ from safety_filter.validation import (
 
 _ZERO_EIGENVALUE_RTOL = 1e-13
 _NEWTON_MAX_STEPS = 60
+
+_SLOW_DRAWS = 1e10
+"""Gaussian draws per dimension above which the sampling methods warn (minutes to hours)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -585,10 +590,17 @@ def _sample_fraction(
     ``terms`` are ``(mean (B, d), square root (B, d, d))`` of independent Gaussians; draws
     are made in blocks of about 2^20 per component to bound memory.
     """
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) \
+            or n_samples < 1:
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
     generator = _rng(rng)
     batch, dim = terms[0][0].shape
+    draws = float(n_samples) * batch * len(terms)
+    if draws > _SLOW_DRAWS:
+        warnings.warn(
+            f"sampling {batch} pairs x {n_samples} samples ({draws:.2g} Gaussian draws per "
+            "dimension) takes a long time; method='exact' gives the probability faster and "
+            "without sampling error", stacklevel=4)
     block = max(1, 2**20 // batch)
     hits = np.zeros(batch)
     for start in range(0, int(n_samples), block):

@@ -6,6 +6,7 @@ that raises leaves the env and every filter as they were (same trajectory after 
 """
 
 import functools
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -188,16 +189,31 @@ def test_bad_settings_fail_at_construction(case, build, message):
         build()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="safety_filter/probability.py (another owner) truncates n_samples=2.5 to 2",
-)
 @pytest.mark.parametrize("method", ["monte_carlo", "lambert2008"])
-def test_fractional_sample_count_is_rejected(method):
-    with pytest.raises(ValueError, match="n_samples"):
+@pytest.mark.parametrize("n_samples", [2.5, "10", 0, True])
+def test_fractional_sample_count_is_rejected(method, n_samples):
+    with pytest.raises(ValueError, match="n_samples must be a positive integer"):
         collision_probability(
-            [1.0, 0.0], 0.1 * np.eye(2), [0.0, 0.0], None, 0.2, 0.2, method=method, n_samples=2.5
+            [1.0, 0.0], 0.1 * np.eye(2), [0.0, 0.0], None, 0.2, 0.2, method=method,
+            n_samples=n_samples,
         )
+
+
+def test_huge_sampling_jobs_warn(monkeypatch):
+    """1e6 pairs at monte_carlo's default 1e6 samples would take hours: the call says so
+    (checked on a small job against a lowered threshold)."""
+    from safety_filter import probability
+
+    monkeypatch.setattr(probability, "_SLOW_DRAWS", 100)
+    mean = np.zeros((10, 2)) + [1.0, 0.0]
+    with pytest.warns(UserWarning, match="takes a long time; method='exact'"):
+        collision_probability(mean, 0.1 * np.eye(2), [0.0, 0.0], None, 0.2, 0.2,
+                              method="monte_carlo", n_samples=20)
+    monkeypatch.setattr(probability, "_SLOW_DRAWS", 1e10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        collision_probability(mean, 0.1 * np.eye(2), [0.0, 0.0], None, 0.2, 0.2,
+                              method="monte_carlo", n_samples=20)
 
 
 # --------------------------------------------------------------------- checkers' needs (item 3)
