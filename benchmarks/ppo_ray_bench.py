@@ -106,7 +106,6 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     if started:  # one Ray instance for all repeats, workers at normal priority (RayVecEnv)
         import os
 
-        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
         os.environ.setdefault("RAY_worker_niceness", "0")
         if ray_address is None:
             ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR",

@@ -83,7 +83,6 @@ class Executor:
 
     def _init(self) -> None:
         ray = self._ray
-        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
         os.environ.setdefault("RAY_raylet_start_wait_time_s", "180")  # a loaded machine
         if self.ray_address is None:
             ray.init(num_cpus=self.workers, include_dashboard=False, logging_level="ERROR",

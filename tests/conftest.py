@@ -16,6 +16,8 @@ import pytest
 
 RAY_CPUS = 8
 os.environ.setdefault("PCC_CODEGEN", "0")
+# before anything imports ray: Ray reads it at import, and client and cluster must agree
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -28,7 +30,6 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 def ray_session():
     """The session's local Ray (``RAY_CPUS`` CPUs); skipped when Ray is not installed."""
     ray = pytest.importorskip("ray")
-    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_raylet_start_wait_time_s", "180")  # loaded CI machines
     started = not ray.is_initialized()
     if started:

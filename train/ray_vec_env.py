@@ -99,7 +99,6 @@ class RayVecEnv(ParallelVecEnv):
         self.started_ray = False
         self._ray = _import_ray()
         if not self._ray.is_initialized():
-            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
             # Ray lowers its workers' priority (nice 15) by default; here the actors do the bulk
             # of the work while this process waits, so they run at normal priority
             os.environ.setdefault("RAY_worker_niceness", "0")
