@@ -25,6 +25,12 @@ from typing import Any
 from agents.run import dumps
 from safety_filter.config import FilterConfig
 
+MODELS = ("unicycle", "quadrotor")
+"""``pcc_envs.models.MODEL_NAMES``, repeated so that ``pcc --help`` does not import CasADi
+(``tests/test_cli_errors.py`` checks they agree)."""
+SCENARIOS = ("random", "swap", "crossing")
+"""``pcc_envs.config.SCENARIO_NAMES`` (same reason)."""
+
 
 def _option_type(annotation: Any) -> Any:
     """``int`` for ``int | None`` and so on; the argparse ``type`` of a field."""

@@ -243,8 +243,8 @@ class SafetyFilter:
         base = env.unwrapped
         env_config = getattr(getattr(base, "parallel_env", base), "config", None)
         process_cov = env_config.process_cov() if env_config is not None else None
-        config = make_config(config, **options)
         episode_steps = options.pop("episode_steps", None)
+        config = make_config(config, **options)
         if episode_steps is None and env_config is not None and config.risk_allocation == "episode":
             episode_steps = env_config.max_steps
         return cls(base.model, config, robot_radius=base.robot_radius, process_cov=process_cov,

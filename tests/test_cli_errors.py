@@ -88,3 +88,12 @@ def test_env_options_reach_the_env(capsys):
     assert result["env"]["env_options"] == {"max_steps": 4, "n_obstacles": 1,
                                             "measurement_noise_scale": 4}
     assert result["mean_episode_length"] <= 4
+
+
+def test_cli_model_and_scenario_choices_are_the_library_names():
+    from pcc import options
+    from pcc_envs.config import SCENARIO_NAMES
+    from pcc_envs.models import MODEL_NAMES
+
+    assert set(options.MODELS) == set(MODEL_NAMES)
+    assert set(options.SCENARIOS) == set(SCENARIO_NAMES)

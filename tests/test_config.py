@@ -68,3 +68,13 @@ def test_package_exports_the_public_api():
         assert getattr(safety_filter, name) is not None
     with pytest.raises(AttributeError):
         safety_filter.no_such_name  # noqa: B018
+
+
+def test_for_env_takes_episode_steps_or_the_env_max_steps():
+    import pcc_envs
+    from safety_filter import SafetyFilter
+
+    env = pcc_envs.parallel_env(n_agents=2, max_steps=37)
+    assert SafetyFilter.for_env(env, risk_allocation="episode").episode_steps == 37
+    assert SafetyFilter.for_env(env, risk_allocation="episode", episode_steps=12).episode_steps \
+        == 12

@@ -16,9 +16,6 @@ from pathlib import Path
 
 from pcc import options
 
-_MODELS = ("unicycle", "quadrotor")
-_SCENARIOS = ("random", "swap", "crossing")
-
 
 def register(subparsers: argparse._SubParsersAction,
              bench_subparsers: argparse._SubParsersAction) -> None:
@@ -26,9 +23,9 @@ def register(subparsers: argparse._SubParsersAction,
     parser = subparsers.add_parser(
         "calibrate", help="empirical collision-episode rate against the risk budget",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", choices=_MODELS, default="unicycle")
+    parser.add_argument("--model", choices=options.MODELS, default="unicycle")
     parser.add_argument("--agents", type=int, default=4, help="robots (default 4)")
-    parser.add_argument("--scenario", choices=_SCENARIOS, default="random")
+    parser.add_argument("--scenario", choices=options.SCENARIOS, default="random")
     parser.add_argument("--policy", default="goal_seeking",
                         help="nominal policy: goal_seeking or a PPO model (zip or run directory)")
     parser.add_argument("--budgets", nargs="+", type=float, default=[0.01, 0.02, 0.05, 0.1, 0.2],

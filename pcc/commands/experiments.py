@@ -19,7 +19,6 @@ from typing import Any
 from experiments import RISK_SAMPLES
 from pcc import options
 
-_MODELS = ("unicycle", "quadrotor")
 _MODES = ("filter", "mpc-only", "nominal")
 
 
@@ -100,7 +99,7 @@ def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
                         exclude: tuple[str, ...] = ()) -> None:
     """The run-spec options; unset = the base spec's. ``exclude``: filter fields the command
     sweeps itself."""
-    parser.add_argument("--model", choices=_MODELS, help="robot model (default unicycle)")
+    parser.add_argument("--model", choices=options.MODELS, help="robot model (default unicycle)")
     if agents:
         parser.add_argument("--agents", type=int, help="robots (default 4)")
     parser.add_argument("--mode", choices=_MODES,

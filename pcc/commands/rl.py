@@ -15,9 +15,6 @@ from typing import Any
 
 from pcc import options
 
-_MODELS = ("unicycle", "quadrotor")
-_SCENARIOS = ("random", "swap", "crossing")
-
 
 def register(subparsers: argparse._SubParsersAction,
              bench_subparsers: argparse._SubParsersAction) -> None:
@@ -78,9 +75,10 @@ def register(subparsers: argparse._SubParsersAction,
 
 def _add_env_arguments(parser: argparse.ArgumentParser, defaults: bool,
                        with_filter: bool = True) -> None:
-    parser.add_argument("--model", choices=_MODELS, default="unicycle" if defaults else None)
+    parser.add_argument("--model", choices=options.MODELS, default="unicycle" if defaults else None)
     parser.add_argument("--agents", type=int, default=4 if defaults else None)
-    parser.add_argument("--scenario", choices=_SCENARIOS, default="random" if defaults else None)
+    parser.add_argument("--scenario", choices=options.SCENARIOS,
+                        default="random" if defaults else None)
     options.add_env_option(parser)
     if with_filter:
         parser.add_argument("--filter", action=argparse.BooleanOptionalAction,
