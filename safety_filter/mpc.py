@@ -470,7 +470,7 @@ def _named_status(status: object) -> str:
 class _Buffered:
     """Call a CasADi function with dense inputs/outputs through its zero-copy buffers.
 
-    Avoids the ``DM`` conversions of a normal call (~0.25 ms per quadrotor solve). Not
+    Avoids the ``DM`` conversions of a normal call (a noticeable share of a solve). Not
     re-entrant: one call at a time (the MPC is single-threaded).
     """
 

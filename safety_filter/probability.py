@@ -361,12 +361,12 @@ def _tanh_sinh(step: float, t_max: float) -> tuple[np.ndarray, np.ndarray]:
     return nodes, weights / weights.sum()  # integrate constants exactly
 
 
-# tanh-sinh rules per dimension (step, t_max): measured max abs error against a 10x finer rule
-# on random cases with variance ratios up to 1e6, singular S and means near the boundary:
-# 1.2e-10 (2-D, 51 nodes), 4e-9 (3-D, 41 x 41 nodes)
+# tanh-sinh rules per dimension (step, t_max), chosen to stay within 1e-8 of a finer rule on
+# random cases with variance ratios up to 1e6, singular S and means near the boundary
+# (tests/test_probability.py holds them to it)
 _EXACT_NODES = {2: _tanh_sinh(0.12, 3.0), 3: _tanh_sinh(0.15, 3.0)}
-# pairs per block: about 2^18 quadrature points (2 MB per temporary, cache-friendly; 1.5x
-# faster in 3-D than 8x larger blocks)
+# pairs per block: about 2^18 quadrature points (2 MB per temporary, so that temporaries stay
+# cache-friendly; larger blocks were slower)
 _EXACT_BLOCK_POINTS = 2**18
 
 
