@@ -10,7 +10,7 @@ obstacles for all compared policies). Metrics (``goal_rate`` etc. are fractions 
 * ``timeout_rate`` — agent episodes truncated at ``max_steps`` (neither goal nor collision);
 * ``mean_episode_length`` — env steps until every agent is done (``dt`` each);
 * ``intervention_rate`` — filtered agent-steps where the filter changed the action (see
-  :mod:`train.metrics`) / filtered agent-steps; ``mean_correction_norm`` — mean
+  :mod:`agents.episode`) / filtered agent-steps; ``mean_correction_norm`` — mean
   ``|a_safe - a_nominal|`` over filtered agent-steps (normalised action units);
   ``fallback_rate`` — filtered agent-steps that used the filter's fallback action. All three
   are 0 for an unfiltered configuration (``filtered_agent_steps`` = 0);

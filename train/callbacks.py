@@ -4,7 +4,7 @@ Episode statistics are per *agent episode* (one robot from reset to its goal, co
 time-out), read from the info of the agent's last step in :class:`train.vec_env.ParallelVecEnv`:
 ``goal_reached`` and ``collided`` (ground truth) from ``pcc_envs``, the return and length from
 ``info["episode"]``. With the safety filter in the loop, ``info["filter"]`` of every real
-transition gives the intervention statistics (:func:`train.metrics.filter_readout`).
+transition gives the intervention statistics (:func:`agents.episode.filter_readout`).
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
+from agents.episode import filter_readout
 from agents.run import dumps
-from train.metrics import filter_readout
 
 
 class ProgressBar(BaseCallback):
