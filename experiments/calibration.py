@@ -53,6 +53,10 @@ ROW_KEYS = (
 
 DEFAULT_BIN_EDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0)
 
+NOMINAL = "unfiltered"
+"""The ``method`` of the reference row: the same seeded episodes with the nominal policy alone
+(no filter; ``budget`` is ``None``), so that rates and time to goal have a baseline."""
+
 
 @dataclass
 class EpisodeRecord:
@@ -108,7 +112,8 @@ def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tu
     return float(low), float(high)
 
 
-def summarise(method: str, budget: float, records: Sequence[EpisodeRecord]) -> dict[str, Any]:
+def summarise(method: str, budget: float | None,
+              records: Sequence[EpisodeRecord]) -> dict[str, Any]:
     """One calibration row (keys :data:`ROW_KEYS`, then ``agent_collision_rate``,
     ``agent_ci_low``/``agent_ci_high``, ``overspent_rate``, ``max_episode_risk``,
     ``excess_episode_rate``: episodes in which some robot spent beyond its budget).
@@ -126,7 +131,7 @@ def summarise(method: str, budget: float, records: Sequence[EpisodeRecord]) -> d
     filtered = sum(r.filtered_steps for r in records)
     return {
         "method": method,
-        "budget": float(budget),
+        "budget": None if budget is None else float(budget),
         "episodes": n,
         "collision_episodes": int(collisions),
         "collision_episode_rate": collisions / n if n else None,
@@ -156,9 +161,11 @@ def calibrate(
     episodes: int,
     seed: int = 0,
     executor: Any = None,
-) -> tuple[list[dict[str, Any]], dict[tuple[str, float], list[EpisodeRecord]]]:
+    nominal: bool = False,
+) -> tuple[list[dict[str, Any]], dict[tuple[str, float | None], list[EpisodeRecord]]]:
     """Run ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``, the same for
-    every method and budget) per (method, budget).
+    every method and budget) per (method, budget); with ``nominal``, also once without the
+    filter (the :data:`NOMINAL` row, ``budget=None``, first).
 
     ``executor`` (an :class:`experiments.parallel.Executor`; default: in this process, no
     progress bar) runs every episode of every row as one item, so that ``--workers`` spreads
@@ -170,11 +177,12 @@ def calibrate(
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    cells = [(method, float(budget)) for method in methods for budget in budgets]
+    cells: list[tuple[str, float | None]] = [(NOMINAL, None)] if nominal else []
+    cells += [(method, float(budget)) for method in methods for budget in budgets]
     items = [(method, budget, seed + i) for method, budget in cells for i in range(episodes)]
     executor = executor if executor is not None else Executor(1, progress=False)
     mapped = executor.map(functools.partial(_run_item, run), items, "calibration")
-    done: dict[tuple[str, float], list[EpisodeRecord]] = {cell: [] for cell in cells}
+    done: dict[tuple[str, float | None], list[EpisodeRecord]] = {cell: [] for cell in cells}
     for (method, budget, _), record in zip(mapped.items, mapped.results, strict=True):
         done[(method, budget)].append(record)
     lost = {cell: 0 for cell in cells}
@@ -185,8 +193,8 @@ def calibrate(
     return rows, done
 
 
-def _run_item(run: Callable[[str, float, int], EpisodeRecord],
-              item: tuple[str, float, int]) -> EpisodeRecord:
+def _run_item(run: Callable[[str, float | None, int], EpisodeRecord],
+              item: tuple[str, float | None, int]) -> EpisodeRecord:
     return run(*item)
 
 
@@ -248,14 +256,17 @@ def strict_json(value: Any) -> Any:
 
 def plot_reliability(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> None:
     """Reliability diagram (PNG): collision-episode rate against the budget, one curve per
-    method, Clopper-Pearson intervals as error bars, the diagonal ``rate = budget`` dashed.
-    Log-log axes; a zero rate is drawn at the bottom of the axis (its interval still shows)."""
+    method, Clopper-Pearson intervals as error bars, the diagonal ``rate = budget`` dashed,
+    the :data:`NOMINAL` row (if any) as a dotted horizontal line. Log-log axes; a zero rate is
+    drawn at the bottom of the axis (its interval still shows)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.2, 4.4), constrained_layout=True)
+    reference = [row for row in rows if row["budget"] is None]
+    rows = [row for row in rows if row["budget"] is not None]
     budgets = sorted({row["budget"] for row in rows})
     if not budgets:
         budgets = [0.01, 0.1]
@@ -267,6 +278,9 @@ def plot_reliability(rows: Sequence[dict[str, Any]], path: str | Path, title: st
         low = np.array([max(r["ci_low"], floor) for r in mine])
         high = np.array([max(r["ci_high"], floor) for r in mine])
         ax.errorbar(x, y, yerr=[y - low, high - y], marker="o", capsize=3, label=method)
+    for row in reference:
+        ax.axhline(max(row["collision_episode_rate"] or 0.0, floor), color="grey", ls=":",
+                   label=f"{row['method']} nominal")
     span = [floor, max(1.0, max(budgets))]
     ax.plot(span, span, "k--", lw=1, label="rate = budget")
     ax.set_xscale("log")
@@ -284,15 +298,20 @@ def plot_reliability(rows: Sequence[dict[str, Any]], path: str | Path, title: st
 @dataclass(frozen=True)
 class EpisodeRunner:
     """``run(method, budget, seed) -> EpisodeRecord`` over :func:`agents.run_episode` (the one
-    episode loop): the episode of ``spec`` with the filter's ``method`` and ``epsilon = budget``.
-    Frozen and picklable, so that Ray tasks can run it (``docs/scaling.md``)."""
+    episode loop): the episode of ``spec`` with the filter's ``method`` and ``epsilon = budget``
+    (method :data:`NOMINAL`: without the filter). Frozen and picklable, so that Ray tasks can
+    run it (``docs/scaling.md``)."""
 
     spec: RunSpec
 
-    def __call__(self, method: str, budget: float, seed: int) -> EpisodeRecord:
+    def __call__(self, method: str, budget: float | None, seed: int) -> EpisodeRecord:
         if self.spec.filter is None:
             raise ValueError("calibration needs a spec with a filter configuration")
-        spec = self.spec.replace(filter=self.spec.filter.replace(method=method, epsilon=budget))
+        if method == NOMINAL:
+            spec = self.spec.replace(filter=None)
+        else:
+            spec = self.spec.replace(
+                filter=self.spec.filter.replace(method=method, epsilon=budget))
         recorder = _Recorder()
         run_episode(spec, seed, observer=recorder)
         return recorder.record

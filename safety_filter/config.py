@@ -35,7 +35,8 @@ class FilterConfig:
 
     Attributes:
         epsilon: largest allowed collision probability, in ``[MIN_EPSILON, 1)``; what it bounds
-            is set by ``risk_allocation``.
+            is set by ``risk_allocation``. By default the probability that this robot has any
+            collision during the episode.
         method: constraint method, one of ``safety_filter.constraints.CONSTRAINT_METHODS``
             (``pcc_bound`` is a valid bound; ``thomas2021`` is the paper's, which is not).
         horizon: planning steps ``N`` (``None``: the model's ``default_horizon``, 1 s for the
@@ -43,23 +44,26 @@ class FilterConfig:
         solver: one of :data:`safety_filter.mpc.SOLVERS` (``hpipm``: real-time iteration).
         margin: soft robustness margin (m): every collision row is planned with this extra
             clearance, softly (it gives way before the chance constraint does); only a violation
-            of the chance constraint itself counts as slack.
+            of the chance constraint itself counts as slack. Default 0: the safety promise is
+            the chance constraint's alone; a margin only adds comfort distance.
         slack_tolerance: largest slack (m) still counted as zero.
-        risk_allocation: one of :data:`RISK_ALLOCATIONS`.
+        risk_allocation: one of :data:`RISK_ALLOCATIONS` (default ``"episode"``; ``"step"`` is
+            the paper's reading).
     """
 
-    epsilon: float = field(default=0.1, metadata={
+    epsilon: float = field(default=0.05, metadata={
         "help": "largest allowed collision probability (see --risk-allocation)"})
     method: str = field(default="pcc_bound", metadata={
         "help": "chance-constraint method", "choices": CONSTRAINT_METHODS})
     horizon: int | None = field(default=None, metadata={
         "help": "MPC planning steps (default: the model's, unicycle 10, quadrotor 20)"})
     solver: str = field(default="hpipm", metadata={"help": "MPC solver", "choices": SOLVERS})
-    margin: float = field(default=0.2, metadata={
-        "help": "soft extra clearance (m) asked of every collision row"})
+    margin: float = field(default=0.0, metadata={
+        "help": "soft extra clearance (m) asked of every collision row (comfort only: the "
+                "chance constraint carries the safety)"})
     slack_tolerance: float = field(default=1e-5, metadata={
         "help": "largest slack (m) still counted as zero"})
-    risk_allocation: str = field(default="step", metadata={
+    risk_allocation: str = field(default="episode", metadata={
         "help": "what epsilon bounds: one planned step and neighbour (step), any step of the "
                 "plan (horizon), or any collision in the episode (episode)",
         "choices": RISK_ALLOCATIONS})

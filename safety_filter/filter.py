@@ -169,8 +169,10 @@ class SafetyFilter:
         max_neighbours: neighbour slots of the MPC (default: the number seen at the first call;
             more neighbours later rebuild it once, cached).
         episode_steps: ``T``, the episode length (steps) the ``"episode"`` budget is spread
-            over; required for ``risk_allocation="episode"`` (:meth:`for_env` takes the env's
-            ``max_steps``). The step index is the number of calls since :meth:`reset`.
+            over (:meth:`for_env` takes the env's ``max_steps``; ``None``: the length is not
+            known and the budget is spread as in ``safety_filter.risk.OPEN_ENDED_STEPS``, valid
+            for any length but thinner). The step index is the number of calls since
+            :meth:`reset`.
     """
 
     def __init__(
@@ -188,11 +190,6 @@ class SafetyFilter:
         if not (isinstance(robot_radius, (int, float)) and np.isfinite(robot_radius)
                 and robot_radius > 0):
             raise ValueError(f"robot_radius must be a finite number > 0 m, got {robot_radius!r}")
-        if config.risk_allocation == "episode" and episode_steps is None:
-            raise ValueError(
-                "risk_allocation='episode' needs episode_steps (the episode length in steps; "
-                "SafetyFilter.for_env takes the env's max_steps)"
-            )
         if episode_steps is not None and (
             isinstance(episode_steps, bool)
             or not isinstance(episode_steps, (int, np.integer))
@@ -217,7 +214,7 @@ class SafetyFilter:
         self.margin = config.margin
         self.slack_tolerance = config.slack_tolerance
         self.episode_steps = None if episode_steps is None else int(episode_steps)
-        self.budget = RiskBudget(self.epsilon, self.episode_steps or 1)
+        self.budget = RiskBudget(self.epsilon, self.episode_steps)
         if self.risk_allocation == "step":
             self.step_epsilon = self.epsilon
         elif self.risk_allocation == "horizon":

@@ -49,6 +49,12 @@ _NEGLIGIBLE = 1e-9  # pcc_bound below this is charged as it is (no exact evaluat
 MIN_BUDGET = 1e-9
 """Smallest per-pair probability a chance-constraint row is planned with (an exhausted budget
 still gives a valid, very conservative row)."""
+OPEN_ENDED_STEPS = 400
+"""``T_0`` of an open-ended episode (``episode_steps=None``: the length is not known): every step
+is given ``b_t = R_t / T_0``. The remaining budget then shrinks at most geometrically,
+``R_{t+1} >= (1 - 1 / T_0) R_t``, so the spent risk stays below ``epsilon`` for episodes of any
+length; ``T_0`` is the envs' default ``max_steps``, so an episode of that length gets at least
+``1 - 1/e`` of the budget it would get with ``episode_steps`` known."""
 GRID_PER_DECADE = 8
 """Per-pair probabilities are rounded *down* to ``10^(i / GRID_PER_DECADE)``: a smaller
 probability is still within budget, and the constraint's ``kappa`` tables
@@ -63,17 +69,20 @@ class RiskBudget:
             collision in the episode.
         episode_steps: ``T``, the number of control steps the budget is spread over (the
             env's ``max_steps``). Steps beyond ``T`` are planned with all that is left.
+            ``None``: the length is not known (:data:`OPEN_ENDED_STEPS`).
     """
 
-    def __init__(self, epsilon: float, episode_steps: int):
+    def __init__(self, epsilon: float, episode_steps: int | None):
         if not 0.0 < epsilon < 1.0:
             raise ValueError(f"epsilon must be a probability in (0, 1), got {epsilon!r}")
-        if isinstance(episode_steps, bool) or int(episode_steps) != episode_steps or (
-            episode_steps < 1
+        if episode_steps is not None and (
+            isinstance(episode_steps, bool) or int(episode_steps) != episode_steps
+            or episode_steps < 1
         ):
-            raise ValueError(f"episode_steps must be an integer >= 1, got {episode_steps!r}")
+            raise ValueError(
+                f"episode_steps must be an integer >= 1 or None, got {episode_steps!r}")
         self.epsilon = float(epsilon)
-        self.episode_steps = int(episode_steps)
+        self.episode_steps = None if episode_steps is None else int(episode_steps)
         self.reset()
 
     def reset(self) -> None:
@@ -89,8 +98,12 @@ class RiskBudget:
         return self.epsilon - (self.consumed - self.excess)
 
     def allocation(self) -> float:
-        """The budget ``b_t = R_t / (T - t)`` of the coming step (at least :data:`MIN_BUDGET`)."""
-        steps_left = max(self.episode_steps - self.step, 1)
+        """The budget ``b_t = R_t / (T - t)`` of the coming step (``R_t / T_0`` in an open-ended
+        episode; at least :data:`MIN_BUDGET`)."""
+        if self.episode_steps is None:
+            steps_left = OPEN_ENDED_STEPS
+        else:
+            steps_left = max(self.episode_steps - self.step, 1)
         self._last_allocation = max(self.remaining / steps_left, MIN_BUDGET)
         return self._last_allocation
 

@@ -7,6 +7,7 @@ import pytest
 
 from agents.run import RunSpec
 from experiments.calibration import (
+    NOMINAL,
     ROW_KEYS,
     EpisodeRecord,
     calibrate,
@@ -72,6 +73,10 @@ def test_calibrate_uses_the_same_seeds_for_every_budget():
     assert {s for _, _, s in seen} == {7, 8, 9} and len(seen) == 12
     assert all(r["collision_episodes"] == 1 for r in rows)  # seed 8, in every row
     assert len(records[("a", 0.1)]) == 3
+    seen.clear()
+    rows, _ = calibrate(run, ["a"], [0.1], episodes=2, seed=7, nominal=True)
+    assert [(r["method"], r["budget"]) for r in rows] == [(NOMINAL, None), ("a", 0.1)]
+    assert seen == [(NOMINAL, None, 7), (NOMINAL, None, 8), ("a", 0.1, 7), ("a", 0.1, 8)]
 
 
 def test_step_calibration_bins():
@@ -94,6 +99,7 @@ def test_strict_json_has_no_nan_or_inf():
 def test_reliability_diagram_is_written(tmp_path):
     rows = [summarise(m, b, [_record(b > 0.05, 1), _record(False, 1)])
             for m in ("pcc_bound", "thomas2021") for b in (0.01, 0.1)]
+    rows.append(summarise(NOMINAL, None, [_record(True, 1), _record(False, 1)]))
     path = tmp_path / "reliability.png"
     plot_reliability(rows, path)
     assert path.stat().st_size > 1000 and path.read_bytes()[:4] == b"\x89PNG"
@@ -109,6 +115,8 @@ def test_short_calibration_run_on_the_crossing():
     record = records[("pcc_bound", 0.05)][0]
     assert record.filtered_steps == 25 and len(record.step_risk) == 25
     assert record.max_episode_risk <= 0.05 + record.max_excess
+    nominal = run(NOMINAL, None, 0)  # the same episode without the filter
+    assert nominal.filtered_steps == 0 and len(nominal.step_risk) == 0
     json.dumps(strict_json(rows), allow_nan=False)
 
 
@@ -121,7 +129,10 @@ def test_pcc_calibrate_writes_rows_and_the_diagram(tmp_path, capsys):
             "--out", str(tmp_path)]
     assert main(argv) == 0
     result = json.loads(capsys.readouterr().out)
-    assert [row["budget"] for row in result["rows"]] == [0.05, 0.1]
+    assert [row["budget"] for row in result["rows"]] == [None, 0.05, 0.1]
+    nominal = result["rows"][0]
+    assert nominal["method"] == NOMINAL and nominal["intervention_rate"] == 0.0
+    assert list(result["step_calibration"]) == ["pcc_bound@0.05", "pcc_bound@0.1"]
     for row in result["rows"]:
         assert list(row)[: len(ROW_KEYS)] == list(ROW_KEYS)
         assert row["episodes"] == 2 and row["lost_episodes"] == 0

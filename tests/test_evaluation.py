@@ -11,6 +11,7 @@ import pytest
 from agents.run import RunSpec
 from experiments.evaluation import run_episodes
 from pcc.cli import main
+from safety_filter.config import FilterConfig
 
 METRIC_KEYS = {"goal_rate", "collision_rate", "agent_collision_rate", "collisions",
                "timeout_rate", "mean_episode_length", "intervention_rate",
@@ -73,7 +74,7 @@ def test_filtered_evaluation_reports_interventions(run_dir, capsys, tmp_path):
     result = evaluate_cli(capsys, "--policy", str(run_dir / "model.zip"), "--filter",
                           "--episodes", "1", "--out", str(out))
     check_metrics(result, episodes=1)
-    assert result["filter"] is True and result["epsilon"] == 0.1
+    assert result["filter"] is True and result["epsilon"] == FilterConfig().epsilon
     assert result["filtered_agent_steps"] > 0
     assert json.loads(out.read_text()) == result
 

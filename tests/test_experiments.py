@@ -48,7 +48,8 @@ def test_unicycle_swap_is_safe_and_reaches_the_goals(capsys, tmp_path):
     check_safe_swap(result, agents=2, runs=1)
     assert result["success_rate"] == 1.0
     assert result["paper"]["mpc_ms_mean"] == pytest.approx(9.50)
-    assert result["spec"]["method"] == "pcc_bound" and result["spec"]["epsilon"] == 0.1
+    assert result["spec"]["method"] == "pcc_bound" and result["spec"]["epsilon"] == 0.05
+    assert result["spec"]["risk_allocation"] == "episode" and result["spec"]["margin"] == 0.0
     assert 0.0 <= result["step_collision_probability_max"] <= 1.0
     assert plot.stat().st_size > 10_000
 

@@ -46,7 +46,7 @@ def test_far_neighbours_leave_the_nominal_input_unchanged(safety_filter):
         u, info = safety_filter.certify_action(_belief(), u_nominal, neighbours)
         assert info.status == "ok" and not info.fallback
         np.testing.assert_allclose(u, u_nominal, atol=1e-4)
-        assert info.correction_norm < 1e-3 and info.max_slack == 0.0 == info.applied_slack
+        assert info.correction_norm < 1e-3 and info.max_slack < 1e-12 and info.applied_slack < 1e-12
         assert info.active_constraints == ()
     assert info.plan_means.shape == (N + 1, 2) and info.plan_covs.shape == (N + 1, 2, 2)
     assert np.all(np.diff(info.plan_covs[:, 0, 0]) > 0)  # process noise grows the covariance
@@ -58,24 +58,39 @@ def test_no_neighbours_at_all(safety_filter):
     np.testing.assert_allclose(u, [0.5, 0.0], atol=1e-4)
 
 
+PER_STEP = {"epsilon": 0.1, "risk_allocation": "step", "margin": 0.2}
+
+
+@pytest.mark.parametrize("options", [PER_STEP, {}], ids=["per-step", "defaults"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_robot_aimed_at_an_obstacle_is_deflected_and_never_collides(seed):
+def test_robot_aimed_at_an_obstacle_is_deflected_and_never_collides(seed, options):
     """Driving straight at an uncertain obstacle (centre 0.1 m off the path): the filter steers
-    round it; the true (sampled) obstacle is never touched."""
+    round it; the true (sampled) obstacle is never touched. With the per-step reading at
+    eps 0.1 and the 0.2 m comfort margin every step is a plain solve; with the defaults
+    (episode budget, open-ended: a far smaller per-step probability) the plan runs out of room
+    on a few steps as the robot closes in, and those steps are reported fallbacks that turn it
+    away."""
     rng = np.random.default_rng(seed)
     model = unicycle()
     obstacle = _static("obstacle_0", [1.5, 0.1], variance=0.01)
     true_centre = rng.multivariate_normal(obstacle.means[0], obstacle.covs[0])
-    safety_filter = SafetyFilter(model, process_cov=np.diag([1e-4, 1e-4, 3e-4]))
-    x, lateral = np.zeros(3), 0.0
+    safety_filter = SafetyFilter(model, process_cov=np.diag([1e-4, 1e-4, 3e-4]), **options)
+    x, lateral, fallbacks = np.zeros(3), 0.0, 0
     for _ in range(80):
         belief = _belief(*(x + rng.normal(0.0, [0.01, 0.01, 0.002])))
         u, info = safety_filter.certify_action(belief, np.array([0.5, 0.0]), [obstacle])
-        assert info.status == "ok"
+        assert info.status in ("ok", "fallback") and np.all(np.isfinite(u))
+        if info.status == "fallback":
+            assert info.fallback and info.fallback_action is not None
+        fallbacks += info.status == "fallback"
         x = model.step(x, u) + rng.normal(0.0, [0.005, 0.005, 0.002])
         assert np.linalg.norm(x[:2] - true_centre) > 0.4  # ground truth: no overlap
         lateral = max(lateral, abs(x[1]))
     assert lateral > 0.3  # deflected, not merely stopped
+    if options:
+        assert fallbacks == 0
+    else:
+        assert fallbacks <= 10 and safety_filter.budget.consumed <= safety_filter.epsilon
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -172,7 +187,7 @@ def test_unknown_risk_allocation_is_rejected():
     with pytest.raises(ValueError, match="step, horizon, episode"):
         SafetyFilter(unicycle(), risk_allocation="trajectory")
     with pytest.raises(ValueError, match="episode_steps"):
-        SafetyFilter(unicycle(), risk_allocation="episode")
+        SafetyFilter(unicycle(), risk_allocation="episode", episode_steps=0)
 
 
 def test_infeasible_quadrotor_levels_out_and_stops():
@@ -216,7 +231,7 @@ def test_robot_at_rest_inside_the_margin_turns_away_without_a_fallback():
     a nominal that pushes straight on. The MPC alone holds it there (turning has no
     first-order effect at rest); the filter turns it in place instead, a plain 'ok' step,
     until it no longer faces the obstacle; then the nominal drives it on (tangentially)."""
-    safety_filter = SafetyFilter(unicycle(), epsilon=0.1, margin=0.2)
+    safety_filter = SafetyFilter(unicycle(), epsilon=0.1, margin=0.2, risk_allocation="step")
     neighbours = [_static("obstacle_0", [0.68, 0.0])]  # surface gap 0.28 m, inside 0.2 + g
     belief = _belief()
     u, info = safety_filter.certify_action(belief, np.zeros(2), neighbours)  # at rest

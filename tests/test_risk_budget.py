@@ -10,7 +10,7 @@ from pcc_envs.predictions import Belief, Neighbour
 from pcc_envs.scenarios import Scenario
 from safety_filter.filter import SafetyFilter
 from safety_filter.probability import collision_probability
-from safety_filter.risk import RiskBudget, grid_floor, split_budget, step_risk
+from safety_filter.risk import OPEN_ENDED_STEPS, RiskBudget, grid_floor, split_budget, step_risk
 from safety_filter.wrappers import SafetyFilterWrapper
 
 N = 10
@@ -41,6 +41,24 @@ def test_budget_allocation_never_spends_more_than_epsilon():
     assert budget.excess == pytest.approx(0.5 - allowed)
     assert budget.remaining == pytest.approx(0.01 - allowed)
     assert budget.allocation() >= allowed  # unspent budget rolls forward
+
+
+def test_open_ended_budget_stays_within_epsilon_for_any_length():
+    # episode_steps=None: b_t = R_t / OPEN_ENDED_STEPS; spending every allocation in full for
+    # ten times the nominal length leaves R_t = eps (1 - 1/T0)^t > 0, so the sum stays < eps
+    budget = RiskBudget(0.02, episode_steps=None)
+    assert budget.allocation() == pytest.approx(0.02 / OPEN_ENDED_STEPS)
+    spent = 0.0
+    for _ in range(10 * OPEN_ENDED_STEPS):
+        allowed = budget.allocation()
+        budget.charge(allowed, allowed)
+        spent += allowed
+    assert spent < 0.02
+    left = 0.02 * (1 - 1 / OPEN_ENDED_STEPS) ** (10 * OPEN_ENDED_STEPS)
+    assert budget.remaining == pytest.approx(left)
+    # and a bare filter without an episode length uses it
+    assert SafetyFilter(unicycle(), risk_allocation="episode").step_epsilon == pytest.approx(
+        0.05 / OPEN_ENDED_STEPS)
 
 
 def test_split_budget_sums_to_at_most_the_budget_and_favours_the_near_neighbours():
@@ -140,7 +158,8 @@ def _play_jam(env: SafetyFilterWrapper, seed: int) -> tuple[bool, list[float], l
 def test_recorded_jam_used_to_collide_with_the_per_step_bound():
     # the per-step reading (eps per step and neighbour, no margin): the robots sit in the
     # jam at a per-step risk near eps, which accumulates to contact (seed 2 at step 35)
-    collided, _, reports = _play_jam(_jam(0.0, epsilon=0.1, margin=0.0), seed=2)
+    collided, _, reports = _play_jam(
+        _jam(0.0, epsilon=0.1, margin=0.0, risk_allocation="step"), seed=2)
     assert collided
     assert max(r["step_risk"] for r in reports) > 0.1
 

@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction,
     parser.add_argument("--out", type=Path, help="write calibration.json and reliability.png here")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--nominal", action=argparse.BooleanOptionalAction, default=True,
+                        help="also run the same episodes without the filter (the 'unfiltered' "
+                             "row: the baseline rates and time to goal; default on)")
     options.add_env_option(parser)
     options.add_parallel_options(parser)
     options.add_filter_options(parser, exclude=("epsilon", "method"))
@@ -68,9 +71,12 @@ def _calibrate(args: argparse.Namespace) -> int:
                    env_options=options.env_options(args), filter=config, policy=args.policy)
     with options.executor(args) as executor:
         rows, records = calibrate(make_episode_runner(spec), args.methods, args.budgets,
-                                  args.episodes, seed=args.seed, executor=executor)
+                                  args.episodes, seed=args.seed, executor=executor,
+                                  nominal=args.nominal)
     steps = {}
     for (method, budget), done in records.items():
+        if budget is None:
+            continue
         risk = np.concatenate([r.step_risk for r in done]) if done else np.zeros(0)
         hits = np.concatenate([r.step_collided for r in done]) if done else np.zeros(0, bool)
         steps[f"{method}@{budget:g}"] = step_calibration(risk, hits)
@@ -89,7 +95,8 @@ def _calibrate(args: argparse.Namespace) -> int:
           f"{'95% CI':>15} {'goal':>6} {'t goal':>7} {'interv.':>7} {'fallb.':>7}")
     for row in rows:
         time_to_goal = row["mean_time_to_goal"]
-        print(f"{row['method']:<12} {row['budget']:>7g} {row['episodes']:>8} "
+        budget = "-" if row["budget"] is None else f"{row['budget']:g}"
+        print(f"{row['method']:<12} {budget:>7} {row['episodes']:>8} "
               f"{row['collision_episodes']:>8} {row['collision_episode_rate']:>7.3f} "
               f"[{row['ci_low']:.3f}, {row['ci_high']:.3f}] {row['goal_rate']:>6.3f} "
               f"{time_to_goal if time_to_goal is not None else float('nan'):>7.1f} "
