@@ -26,9 +26,9 @@ from safety_filter.config import FilterConfig
 SWAP = RunSpec(scenario="swap", n_agents=4, filter=FilterConfig(), keep_right=0.8,
                risk_samples=RISK_SAMPLES)
 """The default swap: 4 unicycles, the goal-seeking nominal aiming 0.8 m right of its goal
-through the safety filter with its default options (``pcc_bound``, an episode budget eps = 0.05, no margin), so
-that robots meeting head-on pass on the same side like traffic in a roundabout (unfiltered, the
-0.8 m nominal still collides in most swaps: ``--mode nominal``)."""
+through the safety filter with its default options (``pcc_bound``, an episode budget
+eps = 0.05, no margin), so that robots meeting head-on pass on the same side like traffic in a
+roundabout (unfiltered, the 0.8 m nominal still collides in most swaps: ``--mode nominal``)."""
 
 
 def run_swap(spec: RunSpec, runs: int, seed: int = 0, progress: bool = True,
