@@ -14,7 +14,9 @@ Library functions behind ``pcc calibrate`` (the CLI is wired elsewhere):
   ground-truth collision at that step (with intervals);
 * :func:`plot_reliability` -- the reliability diagram (empirical rate against budget, the
   diagonal, interval error bars, one curve per method);
-* :func:`strict_json` -- the rows as strict JSON values (non-finite numbers become ``null``).
+* :func:`strict_json` -- the rows as strict JSON values (non-finite numbers become ``null``);
+* :func:`command_of` and :func:`markdown_table` -- the ``pcc calibrate`` command that wrote a
+  result and its rows as a markdown table (``pcc report`` renders ``OUT/calibration/*``).
 
 A *collision episode* is an episode in which any robot has a ground-truth collision (true
 spheres overlap); ``agent_collision_rate`` counts colliding robots per robot-episode, which is
@@ -24,6 +26,7 @@ what the per-robot ``"episode"`` budget bounds.
 from __future__ import annotations
 
 import functools
+import json
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +38,7 @@ from scipy import stats
 
 from agents.episode import filter_readout, run_episode
 from agents.run import RunSpec
+from safety_filter.config import FilterConfig
 
 ROW_KEYS = (
     "method",
@@ -363,3 +367,51 @@ class _Recorder:
         record.step_risk = np.array(self._risks)
         record.step_collided = np.array(self._hits, dtype=bool)
         record.max_episode_risk = max(self._episode_risk.values(), default=0.0)
+
+
+def command_of(result: dict[str, Any]) -> str:
+    """The ``pcc calibrate`` command line that reproduces ``result`` (its ``calibration.json``:
+    spec, seed and rows), without ``--out``/``--json``/``--workers`` (which do not change it)."""
+    spec = result["spec"]
+    config = spec["filter"]
+    rows = [row for row in result["rows"] if row["budget"] is not None]
+    methods = list(dict.fromkeys(row["method"] for row in rows))
+    budgets = list(dict.fromkeys(row["budget"] for row in rows))
+    parts = ["pcc calibrate", f"--model {spec['model']}", f"--agents {spec['n_agents']}",
+             f"--scenario {spec['scenario']}"]
+    if spec.get("policy", "goal_seeking") != "goal_seeking":
+        parts.append(f"--policy {spec['policy']}")
+    parts += [f"--methods {' '.join(methods)}",
+              f"--budgets {' '.join(f'{b:g}' for b in budgets)}",
+              f"--episodes {rows[0]['episodes'] + rows[0].get('lost_episodes', 0)}",
+              f"--seed {result['seed']}"]
+    parts += [f"--env {key}={json.dumps(value)}" for key, value in spec["env_options"].items()]
+    defaults = FilterConfig(risk_allocation="episode")
+    for name, value in config.items():
+        if name not in ("epsilon", "method") and value != getattr(defaults, name):
+            parts.append(f"--{name.replace('_', '-')} {value}")
+    if not any(row["budget"] is None for row in result["rows"]):
+        parts.append("--no-nominal")
+    return " ".join(parts)
+
+
+def markdown_table(result: dict[str, Any]) -> str:
+    """``result``'s rows as a markdown table: budget, episodes, collision episodes with their
+    95 % interval, whether the rate is within the budget, robot collision rate, goal rate,
+    mean time to goal (s), fallback rate and the largest per-robot risk account."""
+    lines = ["| method | budget | episodes | collision episodes (95 % CI) | rate <= budget | "
+             "robot collision rate | goal rate | mean time to goal (s) | fallback rate | "
+             "max episode risk |", "|" + " --- |" * 10]
+    for row in result["rows"]:
+        budget = row["budget"]
+        rate = row["collision_episode_rate"]
+        within = "-" if budget is None or rate is None else ("yes" if rate <= budget else "**no**")
+        time_to_goal = row["mean_time_to_goal"]
+        lines.append(
+            f"| {row['method']} | {'-' if budget is None else f'{budget:g}'} | "
+            f"{row['episodes']} | {row['collision_episodes']} / {row['episodes']} "
+            f"({row['ci_low']:.3f}-{row['ci_high']:.3f}) | {within} | "
+            f"{row['agent_collision_rate']:.4f} | {row['goal_rate']:.3f} | "
+            f"{'-' if time_to_goal is None else f'{time_to_goal:.1f}'} | "
+            f"{row['fallback_rate']:.3f} | {row['max_episode_risk']:.3g} |")
+    return "\n".join(lines)

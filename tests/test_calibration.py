@@ -12,7 +12,9 @@ from experiments.calibration import (
     EpisodeRecord,
     calibrate,
     clopper_pearson,
+    command_of,
     make_episode_runner,
+    markdown_table,
     plot_reliability,
     step_calibration,
     strict_json,
@@ -140,6 +142,13 @@ def test_pcc_calibrate_writes_rows_and_the_diagram(tmp_path, capsys):
     assert result["spec"]["filter"]["risk_allocation"] == "episode"
     assert (tmp_path / "reliability.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((tmp_path / "calibration.json").read_text())["rows"] == result["rows"]
+    # the command recorded for the docs reproduces the result, and its table has every row
+    command = command_of(result)
+    assert "--margin" not in command and "--env max_steps=15" in command  # margin: default
+    assert main(command.split()[1:] + ["--json", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["rows"] == result["rows"]
+    table = markdown_table(result).splitlines()
+    assert len(table) == 2 + 3 and table[2].startswith("| unfiltered | - | 2 |")
 
 
 @pytest.mark.parametrize("argv, message", [
