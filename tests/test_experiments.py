@@ -117,7 +117,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path, capsys):
                    "swap_unicycle_4_filter_margin", "swap_unicycle_3_filter"):
         assert (tmp_path / "figures" / f"{figure}.png").exists(), figure
         assert f"figures/{figure}.png" in text
-    assert "## Targets of issue 5" in text and "nan" not in text
+    assert "## Targets and whether they were met" in text and "nan" not in text
     (tmp_path / "results.md").unlink()
     assert main(["report", "--out", str(tmp_path), "--render-only"]) == 0
     assert (tmp_path / "results.md").read_text() == text
