@@ -50,7 +50,7 @@ import casadi
 import numpy as np
 from scipy import special
 
-from safety_filter import probability
+from safety_filter import methods, probability
 from safety_filter.validation import (
     broadcast_batch,
     check_covariance,
@@ -60,14 +60,8 @@ from safety_filter.validation import (
     check_radius,
 )
 
-CONSTRAINT_METHODS: tuple[str, ...] = (
-    "pcc_bound",
-    "thomas2021",
-    "zhu2019",
-    "bounding_volume",
-    "ncx2_bound",
-    "halfspace_bound",
-)
+#: The methods with an MPC form (:data:`safety_filter.methods.METHODS`).
+CONSTRAINT_METHODS: tuple[str, ...] = methods.CONSTRAINT_METHODS
 
 
 @dataclass(frozen=True)
@@ -340,13 +334,7 @@ def _symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return values, vectors
 
 
-_FORMS = {
-    "pcc_bound": _pcc_form,
-    "thomas2021": _thomas_form,
-    "zhu2019": _zhu_form,
-    "ncx2_bound": _ncx2_form,
-    "halfspace_bound": _halfspace_form,
-}
+_FORMS = methods.functions(globals(), "constraint_form")
 
 
 def constraint_coefficients(

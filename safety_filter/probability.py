@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from scipy import special
 
+from safety_filter import methods
 from safety_filter.validation import (
     _ATOL,
     SYMMETRY_RTOL,
@@ -748,37 +749,14 @@ def _pcc_bound(pairs: Pairs) -> np.ndarray:
     return np.minimum(_ncx2_bound(pairs), _halfspace_bound(pairs))
 
 
-_METHODS: dict[str, Callable[..., np.ndarray]] = {
-    "exact": _exact,
-    "monte_carlo": _monte_carlo,
-    "lambert2008": _lambert2008,
-    "bounding_volume": _bounding_volume,
-    "park2018": _park2018,
-    "zhu2019": _zhu2019,
-    "hardy2013": _hardy2013,
-    "thomas2021": _thomas2021,
-    "ncx2_bound": _ncx2_bound,
-    "halfspace_bound": _halfspace_bound,
-    "pcc_bound": _pcc_bound,
-}
+_METHODS: dict[str, Callable[..., np.ndarray]] = methods.functions(globals(), "probability")
 
-#: Names of every method of :func:`collision_probability`.
+#: Names of every method of :func:`collision_probability` (:data:`safety_filter.methods.METHODS`).
 METHODS: tuple[str, ...] = tuple(_METHODS)
 
 #: Whether each method is guaranteed ``>= exact`` for every input (estimates are not bounds).
 VALID_UPPER_BOUND: dict[str, bool] = {
-    "exact": True,
-    "monte_carlo": False,
-    "lambert2008": False,
-    "bounding_volume": False,
-    "park2018": True,
-    "zhu2019": True,
-    "hardy2013": True,
-    "thomas2021": False,
-    "ncx2_bound": True,
-    "halfspace_bound": True,
-    "pcc_bound": True,
-}
+    name: method.valid_bound for name, method in methods.METHODS.items()}
 
 
 def method_doc(method: str) -> str:

@@ -248,7 +248,8 @@ def test_bad_epsilon(epsilon, message):
 
 
 def test_bad_method_and_inputs():
-    with pytest.raises(ValueError, match="unknown method 'exact'; valid names: pcc_bound, thomas"):
+    with pytest.raises(ValueError, match="unknown method 'exact'; valid names: " + ", ".join(
+            CONSTRAINT_METHODS)):
         constraint_coefficients("exact", [1, 0], np.eye(2), None, 0.2, 0.2, 0.1)
     with pytest.raises(ValueError, match=r"cov_robot is not positive semi-definite"):
         constraint_coefficients("pcc_bound", [1, 0], -np.eye(2), None, 0.2, 0.2, 0.1)

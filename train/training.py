@@ -86,68 +86,104 @@ class TrainOptions:
 
 def train(options: TrainOptions) -> dict[str, Any]:
     """Train, write the run directory (see the module docstring) and return ``training.json``."""
-    import stable_baselines3
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
-    from train.callbacks import ProgressBar, RolloutStats
-    from train.masked_ppo import MaskedPPO
-    from train.vec_env import ParallelVecEnv
+    from train.callbacks import RolloutStats
 
     config, out = options.config, Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.torch_threads)
     spec = options.env.replace(env_options={**config.env, **options.env.env_options})
+    venv = _vec_env(options, spec)
+    checkpoint = find_checkpoint(options.resume) if options.resume is not None else None
+    try:
+        model, history, imitation = _start(options, spec, venv, checkpoint)
+        start_timesteps = model.num_timesteps
+        stats = RolloutStats(out / "history.json", history)
+        wall = _learn(options, model, venv, stats, fresh=checkpoint is None)
+        model.save(out / "model.zip")
+    finally:
+        venv.close()
+    plot_learning_curve(stats.history, out / "learning_curve.png", spec)
+    summary = _summary(options, spec, model, venv, stats.history, start_timesteps=start_timesteps,
+                       checkpoint=checkpoint, wall=wall, imitation=imitation)
+    (out / "training.json").write_text(dumps(summary, indent=2))
+    return summary
+
+
+def _vec_env(options: TrainOptions, spec: RunSpec) -> Any:
+    """The ``config.n_copies`` env copies: in Ray actors (``workers > 1`` or a Ray address),
+    else a :class:`train.vec_env.ParallelVecEnv`."""
+    config = options.config
     factory = functools.partial(training_env, spec, config.proximity_weight,
                                 config.proximity_distance)
     if options.workers > 1 or options.ray_address is not None:
         from train.ray_vec_env import RayVecEnv
 
-        venv = RayVecEnv([factory] * config.n_copies, workers=options.workers,
+        return RayVecEnv([factory] * config.n_copies, workers=options.workers,
                          ray_address=options.ray_address, success_key="goal_reached")
-    else:
-        venv = ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
-                              success_key="goal_reached")
-    checkpoint = find_checkpoint(options.resume) if options.resume is not None else None
+    from train.vec_env import ParallelVecEnv
+
+    return ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
+                          success_key="goal_reached")
+
+
+def _start(options: TrainOptions, spec: RunSpec, venv: Any, checkpoint: Path | None
+           ) -> tuple[Any, list[dict[str, Any]], dict[str, Any] | None]:
+    """``(model, history rows so far, imitation record)``: a new model (after the imitation
+    phase, if configured) or the ``checkpoint``'s, with the run's earlier history."""
+    from train.masked_ppo import MaskedPPO
+
+    config, out = options.config, Path(options.out)
+    if checkpoint is None:
+        model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
+                          tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
+        return model, [], _imitate(model, spec, config, options.seed, out)
+    model = MaskedPPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+    venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
+    history = [row for row in _read_history(out / "history.json")
+               if row["timesteps"] <= model.num_timesteps]
+    return model, history, _previous_imitation(model, config, options.seed, out)
+
+
+def _learn(options: TrainOptions, model: Any, venv: Any, stats: Any, fresh: bool) -> float:
+    """PPO up to ``options.timesteps`` with checkpoints, rollout statistics and the progress
+    bar; saves a checkpoint on Ctrl-C. Returns the wall-clock seconds of ``learn``."""
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from train.callbacks import ProgressBar
+
+    config, out = options.config, Path(options.out)
+    start_timesteps = model.num_timesteps
+    callbacks = CallbackList([
+        CheckpointCallback(max(config.checkpoint_freq // venv.num_envs, 1),
+                           str(out / "checkpoints"), name_prefix="ppo"),
+        stats,
+        ProgressBar(start_timesteps + _whole_rollouts(options.timesteps - start_timesteps,
+                                                      config.n_steps * venv.num_envs),
+                    disable=not options.progress),
+    ])
+    start = time.perf_counter()
     try:
-        if checkpoint is None:
-            model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
-                              tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
-            history: list[dict[str, Any]] = []
-            imitation = _imitate(model, spec, config, options.seed, out)
-        else:
-            model = MaskedPPO.load(checkpoint, env=venv, device="cpu",
-                                   tensorboard_log=str(out / "tb"))
-            venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
-            history = [row for row in _read_history(out / "history.json")
-                       if row["timesteps"] <= model.num_timesteps]
-            imitation = _previous_imitation(model, config, options.seed, out)
-        start_timesteps = model.num_timesteps
-        stats = RolloutStats(out / "history.json", history)
-        callbacks = CallbackList([
-            CheckpointCallback(max(config.checkpoint_freq // venv.num_envs, 1),
-                               str(out / "checkpoints"), name_prefix="ppo"),
-            stats,
-            ProgressBar(start_timesteps + _whole_rollouts(options.timesteps - start_timesteps,
-                                                          config.n_steps * venv.num_envs),
-                        disable=not options.progress),
-        ])
-        start = time.perf_counter()
-        try:
-            model.learn(max(options.timesteps - start_timesteps, 0), callback=callbacks,
-                        tb_log_name="ppo", reset_num_timesteps=checkpoint is None)
-        except KeyboardInterrupt:
-            model.save(out / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip")
-            raise
-        wall = time.perf_counter() - start
-        model.save(out / "model.zip")
-    finally:
-        venv.close()
-    plot_learning_curve(stats.history, out / "learning_curve.png", spec)
-    last = next((row for row in reversed(stats.history) if row["goal_rate"] is not None), {})
-    summary = {
+        model.learn(max(options.timesteps - start_timesteps, 0), callback=callbacks,
+                    tb_log_name="ppo", reset_num_timesteps=fresh)
+    except KeyboardInterrupt:
+        model.save(out / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip")
+        raise
+    return time.perf_counter() - start
+
+
+def _summary(options: TrainOptions, spec: RunSpec, model: Any, venv: Any,
+             history: list[dict[str, Any]], *, start_timesteps: int, checkpoint: Path | None,
+             wall: float, imitation: dict[str, Any] | None) -> dict[str, Any]:
+    """The ``training.json`` record of a finished session."""
+    import stable_baselines3
+    import torch
+
+    last = next((row for row in reversed(history) if row["goal_rate"] is not None), {})
+    return {
         "env": spec.to_dict(),
-        "config": config.to_dict(),
+        "config": options.config.to_dict(),
         "seed": options.seed,
         "timesteps": model.num_timesteps,
         "session_timesteps": model.num_timesteps - start_timesteps,
@@ -163,8 +199,6 @@ def train(options: TrainOptions) -> dict[str, Any]:
         "versions": {"stable_baselines3": stable_baselines3.__version__,
                      "torch": torch.__version__},
     }
-    (out / "training.json").write_text(dumps(summary, indent=2))
-    return summary
 
 
 def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: float) -> Any:
