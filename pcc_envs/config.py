@@ -1,19 +1,10 @@
-"""The validated environment configuration (one frozen dataclass) and its noise defaults.
+"""The validated environment configuration (one frozen dataclass).
 
 Every field is checked at construction; a bad value raises ``ValueError`` whose message starts
 with the field name. Units are SI: metres, seconds, radians; variances in m^2, rad^2, (m/s)^2.
 
-Noise defaults (per control period ``dt``):
-
-* unicycle measurement (pose ``x, y, theta``): the paper's ``diag(0.02 m^2, 0.02 m^2, 1.2 deg^2)``
-  with ``1.2 deg^2 = 1.2 (pi/180)^2 rad^2``.
-* quadrotor measurement (position ``p`` and quaternion ``q``, components added independently):
-  ``0.02 m^2`` per position axis, the 3D analogue of the unicycle; each of the four quaternion
-  components gets variance ``1.2 deg^2 / 4``, which is a rotation noise of ``1.2 deg^2`` per axis
-  (a small rotation ``delta`` changes the vector part of ``q`` by ``delta / 2``).
-* unicycle process noise ``diag(1e-4 m^2, 1e-4 m^2, 3e-4 rad^2)`` (1 cm and 1 deg per step).
-* quadrotor process noise ``1e-5 m^2`` per position axis, ``1e-5`` per quaternion component
-  (about 0.4 deg per step), ``1e-4 (m/s)^2`` per velocity axis.
+Noise defaults (per control period ``dt``) belong to the model: ``measurement_noise`` and
+``process_noise`` of its :class:`pcc_envs.kinematics.Kinematics`.
 
 ``measurement_noise_scale`` multiplies the measurement covariance (the paper's Table 2 uses 1, 4
 and 16). The initial belief covariance is the (scaled) measurement covariance on the measured
@@ -22,7 +13,6 @@ states and ``initial_velocity_variance`` on the velocity (quadrotor).
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -30,25 +20,13 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from pcc_envs.ekf import check_covariance
-from pcc_envs.models import MODEL_NAMES, quadrotor, unicycle
+from pcc_envs.models import MODEL_NAMES, kinematics, model_options
 
 SCENARIO_NAMES = ("swap", "crossing", "random")
 START_CLEARANCE = 0.2  # m, least gap between robot spheres at the starts and at the goals
 
-_DEG2 = (math.pi / 180) ** 2
-_DEFAULT_MEASUREMENT = {
-    "unicycle": (0.02, 0.02, 1.2 * _DEG2),
-    "quadrotor": (0.02, 0.02, 0.02) + (1.2 * _DEG2 / 4,) * 4,
-}
-_DEFAULT_PROCESS = {
-    "unicycle": (1e-4, 1e-4, 3e-4),
-    "quadrotor": (1e-5,) * 3 + (1e-5,) * 4 + (1e-4,) * 3,
-}
 _DEFAULT_AGENTS = {"swap": 2, "crossing": 1, "random": 4}
-_STATE_DIM = {"unicycle": 3, "quadrotor": 10}
-_MEASUREMENT_DIM = {"unicycle": 3, "quadrotor": 7}
 _RENDER_MODES = (None, "human", "rgb_array")
-_MODEL_BUILDERS = {"unicycle": unicycle, "quadrotor": quadrotor}
 
 NoiseSpec = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | None
 
@@ -69,10 +47,10 @@ class EnvConfig:
         model_options: extra keyword options of :func:`pcc_envs.models.make_model` (e.g.
             ``v_min``, ``v_max``, ``omega_max``; ``substeps``, ``thrust_max`` ...; not ``dt``).
         measurement_noise: measurement covariance, diagonal variances ``(nz,)`` or a full
-            ``(nz, nz)`` matrix; ``None`` = the model default above.
+            ``(nz, nz)`` matrix; ``None`` = the model's default.
         measurement_noise_scale: factor on the measurement covariance (> 0).
         process_noise: process-noise covariance per step, ``(nx,)`` variances or ``(nx, nx)``;
-            ``None`` = the model default above; zeros are allowed.
+            ``None`` = the model's default; zeros are allowed.
         initial_velocity_variance: initial belief variance of unmeasured velocity ((m/s)^2).
         obstacle_radius: radius of the static spheres (m).
         obstacle_variance: isotropic variance of each obstacle centre per axis (m^2); the true
@@ -155,10 +133,7 @@ class EnvConfig:
             raise ValueError("model_options: must be a mapping of make_model keyword options")
         if "dt" in self.model_options:
             raise ValueError("model_options: set dt through the dt field, not model_options")
-        valid = [
-            name for name in inspect.signature(_MODEL_BUILDERS[self.model]).parameters
-            if name != "dt"
-        ]
+        valid = list(model_options(self.model))
         unknown = sorted(set(self.model_options) - set(valid))
         if unknown:
             raise ValueError(
@@ -170,7 +145,7 @@ class EnvConfig:
 
     @property
     def state_dim(self) -> int:
-        return _STATE_DIM[self.model]
+        return kinematics(self.model).state_dim
 
     @property
     def obstacle_count(self) -> int:
@@ -189,15 +164,17 @@ class EnvConfig:
 
     def measurement_cov(self) -> np.ndarray:
         """The measurement covariance ``(nz, nz)`` including ``measurement_noise_scale``."""
+        geometry = kinematics(self.model)
         spec = self.measurement_noise
         if spec is None:
-            spec = _DEFAULT_MEASUREMENT[self.model]
-        cov = _covariance("measurement_noise", spec, _MEASUREMENT_DIM[self.model], definite=True)
+            spec = geometry.measurement_noise
+        cov = _covariance("measurement_noise", spec, geometry.measurement_dim, definite=True)
         return self.measurement_noise_scale * cov
 
     def process_cov(self) -> np.ndarray:
         """The process-noise covariance ``(nx, nx)`` per control period."""
-        spec = _DEFAULT_PROCESS[self.model] if self.process_noise is None else self.process_noise
+        spec = kinematics(self.model).process_noise if self.process_noise is None \
+            else self.process_noise
         return _covariance("process_noise", spec, self.state_dim, definite=False)
 
     def replace(self, **changes) -> EnvConfig:

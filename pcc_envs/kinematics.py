@@ -1,12 +1,12 @@
 """What differs between robot models beyond ``x_next = f(x, u)``, one class per model.
 
-A :class:`Kinematics` object (``RobotModel.kinematics``, or :func:`kinematics` by model name)
-answers every model-specific question the envs, the filter and the scripted controllers ask --
-body frames, world velocities, initial states, the state-to-(position, velocity) map of the
-constant-velocity predictions, normalisation of means, the observation's pose features and the
-MPC's goal reference, the scripted goal-seeking and level-out controllers -- so that no other
-module branches on the model's name (as VMAS puts
-model behaviour on its ``Dynamics`` classes).
+A :class:`Kinematics` object (``RobotModel.kinematics``, or :func:`kinematics` by model name,
+without building the CasADi model) answers every model-specific question the envs, the filter
+and the scripted controllers ask -- default sensor and process noise, body frames, world
+velocities, initial states, the state-to-(position, velocity) map of the constant-velocity
+predictions, normalisation of means, the observation's pose features and the MPC's goal
+reference, the scripted goal-seeking and level-out controllers -- so that no other module
+branches on the model's name (as VMAS puts model behaviour on its ``Dynamics`` classes).
 
 States: unicycle ``(x, y, theta)``; quadrotor ``(p (3), q (4) = (w, x, y, z), v (3))``. The body
 frame of a unicycle is the planar rotation by ``theta``, that of a quadrotor ``R(q)``; a world
@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 GRAVITY = 9.8066  # m/s^2, the value used by RPG-MPC and the paper
+_DEG2 = (np.pi / 180) ** 2  # rad^2 per deg^2
 
 # quadrotor PD loop (s^-2, s^-1, m, m/s^2, s^-1); see RigidBodyKinematics.goal_seeking_inputs
 _KP, _KD = 1.0, 1.8  # far from the goal
@@ -44,6 +45,11 @@ class Kinematics:
         turns_in_place: input 0 is a forward speed and input 1 a yaw rate, so that the robot
             can turn without moving (the safety filter's turn-away recovery).
         view_panels: panels of a trajectory picture (x-y; quadrotors add a side view).
+        measurement_noise: default variances ``(nz,)`` of the pose sensor, one per measured
+            state (``RobotModel.measurement_indices``); :class:`pcc_envs.config.EnvConfig`'s
+            default ``measurement_noise``.
+        process_noise: default process-noise variances ``(nx,)`` per control period
+            (``EnvConfig``'s default ``process_noise``).
     """
 
     position_dim: int
@@ -51,6 +57,13 @@ class Kinematics:
     pose_size: int
     turns_in_place: bool = False
     view_panels: int = 1
+    measurement_noise: tuple[float, ...]
+    process_noise: tuple[float, ...]
+
+    @property
+    def measurement_dim(self) -> int:
+        """``nz``, the number of measured state components."""
+        return len(self.measurement_noise)
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         """Rotation matrices body -> world ``(n, d, d)`` of states ``(n, nx)``."""
@@ -111,10 +124,16 @@ class Kinematics:
 
 
 class PlanarKinematics(Kinematics):
-    """The unicycle: pose ``(x, y, theta)``, forward speed from the last input."""
+    """The unicycle: pose ``(x, y, theta)``, forward speed from the last input.
+
+    Noise: the paper's measurement ``diag(0.02 m^2, 0.02 m^2, 1.2 deg^2)``; process
+    ``diag(1e-4 m^2, 1e-4 m^2, 3e-4 rad^2)`` (1 cm and 1 deg per step).
+    """
 
     position_dim, state_dim, pose_size = 2, 3, 4
     turns_in_place = True
+    measurement_noise = (0.02, 0.02, 1.2 * _DEG2)
+    process_noise = (1e-4, 1e-4, 3e-4)
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
@@ -159,10 +178,20 @@ class PlanarKinematics(Kinematics):
 
 
 class RigidBodyKinematics(Kinematics):
-    """The quadrotor: position, unit quaternion ``(w, x, y, z)`` and world velocity."""
+    """The quadrotor: position, unit quaternion ``(w, x, y, z)`` and world velocity.
+
+    Noise: measurement (position ``p`` and quaternion ``q``, components added independently)
+    ``0.02 m^2`` per position axis, the 3D analogue of the unicycle, and ``1.2 deg^2 / 4`` per
+    quaternion component, a rotation noise of ``1.2 deg^2`` per axis (a small rotation
+    ``delta`` changes the vector part of ``q`` by ``delta / 2``); process ``1e-5 m^2`` per
+    position axis, ``1e-5`` per quaternion component (about 0.4 deg per step),
+    ``1e-4 (m/s)^2`` per velocity axis.
+    """
 
     position_dim, state_dim, pose_size = 3, 10, 10
     view_panels = 2
+    measurement_noise = (0.02, 0.02, 0.02) + (1.2 * _DEG2 / 4,) * 4
+    process_noise = (1e-5,) * 3 + (1e-5,) * 4 + (1e-4,) * 3
 
     def body_rotations(self, states: np.ndarray) -> np.ndarray:
         w, x, y, z = states[:, 3], states[:, 4], states[:, 5], states[:, 6]
@@ -241,14 +270,8 @@ class RigidBodyKinematics(Kinematics):
         return x_ref, x_weight
 
 
-KINEMATICS: dict[str, Kinematics] = {
-    "unicycle": PlanarKinematics(),
-    "quadrotor": RigidBodyKinematics(),
-}
-
-
 def kinematics(model: str) -> Kinematics:
-    """The :class:`Kinematics` of a model name (``"unicycle"`` or ``"quadrotor"``)."""
-    if model not in KINEMATICS:
-        raise ValueError(f"unknown model {model!r}; valid: {', '.join(KINEMATICS)}")
-    return KINEMATICS[model]
+    """The :class:`Kinematics` of a model name (:func:`pcc_envs.models.kinematics`)."""
+    from pcc_envs import models
+
+    return models.kinematics(model)

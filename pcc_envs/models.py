@@ -51,15 +51,15 @@ the simulator does not enforce them. The unicycle has none. The quadrotor's (opt
 
 from __future__ import annotations
 
+import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from pcc_envs.kinematics import GRAVITY, Kinematics, PlanarKinematics, RigidBodyKinematics
-
-MODEL_NAMES = ("unicycle", "quadrotor")
 
 
 class _EvaluatorCache(dict):
@@ -311,7 +311,7 @@ def unicycle(
         measurement_indices=(0, 1, 2),
         angle_indices=(2,),
         fallback_input=np.zeros(2),
-        kinematics=PlanarKinematics(),
+        kinematics=kinematics("unicycle"),
         default_horizon=10,
         stop_action="brake",
     )
@@ -403,7 +403,7 @@ def quadrotor(
         measurement_indices=(0, 1, 2, 3, 4, 5, 6),
         angle_indices=(),
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
-        kinematics=RigidBodyKinematics(),
+        kinematics=kinematics("quadrotor"),
         default_horizon=20,
         stop_action="level_out",
         state_limits=limits,
@@ -465,9 +465,32 @@ def _quadrotor_limits(
     return StateLimits(tuple(names), function, np.array(lower), np.array(upper), values, attitude)
 
 
+#: Every model by name: its factory and its :class:`Kinematics` (which :func:`kinematics`
+#: returns without building the CasADi functions).
+_MODELS: dict[str, tuple[Callable[..., RobotModel], Kinematics]] = {
+    "unicycle": (unicycle, PlanarKinematics()),
+    "quadrotor": (quadrotor, RigidBodyKinematics()),
+}
+MODEL_NAMES: tuple[str, ...] = tuple(_MODELS)
+
+
+def _entry(name: str) -> tuple[Callable[..., RobotModel], Kinematics]:
+    if name not in _MODELS:
+        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    return _MODELS[name]
+
+
 def make_model(name: str, **options) -> RobotModel:
     """Build a model by name (``"unicycle"`` or ``"quadrotor"``) with keyword options."""
-    builders = {"unicycle": unicycle, "quadrotor": quadrotor}
-    if name not in builders:
-        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
-    return builders[name](**options)
+    return _entry(name)[0](**options)
+
+
+def kinematics(name: str) -> Kinematics:
+    """The :class:`Kinematics` of a model name (the one its ``RobotModel`` carries)."""
+    return _entry(name)[1]
+
+
+def model_options(name: str) -> tuple[str, ...]:
+    """The keyword options of :func:`make_model` for model ``name`` other than ``dt``."""
+    return tuple(option for option in inspect.signature(_entry(name)[0]).parameters
+                 if option != "dt")
