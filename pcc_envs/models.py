@@ -69,34 +69,63 @@ class _EvaluatorCache(dict):
         return (_EvaluatorCache, ())
 
 
+class BufferedFunction:
+    """Call a CasADi function through its zero-copy buffers (no ``DM`` conversions).
+
+    The inputs are copied into, and the outputs read from, numpy arrays that CasADi reads and
+    writes in place: by default the dense nonzeros ``(nnz,)`` of each input and output;
+    ``input_shapes`` / ``output_shapes`` give other C-order shapes of the same memory. Not
+    re-entrant: one call at a time.
+    """
+
+    def __init__(self, function: ca.Function,
+                 input_shapes: list[tuple[int, ...]] | None = None,
+                 output_shapes: list[tuple[int, ...]] | None = None):
+        self._buffer, self._evaluate = function.buffer()
+        self._inputs = [np.zeros(shape) for shape in input_shapes
+                        or [(function.nnz_in(i),) for i in range(function.n_in())]]
+        self._outputs = [np.zeros(shape) for shape in output_shapes
+                         or [(function.nnz_out(i),) for i in range(function.n_out())]]
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def evaluate(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs of one call: the buffer arrays themselves (the next call overwrites
+        them)."""
+        for array, value in zip(self._inputs, args, strict=True):
+            array[...] = value
+        self._evaluate()
+        return self._outputs
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs of one call, copied."""
+        return [out.copy() for out in self.evaluate(*args)]
+
+    def stats(self) -> dict:
+        """Statistics of the last call (e.g. those of a QP solver the function wraps)."""
+        return self._buffer.stats()
+
+
 class _BatchEvaluator:
-    """Evaluate ``function`` mapped over ``n`` points through CasADi's zero-copy buffers.
+    """Evaluate ``function`` mapped over ``n`` points through a :class:`BufferedFunction`.
 
     CasADi stores matrices column-major, so the mapped input ``(k, n)`` is exactly the numpy
     array ``(n, k)`` and the mapped output ``(r, n c)`` is ``(n, c, r)``; no ``DM`` conversion.
     """
 
     def __init__(self, function: ca.Function, n: int):
-        mapped = function.map(n)
-        self._buffer, self._evaluate = mapped.buffer()
-        self._inputs = [np.zeros((n, function.numel_in(i))) for i in range(function.n_in())]
-        self._outputs = [
-            np.zeros((n, function.size2_out(i), function.size1_out(i)))
-            for i in range(function.n_out())
-        ]
-        for i, array in enumerate(self._inputs):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self._outputs):
-            self._buffer.set_res(i, memoryview(array))
+        self._call = BufferedFunction(
+            function.map(n),
+            [(n, function.numel_in(i)) for i in range(function.n_in())],
+            [(n, function.size2_out(i), function.size1_out(i)) for i in range(function.n_out())])
         self._squeeze = [function.size2_out(i) == 1 for i in range(function.n_out())]
 
     def __call__(self, *args: np.ndarray) -> tuple[np.ndarray, ...]:
-        for array, value in zip(self._inputs, args, strict=True):
-            array[...] = value
-        self._evaluate()
         return tuple(
             out[:, 0, :].copy() if squeeze else out.transpose(0, 2, 1).copy()
-            for out, squeeze in zip(self._outputs, self._squeeze, strict=True)
+            for out, squeeze in zip(self._call.evaluate(*args), self._squeeze, strict=True)
         )
 
 
