@@ -46,29 +46,36 @@ def as_float_array(name: str, value: Any) -> np.ndarray:
     return array
 
 
-def symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigen-decomposition of symmetric ``(..., d, d)`` matrices, eigenvalues ascending.
-
-    Closed form for ``d = 2`` (about 20x faster than LAPACK on small batches), LAPACK for 3.
-    Returns ``(eigenvalues (..., d), eigenvectors (..., d, d))`` with eigenvectors as columns.
-    """
-    if matrix.shape[-1] != 2:
-        return np.linalg.eigh(matrix)
-    a, b, c = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1]
+def eigh2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Closed-form eigen-decomposition of the symmetric 2x2 matrices ``[[a, b], [b, c]]``
+    (component arrays of any one shape): eigenvalues ``small <= big`` and ``(cos, sin)`` of the
+    angle of the big one's eigenvector. The small eigenvalue comes from the determinant, so it
+    stays accurate near singular matrices."""
     half_gap = np.hypot(0.5 * (a - c), b)
     big = 0.5 * (a + c) + half_gap
     with np.errstate(divide="ignore", invalid="ignore"):
         small = np.where(big > 0, (a * c - b * b) / big, 0.5 * (a + c) - half_gap)
-    angle = 0.5 * np.arctan2(2.0 * b, a - c)  # direction of the larger eigenvalue
-    cos, sin = np.cos(angle), np.sin(angle)
+    angle = 0.5 * np.arctan2(2.0 * b, a - c)
+    return small, big, np.cos(angle), np.sin(angle)
+
+
+def symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigen-decomposition of symmetric ``(..., d, d)`` matrices, eigenvalues ascending.
+
+    Closed form (:func:`eigh2`) for ``d = 2``, LAPACK for 3. Returns
+    ``(eigenvalues (..., d), eigenvectors (..., d, d))`` with eigenvectors as columns.
+    """
+    if matrix.shape[-1] != 2:
+        return np.linalg.eigh(matrix)
+    small, big, cos, sin = eigh2(matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1])
     vectors = np.stack([np.stack([-sin, cos], -1), np.stack([cos, sin], -1)], -1)
     return np.stack([small, big], -1), vectors
 
 
 def symmetric_eigvalsh(matrix: np.ndarray) -> np.ndarray:
-    """Ascending eigenvalues of symmetric ``(..., d, d)`` matrices: closed form for ``d = 2``
-    (mean -+ half gap, ~10x faster than LAPACK on small batches), LAPACK otherwise (the
-    closed-form cubic loses ~sqrt(machine eps) at repeated eigenvalues)."""
+    """Ascending eigenvalues of symmetric ``(..., d, d)`` matrices (the covariance check's):
+    closed form for ``d = 2`` (mean -+ half gap), LAPACK otherwise (a closed-form cubic loses
+    about sqrt(machine eps) at repeated eigenvalues)."""
     if matrix.shape[-1] != 2:
         return np.linalg.eigvalsh(matrix)
     a, b, c = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1]
