@@ -4,7 +4,7 @@ Every model is a :class:`RobotModel`: a discrete-time map ``x_next = f(x, u)`` o
 period ``dt`` (seconds), built from CasADi ``SX`` symbols, so the same definition gives
 
 * numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many: one mapped
-  CasADi call through its zero-copy buffer interface, a few microseconds),
+  CasADi call through its zero-copy buffer interface, :class:`BufferedFunction`),
 * exact Jacobians ``A = df/dx``, ``B = df/du`` (``model.jacobians_batch``; the EKF uses
   ``model.step_with_jacobian_batch`` for ``f`` and ``A`` in one call),
 * symbolic expressions for the MPC (call ``model.f`` on ``MX``/``SX`` arguments).
@@ -45,8 +45,8 @@ the simulator does not enforce them. The unicycle has none. The quadrotor's (opt
   (m/s; convex and smooth at rest). The QP sees its linearisation at the warm start, the
   half-space ``|v| <= speed_max`` along the warm start's velocity direction: exact when that
   direction holds, vacuous at rest, so a plan may exceed it by second-order terms until the
-  next solve. The nominal controllers cruise at about 2 m/s; 4 m/s bounds run-aways without
-  being active in ordinary encounters (at 3 m/s it was, and cost 10 % more QP iterations).
+  next solve. The nominal controllers cruise at about 2 m/s; 4 m/s bounds run-aways while
+  staying clear of ordinary encounters.
 """
 
 from __future__ import annotations
