@@ -4,7 +4,7 @@ Every model is a :class:`RobotModel`: a discrete-time map ``x_next = f(x, u)`` o
 period ``dt`` (seconds), built from CasADi ``SX`` symbols, so the same definition gives
 
 * numpy evaluation (``model.step`` for one robot, ``model.step_batch`` for many: one mapped
-  CasADi call through its zero-copy buffer interface, a few microseconds),
+  CasADi call through its zero-copy buffer interface, :class:`BufferedFunction`),
 * exact Jacobians ``A = df/dx``, ``B = df/du`` (``model.jacobians_batch``; the EKF uses
   ``model.step_with_jacobian_batch`` for ``f`` and ``A`` in one call),
 * symbolic expressions for the MPC (call ``model.f`` on ``MX``/``SX`` arguments).
@@ -45,21 +45,21 @@ the simulator does not enforce them. The unicycle has none. The quadrotor's (opt
   (m/s; convex and smooth at rest). The QP sees its linearisation at the warm start, the
   half-space ``|v| <= speed_max`` along the warm start's velocity direction: exact when that
   direction holds, vacuous at rest, so a plan may exceed it by second-order terms until the
-  next solve. The nominal controllers cruise at about 2 m/s; 4 m/s bounds run-aways without
-  being active in ordinary encounters (at 3 m/s it was, and cost 10 % more QP iterations).
+  next solve. The nominal controllers cruise at about 2 m/s; 4 m/s bounds run-aways while
+  staying clear of ordinary encounters.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from pcc_envs.kinematics import GRAVITY, Kinematics, PlanarKinematics, RigidBodyKinematics
-
-MODEL_NAMES = ("unicycle", "quadrotor")
 
 
 class _EvaluatorCache(dict):
@@ -69,34 +69,63 @@ class _EvaluatorCache(dict):
         return (_EvaluatorCache, ())
 
 
+class BufferedFunction:
+    """Call a CasADi function through its zero-copy buffers (no ``DM`` conversions).
+
+    The inputs are copied into, and the outputs read from, numpy arrays that CasADi reads and
+    writes in place: by default the dense nonzeros ``(nnz,)`` of each input and output;
+    ``input_shapes`` / ``output_shapes`` give other C-order shapes of the same memory. Not
+    re-entrant: one call at a time.
+    """
+
+    def __init__(self, function: ca.Function,
+                 input_shapes: list[tuple[int, ...]] | None = None,
+                 output_shapes: list[tuple[int, ...]] | None = None):
+        self._buffer, self._evaluate = function.buffer()
+        self._inputs = [np.zeros(shape) for shape in input_shapes
+                        or [(function.nnz_in(i),) for i in range(function.n_in())]]
+        self._outputs = [np.zeros(shape) for shape in output_shapes
+                         or [(function.nnz_out(i),) for i in range(function.n_out())]]
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def evaluate(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs of one call: the buffer arrays themselves (the next call overwrites
+        them)."""
+        for array, value in zip(self._inputs, args, strict=True):
+            array[...] = value
+        self._evaluate()
+        return self._outputs
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs of one call, copied."""
+        return [out.copy() for out in self.evaluate(*args)]
+
+    def stats(self) -> dict:
+        """Statistics of the last call (e.g. those of a QP solver the function wraps)."""
+        return self._buffer.stats()
+
+
 class _BatchEvaluator:
-    """Evaluate ``function`` mapped over ``n`` points through CasADi's zero-copy buffers.
+    """Evaluate ``function`` mapped over ``n`` points through a :class:`BufferedFunction`.
 
     CasADi stores matrices column-major, so the mapped input ``(k, n)`` is exactly the numpy
     array ``(n, k)`` and the mapped output ``(r, n c)`` is ``(n, c, r)``; no ``DM`` conversion.
     """
 
     def __init__(self, function: ca.Function, n: int):
-        mapped = function.map(n)
-        self._buffer, self._evaluate = mapped.buffer()
-        self._inputs = [np.zeros((n, function.numel_in(i))) for i in range(function.n_in())]
-        self._outputs = [
-            np.zeros((n, function.size2_out(i), function.size1_out(i)))
-            for i in range(function.n_out())
-        ]
-        for i, array in enumerate(self._inputs):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self._outputs):
-            self._buffer.set_res(i, memoryview(array))
+        self._call = BufferedFunction(
+            function.map(n),
+            [(n, function.numel_in(i)) for i in range(function.n_in())],
+            [(n, function.size2_out(i), function.size1_out(i)) for i in range(function.n_out())])
         self._squeeze = [function.size2_out(i) == 1 for i in range(function.n_out())]
 
     def __call__(self, *args: np.ndarray) -> tuple[np.ndarray, ...]:
-        for array, value in zip(self._inputs, args, strict=True):
-            array[...] = value
-        self._evaluate()
         return tuple(
             out[:, 0, :].copy() if squeeze else out.transpose(0, 2, 1).copy()
-            for out, squeeze in zip(self._outputs, self._squeeze, strict=True)
+            for out, squeeze in zip(self._call.evaluate(*args), self._squeeze, strict=True)
         )
 
 
@@ -311,7 +340,7 @@ def unicycle(
         measurement_indices=(0, 1, 2),
         angle_indices=(2,),
         fallback_input=np.zeros(2),
-        kinematics=PlanarKinematics(),
+        kinematics=kinematics("unicycle"),
         default_horizon=10,
         stop_action="brake",
     )
@@ -403,7 +432,7 @@ def quadrotor(
         measurement_indices=(0, 1, 2, 3, 4, 5, 6),
         angle_indices=(),
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
-        kinematics=RigidBodyKinematics(),
+        kinematics=kinematics("quadrotor"),
         default_horizon=20,
         stop_action="level_out",
         state_limits=limits,
@@ -465,9 +494,32 @@ def _quadrotor_limits(
     return StateLimits(tuple(names), function, np.array(lower), np.array(upper), values, attitude)
 
 
+#: Every model by name: its factory and its :class:`Kinematics` (which :func:`kinematics`
+#: returns without building the CasADi functions).
+_MODELS: dict[str, tuple[Callable[..., RobotModel], Kinematics]] = {
+    "unicycle": (unicycle, PlanarKinematics()),
+    "quadrotor": (quadrotor, RigidBodyKinematics()),
+}
+MODEL_NAMES: tuple[str, ...] = tuple(_MODELS)
+
+
+def _entry(name: str) -> tuple[Callable[..., RobotModel], Kinematics]:
+    if name not in _MODELS:
+        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    return _MODELS[name]
+
+
 def make_model(name: str, **options) -> RobotModel:
     """Build a model by name (``"unicycle"`` or ``"quadrotor"``) with keyword options."""
-    builders = {"unicycle": unicycle, "quadrotor": quadrotor}
-    if name not in builders:
-        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
-    return builders[name](**options)
+    return _entry(name)[0](**options)
+
+
+def kinematics(name: str) -> Kinematics:
+    """The :class:`Kinematics` of a model name (the one its ``RobotModel`` carries)."""
+    return _entry(name)[1]
+
+
+def model_options(name: str) -> tuple[str, ...]:
+    """The keyword options of :func:`make_model` for model ``name`` other than ``dt``."""
+    return tuple(option for option in inspect.signature(_entry(name)[0]).parameters
+                 if option != "dt")
