@@ -25,11 +25,12 @@ from experiments.tables import cell, markdown_table, percent
 
 EPSILONS = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
 METHODS = ("thomas2021", "pcc_bound")
-SMALL_MARGIN = 0.03
-"""m: the filter margin of the sweep and of the report's margin ablation, small enough that the
-chance constraint, not the margin, sets how close robots come."""
-SWEEP = SWAP.replace(margin=SMALL_MARGIN)
-"""The default sweep spec: 4-unicycle swaps with the small margin above."""
+PAPER_READING = {"risk_allocation": "step", "margin": 0.0}
+"""The filter options of the paper's reading: eps bounds one neighbour at one planned step, and
+no margin, so that the chance constraint alone sets how close robots come."""
+SWEEP = SWAP.replace(**PAPER_READING)
+"""The default sweep spec: 4-unicycle swaps under the paper's reading (:data:`PAPER_READING`),
+which is what its per-step measure (peak per-step collision probability against eps) tests."""
 
 
 def run_epsilon_sweep(base: RunSpec, runs: int, seed: int = 0,

@@ -1,7 +1,7 @@
 """``pcc report``: rerun every experiment with fixed seeds and write ``results.md``.
 
 :func:`build_report` runs the swaps the paper shows (unicycles 2 and 4, quadrotors 4 and 6, with
-``pcc_bound`` at eps = 0.1) plus the 4-unicycle swap unfiltered and with a small 0.03 m margin,
+the filter's defaults) plus the 4-unicycle swap unfiltered and under the paper's per-step reading,
 the swaps beyond the paper (unicycles 8 and 16, quadrotors 10), Table 2, the epsilon sweep and
 the constraint-boundary table (:mod:`experiments.boundary`), and writes
 ``OUT/results.json`` (every number), ``OUT/figures/*.png`` and ``OUT/results.md``.
@@ -27,11 +27,11 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from agents.run import RunSpec, dumps
-from experiments import RISK_SAMPLES, paper
+from experiments import RISK_SAMPLES, calibration, paper
 from experiments.boundary import boundary_rows
 from experiments.epsilon_sweep import (
     EPSILONS,
-    SMALL_MARGIN,
+    PAPER_READING,
     SWEEP,
     plot_sweep,
     run_epsilon_sweep,
@@ -47,7 +47,10 @@ SWAPS = (("unicycle", 2), ("unicycle", 4), ("quadrotor", 4), ("quadrotor", 6))
 SCALE = (("unicycle", 8), ("unicycle", 16), ("quadrotor", 10))
 _DETOUR = 3.0  # a path longer than this many straight-line distances is reported
 BASELINE = ("unicycle", 4)
-"""The swap also run unfiltered (the nominal alone) and with a small 0.03 m filter margin."""
+"""The swap also run unfiltered (the nominal alone) and under the paper's per-step reading
+(``experiments.epsilon_sweep.PAPER_READING``)."""
+CALIBRATION = "calibration"
+"""Directory (under the report's) whose ``NAME/calibration.json`` results the report renders."""
 TEMPLATE = "templates/results.md"
 """The report's prose, with ``${name}`` fields for the numbers and tables (``string.Template``)."""
 
@@ -105,7 +108,7 @@ def build_report(out: str | Path, plan: ReportPlan = ReportPlan(),
     swaps += [("baseline", with_mode(replace(plan.swap, model=model, n_agents=n), "nominal"),
                plan.runs),
               ("ablation", replace(plan.swap, model=model, n_agents=n).replace(
-                  margin=SMALL_MARGIN), plan.runs)]
+                  **PAPER_READING), plan.runs)]
     swaps += [("scale", replace(plan.swap, model=m, n_agents=k), plan.scale_runs)
               for m, k in plan.scale]
     bar = tqdm(total=len(swaps) + 2, desc="report", unit="experiment", disable=not progress,
@@ -116,7 +119,7 @@ def build_report(out: str | Path, plan: ReportPlan = ReportPlan(),
     for group, spec, runs in swaps:
         result = run_swap(spec, runs, plan.seed, progress, executor)
         result.summary["group"] = group
-        kind = "filter_margin" if group == "ablation" else spec.mode
+        kind = "filter_per_step" if group == "ablation" else spec.mode
         result.summary["figure"] = f"figures/swap_{spec.model}_{spec.n_agents}_{kind}.png"
         plot_swap(result, out / result.summary["figure"])
         results["swaps"].append(result.summary)
@@ -142,13 +145,16 @@ def render_report(out: str | Path) -> Path:
                  figures / "scaling.png")
     plot_table2(results["table2"], figures / "table2.png")
     plot_sweep(results["epsilon_sweep"], figures / "epsilon_sweep.png")
+    calibrations = {path.parent.name: json.loads(path.read_text())
+                    for path in sorted(out.glob(f"{CALIBRATION}/*/calibration.json"))}
     path = out / "results.md"
-    path.write_text(markdown(results))
+    path.write_text(markdown(results, calibrations))
     return path
 
 
-def markdown(results: dict[str, Any]) -> str:
-    """The report text: :data:`TEMPLATE` filled in; every number is read from ``results``."""
+def markdown(results: dict[str, Any], calibrations: dict[str, dict[str, Any]] | None = None) -> str:
+    """The report text: :data:`TEMPLATE` filled in; every number is read from ``results`` and
+    from ``calibrations`` (``pcc calibrate`` results by name, :func:`calibration_text`)."""
     plan, m = results["plan"], results["machine"]
     swaps = [s for s in results["swaps"] if s["group"] in ("paper", "baseline", "ablation")]
     scale = [s for s in results["swaps"] if s["group"] == "scale"]
@@ -171,7 +177,22 @@ def markdown(results: dict[str, Any]) -> str:
         sweep_model=sweep["spec"]["model"], sweep_agents=sweep["spec"]["n_agents"],
         sweep_driver=_driver(sweep["spec"], swept=True), sweep_runs=sweep["runs"],
         sweep_paper=sweep["paper"], sweep_table=sweep_table(sweep), targets=_targets(results),
+        calibration=calibration_text(calibrations or {}),
     )
+
+
+def calibration_text(calibrations: dict[str, dict[str, Any]]) -> str:
+    """One section per ``pcc calibrate`` result (``OUT/calibration/NAME/calibration.json``, with
+    its ``reliability.png``): the command that reproduces it and its rows."""
+    if not calibrations:
+        return (f"No calibration results in `{CALIBRATION}/` (write them with `pcc calibrate ... "
+                f"--out {CALIBRATION}/NAME` in the report's directory).")
+    parts = []
+    for name, result in calibrations.items():
+        parts.append(f"### {name}\n\n`{calibration.command_of(result)}`\n\n"
+                     f"{calibration.markdown_table(result)}\n\n"
+                     f"![{name}]({CALIBRATION}/{name}/reliability.png)")
+    return "\n\n".join(parts)
 
 
 def _options(plan: dict[str, Any]) -> str:
@@ -194,8 +215,13 @@ def _driver(spec: dict[str, Any], swept: bool = False) -> str:
         f"margin {spec['margin']:g} m")
     horizon = "default horizon" if spec["horizon"] is None else f"horizon {spec['horizon']}"
     what = f"{margin}, {horizon}"
+    reading = {"step": "per step and neighbour", "horizon": "per plan and neighbour",
+               "episode": "per robot and episode"}.get(spec.get("risk_allocation"))
+    if swept and reading:
+        what = f"eps {reading}, {what}"
     if not swept:
-        what = f"`{spec['method']}`, eps {spec['epsilon']:g}, {what}"
+        what = f"`{spec['method']}`, eps {spec['epsilon']:g}" + (
+            f" {reading}" if reading else "") + f", {what}"
     if spec["mode"] == "mpc-only":
         return f"the paper's goal-tracking MPC ({what})"
     return f"{nominal} through the safety filter ({what})"

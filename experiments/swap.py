@@ -47,8 +47,11 @@ def swap_table(summaries: list[dict[str, Any]]) -> str:
     for s in summaries:
         spec, published = s["spec"], s.get("paper") or {}
         margin = "filter's" if spec["margin"] is None else f"{spec['margin']:g} m"
+        per = {"step": "step", "horizon": "plan", "episode": "episode"}.get(
+            spec.get("risk_allocation"), "step")
         what = "no filter" if spec["mode"] == "nominal" else (
-            f"{spec['mode']}, {spec['method']}, eps {spec['epsilon']:g}, margin {margin}")
+            f"{spec['mode']}, {spec['method']}, eps {spec['epsilon']:g} per {per}, "
+            f"margin {margin}")
         rows.append([
             f"{spec['model']} x{spec['n_agents']}",
             what,

@@ -115,7 +115,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path, capsys):
     assert {s["group"] for s in results["swaps"]} == {"paper", "baseline", "ablation", "scale"}
     for figure in ("scaling", "table2", "epsilon_sweep", "swap_unicycle_2_filter",
                    "swap_quadrotor_2_filter", "swap_unicycle_4_nominal",
-                   "swap_unicycle_4_filter_margin", "swap_unicycle_3_filter"):
+                   "swap_unicycle_4_filter_per_step", "swap_unicycle_3_filter"):
         assert (tmp_path / "figures" / f"{figure}.png").exists(), figure
         assert f"figures/{figure}.png" in text
     assert "## Targets and whether they were met" in text and "nan" not in text
