@@ -19,7 +19,7 @@ from experiments import RISK_SAMPLES, paper
 from experiments.parallel import Executor
 from experiments.runner import ExperimentResult, run
 from experiments.tables import cell, markdown_table, percent, versus
-from pcc_envs.kinematics import kinematics
+from pcc_envs.models import kinematics
 from pcc_envs.rendering import draw_episode
 from safety_filter.config import FilterConfig
 

@@ -268,10 +268,3 @@ class RigidBodyKinematics(Kinematics):
         x_weight[3:7] = 0.5 * weight
         x_weight[7:10] = 0.2 * weight
         return x_ref, x_weight
-
-
-def kinematics(model: str) -> Kinematics:
-    """The :class:`Kinematics` of a model name (:func:`pcc_envs.models.kinematics`)."""
-    from pcc_envs import models
-
-    return models.kinematics(model)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pcc_envs.kinematics import kinematics
+from pcc_envs.models import kinematics
 
 SLOT_EXTRA = 4  # position std, combined radius, is_robot, mask
 

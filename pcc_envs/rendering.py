@@ -21,8 +21,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Ellipse
 
 from pcc_envs.history import EpisodeHistory
+from pcc_envs.models import kinematics
 
-_PANELS = {"unicycle": (("x", "y"),), "quadrotor": (("x", "y"), ("x", "z"))}
+_VIEWS = (("x", "y"), ("x", "z"))  # top view, then side view (Kinematics.view_panels of them)
 _AXIS = {"x": 0, "y": 1, "z": 2}
 _PANEL_INCHES = 5.0
 _DPI = 80
@@ -58,7 +59,7 @@ def draw_episode(
 ) -> None:
     """Draw ``history`` on ``figure`` (cleared first), one panel per view."""
     figure.clear()
-    panels = _PANELS[history.model]
+    panels = _panels(history.model)
     axes = figure.subplots(1, len(panels), squeeze=False)[0]
     colours = [f"C{i % 10}" for i in range(len(history.names))]
     if title is None:
@@ -107,7 +108,11 @@ class Renderer:
 
 
 def _figsize(model: str) -> tuple[float, float]:
-    return _PANEL_INCHES * len(_PANELS[model]), _PANEL_INCHES + 0.4
+    return _PANEL_INCHES * len(_panels(model)), _PANEL_INCHES + 0.4
+
+
+def _panels(model: str) -> tuple[tuple[str, str], ...]:
+    return _VIEWS[: kinematics(model).view_panels]
 
 
 def _figure(model: str, dpi: int = _DPI) -> Figure:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pcc_envs.config import START_CLEARANCE, EnvConfig
-from pcc_envs.kinematics import kinematics
+from pcc_envs.models import kinematics
 
 _LAYERS = (1.0, 2.0)  # m, quadrotor swap altitudes
 _MAX_TRIES = 2000
