@@ -1,0 +1,101 @@
+"""The filter decides what it decided at commit 36c0bda on seeded closed-loop episodes.
+
+The test replays them and compares with the stored numbers (to 1e-6), so that a change meant
+to make the filter faster cannot change what it decides. The stored file was written by
+``python tests/test_filter_reference.py`` at commit 36c0bda (before the performance
+work of issue 14); rerun it only for a change that is *meant* to change decisions.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data" / "filter_reference.npz"
+
+# name: (model, robots, scenario, steps, filter options, goal-seeking keep_right)
+EPISODES = {
+    "unicycle4_random_episode": ("unicycle", 4, "random", 40,
+                                 {"epsilon": 0.05, "risk_allocation": "episode", "margin": 0.0},
+                                 0.8),
+    "unicycle4_swap_default": ("unicycle", 4, "swap", 40, {}, 0.8),
+    "quadrotor3_swap_default": ("quadrotor", 3, "swap", 25, {}, 0.5),
+    "unicycle4_swap_horizon": ("unicycle", 4, "swap", 30, {"risk_allocation": "horizon"}, 0.8),
+}
+SEED = 3
+SCALARS = ("max_slack", "applied_slack", "correction_norm", "step_risk", "step_budget",
+           "episode_risk", "risk_remaining", "risk_excess")
+FLAGS = ("fallback", "turned_away", "overspent")
+
+
+def run(name: str) -> dict[str, np.ndarray]:
+    """The filter's outputs of every agent-step of episode ``name``, stacked over steps
+    (agents in the env's order): actions, plans, SolveInfo numbers and flags."""
+    import pcc_envs
+    from agents.goal_seeking import GoalSeeking
+    from safety_filter.config import FilterConfig
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    model, robots, scenario, steps, options, keep_right = EPISODES[name]
+    env = SafetyFilterWrapper(
+        pcc_envs.parallel_env(model=model, n_agents=robots, scenario=scenario, max_steps=steps),
+        FilterConfig(**options),
+    )
+    policy = GoalSeeking(keep_right=keep_right)
+    observations, _ = env.reset(seed=SEED)
+    policy.reset(SEED)
+    agents = list(env.agents)
+    out: dict[str, list] = {"actions": [], "plan_states": [], "plan_inputs": [], "plan_covs": [],
+                            "n_active": [], "fallback_action": []}
+    for key in SCALARS + FLAGS:
+        out[key] = []
+    while env.agents:
+        actions = policy.act(observations, env)
+        observations, _, _, _, infos = env.step(actions)
+        live = [a for a in agents if a in infos and "filter" in infos[a]]
+        if len(live) != len(agents):
+            break
+        filt = [infos[a]["filter"] for a in agents]
+        out["actions"].append([actions[a] for a in agents])
+        for key in ("plan_states", "plan_inputs"):
+            out[key].append([f[key] for f in filt])
+        out["plan_covs"].append([f["plan_covs"][[1, -1]] for f in filt])  # first and last step
+        for key in SCALARS + FLAGS:
+            out[key].append([float(f[key]) for f in filt])
+        out["n_active"].append([len(f["active_constraints"]) for f in filt])
+        out["fallback_action"].append([str(f["fallback_action"]) for f in filt])
+    return {key: np.array(value) for key, value in out.items()}
+
+
+TOLERANCE = 1e-6
+
+
+@pytest.mark.parametrize("name", list(EPISODES))
+def test_filter_reproduces_the_reference_episode(name):
+    reference = np.load(DATA)
+    result = run(name)
+    for key, value in result.items():
+        expected = reference[f"{name}/{key}"]
+        assert value.shape == expected.shape, key
+        if value.dtype.kind in "US":
+            np.testing.assert_array_equal(value, expected, err_msg=key)
+        else:
+            np.testing.assert_allclose(value, expected, rtol=0, atol=TOLERANCE, err_msg=key)
+
+
+def main() -> int:
+    arrays = {}
+    for name in EPISODES:
+        for key, value in run(name).items():
+            arrays[f"{name}/{key}"] = value
+        print(name, arrays[f"{name}/actions"].shape, file=sys.stderr)
+    DATA.parent.mkdir(exist_ok=True)
+    np.savez_compressed(DATA, **arrays)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
