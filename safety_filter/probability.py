@@ -26,7 +26,7 @@ import math
 import numbers
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -94,6 +94,12 @@ class Pairs:
     def to_world(self, vectors: np.ndarray) -> np.ndarray:
         """Vectors ``(B, ..., d)`` in the eigenbasis expressed in world coordinates."""
         return np.einsum("bij,b...j->b...i", self.eigvec, vectors)
+
+    def take(self, index: np.ndarray) -> Pairs:
+        """The pairs ``index`` (a flat batch, ``batch_shape`` ``(len(index),)``)."""
+        values = {f.name: getattr(self, f.name)[index] for f in fields(self)
+                  if f.name != "batch_shape"}
+        return Pairs(**values, batch_shape=(len(index),))
 
 
 def make_pairs(

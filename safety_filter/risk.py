@@ -40,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import special
 
-from safety_filter.probability import collision_probability
+from safety_filter import probability
 
 EXACT_TOLERANCE = 1e-6
 """Absolute error of ``collision_probability(method="exact")``; added to its value so that the
@@ -188,23 +188,29 @@ def step_risk(
     ``robot_mean (d,)``, ``robot_cov (d, d)``; ``means (M, d)``, ``covs (M, d, d)``,
     ``radii (M,)``. The least of ``exact + EXACT_TOLERANCE``, ``pcc_bound`` (what the filter's
     rows bound) and :func:`halfspace_tail`: all are valid upper bounds of the probability
-    under the beliefs; the first two (the expensive ones) are computed only where the
-    half-space bound is not negligible.
+    under the beliefs. The expensive ones are computed only where they can decide the value:
+    ``pcc_bound`` where the half-space bound is not negligible, and the exact probability
+    (one batched evaluation) only where both bounds exceed ``EXACT_TOLERANCE``; where a bound
+    ``b <= EXACT_TOLERANCE``, ``exact + EXACT_TOLERANCE >= b`` (the exact value is >= 0), so
+    the least of the three is ``b`` without it.
     """
     m = len(radii)
     if m == 0:
         return np.zeros(0)
-    bound = halfspace_tail(robot_mean - means, robot_cov + covs, robot_radius + radii)
-    close = bound > _NEGLIGIBLE
-    if close.any():
-        pairs = (
-            np.broadcast_to(robot_mean, means.shape)[close],
-            np.broadcast_to(robot_cov, covs.shape)[close],
-            means[close], covs[close], robot_radius, radii[close],
-        )
-        exact = np.atleast_1d(collision_probability(*pairs, method="exact"))
-        pcc = np.atleast_1d(collision_probability(*pairs, method="pcc_bound"))
-        bound[close] = np.minimum(np.minimum(bound[close], pcc), exact + EXACT_TOLERANCE)
+    rel = robot_mean - means
+    radius = robot_radius + np.asarray(radii, dtype=float)
+    bound = halfspace_tail(rel, robot_cov + covs, radius)
+    close = np.flatnonzero(bound > _NEGLIGIBLE)
+    if close.size:
+        sym = 0.5 * (covs[close] + np.swapaxes(covs[close], -1, -2))
+        cov = 0.5 * (robot_cov + robot_cov.T) + sym
+        pairs = probability.relative_pairs(rel[close], cov, radius[close], (close.size,))
+        least = np.minimum(bound[close], probability.evaluate(pairs, "pcc_bound"))
+        undecided = np.flatnonzero(least > EXACT_TOLERANCE)
+        if undecided.size:
+            exact = probability.evaluate(pairs.take(undecided), "exact")
+            least[undecided] = np.minimum(least[undecided], exact + EXACT_TOLERANCE)
+        bound[close] = least
     return bound
 
 
