@@ -125,50 +125,82 @@ def _kappa_scale(threshold: np.ndarray, epsilon: float) -> np.ndarray:
     return (np.sqrt(threshold) + abs(special.ndtri(1.0 - epsilon)) + 1.0) ** 2
 
 
-@functools.lru_cache(maxsize=64)
-def _kappa_table(dim: int, epsilon: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cubic Hermite table of the ncx2 non-centrality over ``t = log(threshold)``.
-
-    Tabulates ``q = kappa / (sqrt(x) + |z| + 1)^2``, smooth from ``kappa = 0`` at the central
-    quantile to ``kappa ~ (sqrt(x) + z)^2``, with its exact derivative from ``dkappa/dx =
-    sqrt(kappa / x) I_{k/2-1}(sqrt(kappa x)) / I_{k/2}(sqrt(kappa x))``. Built once per
-    ``(dim, epsilon)`` (~0.2 s) from ``scipy.special.chndtrinc`` (~25 us per value, too slow
-    for every MPC step); the interpolated CDF is within 1e-9 of ``epsilon`` (tested).
-    """
-    t = np.linspace(np.log(special.chdtri(dim, 1.0 - epsilon)), np.log(_KAPPA_ASYMPTOTIC),
-                    _KAPPA_NODES)
+def _kappa_nodes(t: np.ndarray, central: np.ndarray, dim: int, epsilon: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``q`` and ``dq/dt`` of :class:`_KappaTable` at nodes ``t``; ``kappa = 0`` where
+    ``central`` (the table's first node, the central chi-square quantile)."""
     x = np.exp(t)
-    kappa = special.chndtrinc(x, dim, epsilon)
-    kappa[0] = 0.0
+    kappa = np.zeros_like(x)
+    kappa[~central] = special.chndtrinc(x[~central], dim, epsilon)
     y = np.sqrt(kappa * x)
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.sqrt(kappa / x) * special.ive(0.5 * dim - 1, y) / special.ive(0.5 * dim, y)
     slope = np.where(kappa > 0, slope, dim / x)  # the central chi-square limit
     scale = _kappa_scale(x, epsilon)
     dscale = np.sqrt(scale / x)  # d scale / dx
-    return t, kappa / scale, x * (slope / scale - kappa * dscale / scale**2)
+    return kappa / scale, x * (slope / scale - kappa * dscale / scale**2)
 
 
-@functools.lru_cache(maxsize=64)
-def _kappa_polynomials(dim: int, epsilon: float) -> tuple[float, float, np.ndarray, float]:
-    """:func:`_kappa_table` as one cubic per interval: ``(t_0, 1 / step, coefficients
-    (nodes - 1, 4) in powers of the position s in the interval, |z| + 1)``."""
-    t, q, dq = _kappa_table(dim, epsilon)
-    step = t[1] - t[0]
-    q0, q1, m0, m1 = q[:-1], q[1:], step * dq[:-1], step * dq[1:]
-    coefficients = np.stack([q0, m0, 3 * (q1 - q0) - 2 * m0 - m1, 2 * (q0 - q1) + m0 + m1], -1)
-    return t[0], 1.0 / step, coefficients, abs(special.ndtri(1.0 - epsilon)) + 1.0
+class _KappaTable:
+    """Cubic Hermite table of the ncx2 non-centrality over ``t = log(threshold)``.
+
+    Tabulates ``q = kappa / (sqrt(x) + |z| + 1)^2``, smooth from ``kappa = 0`` at the central
+    quantile to ``kappa ~ (sqrt(x) + z)^2``, with its exact derivative from ``dkappa/dx =
+    sqrt(kappa / x) I_{k/2-1}(sqrt(kappa x)) / I_{k/2}(sqrt(kappa x))``, on ``_KAPPA_NODES``
+    nodes, as one cubic per interval in powers of the position ``s`` in the interval. The
+    nodes come from ``scipy.special.chndtrinc`` (slow per value, too slow for every MPC
+    step), so they are computed lazily: an interval's nodes when a threshold first falls in
+    it (a filter step needs a few of the intervals; a new ``epsilon`` of the risk budget
+    costs those, not the whole table). Every node and coefficient is the number the whole
+    table would have; the interpolated CDF is within 1e-9 of ``epsilon`` (tested).
+    """
+
+    def __init__(self, dim: int, epsilon: float):
+        self.dim, self.epsilon = dim, epsilon
+        self._t = np.linspace(np.log(special.chdtri(dim, 1.0 - epsilon)),
+                              np.log(_KAPPA_ASYMPTOTIC), _KAPPA_NODES)
+        self._step = self._t[1] - self._t[0]
+        self.t0, self.inverse_step = self._t[0], 1.0 / self._step
+        self.shift = abs(special.ndtri(1.0 - epsilon)) + 1.0
+        self.intervals = _KAPPA_NODES - 1
+        self._q, self._dq = np.zeros(_KAPPA_NODES), np.zeros(_KAPPA_NODES)
+        self._node_ready = np.zeros(_KAPPA_NODES, dtype=bool)
+        self._coefficients = np.zeros((self.intervals, 4))
+        self._ready = np.zeros(self.intervals, dtype=bool)
+
+    def coefficients(self, interval: np.ndarray) -> np.ndarray:
+        """The cubic's coefficients ``(len(interval), 4)`` of every interval index."""
+        missing = np.unique(interval[~self._ready[interval]])
+        if missing.size:
+            nodes = np.union1d(missing, missing + 1)
+            new = nodes[~self._node_ready[nodes]]
+            if new.size:
+                self._q[new], self._dq[new] = _kappa_nodes(self._t[new], new == 0, self.dim,
+                                                           self.epsilon)
+                self._node_ready[new] = True
+            q0, q1 = self._q[missing], self._q[missing + 1]
+            m0, m1 = self._step * self._dq[missing], self._step * self._dq[missing + 1]
+            self._coefficients[missing] = np.stack(
+                [q0, m0, 3 * (q1 - q0) - 2 * m0 - m1, 2 * (q0 - q1) + m0 + m1], -1)
+            self._ready[missing] = True
+        return self._coefficients[interval]
+
+
+@functools.lru_cache(maxsize=256)
+def _kappa_table(dim: int, epsilon: float) -> _KappaTable:
+    """The (lazily filled) table of ``(dim, epsilon)``, shared by every caller."""
+    return _KappaTable(dim, epsilon)
 
 
 def _interpolated_kappa(threshold: np.ndarray, dim: int, epsilon: float) -> np.ndarray:
     """The table's ``kappa`` (meaningful where the central chi-square exceeds ``epsilon``)."""
-    t0, inverse_step, coefficients, shift = _kappa_polynomials(dim, epsilon)
-    position = (np.log(threshold) - t0) * inverse_step
-    i = np.minimum(np.maximum(position, 0.0), len(coefficients) - 1).astype(int)
+    table = _kappa_table(dim, epsilon)
+    position = (np.log(threshold) - table.t0) * table.inverse_step
+    i = np.minimum(np.maximum(position, 0.0), table.intervals - 1).astype(int)
     s = position - i
-    c = coefficients[i].T
+    c = table.coefficients(i).T
     value = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
-    return np.maximum(value * (np.sqrt(threshold) + shift) ** 2, 0.0)
+    return np.maximum(value * (np.sqrt(threshold) + table.shift) ** 2, 0.0)
 
 
 def _above_central_quantile(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
