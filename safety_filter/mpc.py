@@ -308,6 +308,12 @@ class ChanceConstrainedMPC:
         self._lbx[layout.slacks] = 0.0
         if layout.limit_slacks is not None:
             self._lbx[layout.limit_slacks] = 0.0
+        sizes = parameter_sizes(model, self.horizon, self.max_neighbours)
+        self._param_slices = _parameter_slices(sizes)
+        self._params = np.zeros(sum(sizes.values()))
+        self._params[self._param_slices["slack_weights"]] = self.slack_weights
+        if self._limits is not None:
+            self._params[self._param_slices["limit_weights"]] = self.limit_weights
 
     def __getstate__(self) -> dict:
         return {
@@ -333,21 +339,17 @@ class ChanceConstrainedMPC:
         start, start_cpu = time.perf_counter(), time.process_time()
         layout = self._problem.layout
         x_init, cost, collision = problem.x_init, problem.cost, problem.collision
-        params = np.concatenate(
-            [
-                x_init,
-                cost.u_ref.ravel(),
-                cost.u_weight.ravel(),
-                cost.x_ref.ravel(),
-                cost.x_weight.ravel(),
-                self.slack_weights,
-                self.limit_weights if self._limits is not None else (),
-                collision.centres.ravel(),
-                collision.quadratic.ravel(),
-                collision.linear.ravel(),
-                collision.offset.ravel(),
-            ]
-        )
+        params = self._params  # written in place: the layout of parameter_sizes
+        part = self._param_slices
+        params[part["x_init"]] = x_init
+        params[part["u_ref"]] = cost.u_ref.ravel()
+        params[part["u_weight"]] = cost.u_weight.ravel()
+        params[part["x_ref"]] = cost.x_ref.ravel()
+        params[part["x_weight"]] = cost.x_weight.ravel()
+        params[part["centres"]] = collision.centres.ravel()
+        params[part["quadratic"]] = collision.quadratic.ravel()
+        params[part["linear"]] = collision.linear.ravel()
+        params[part["offset"]] = collision.offset.ravel()
         guess_states, guess_inputs = problem.guess_states, problem.guess_inputs
         relinearised = False
         if layout.limit_slacks is not None:
@@ -366,7 +368,7 @@ class ChanceConstrainedMPC:
         w0[layout.slacks] = np.maximum(0.0, -collision.values(guess_positions).min(axis=1))
         if layout.limit_slacks is not None:
             w0[layout.limit_slacks] = violation
-        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx, ubx = self._lbx, self._ubx  # only x_0's bounds change between solves
         lbx[layout.states[0]] = ubx[layout.states[0]] = x_init
         try:
             w, lam_g, jac, success, status, iterations = self._problem.run(w0, params, lbx, ubx)
@@ -529,135 +531,186 @@ class _RTI:
         return self._call.stats()
 
 
-@cache
-def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) -> _Problem:
-    """Build the NLP of the module docstring (SX, stage-ordered) and its solver."""
-    nx, nu, d = model.state_dim, model.input_dim, model.position_dim
-    n, m = horizon, max_neighbours
-    limits = model.state_limits
-    # one-sided limit rows: (row index, sign, bound) with sign * h_i(x) + slack >= sign * bound
-    one_sided = []
+def _one_sided_limits(model: RobotModel) -> list[tuple[int, float, float]]:
+    """The state-limit rows as one-sided ``(row index, sign, bound)``:
+    ``sign * h_i(x) + sigma >= sign * bound``."""
+    limits, rows = model.state_limits, []
     if limits is not None:
         for i in range(limits.size):
             if np.isfinite(limits.lower[i]):
-                one_sided.append((i, 1.0, float(limits.lower[i])))
+                rows.append((i, 1.0, float(limits.lower[i])))
             if np.isfinite(limits.upper[i]):
-                one_sided.append((i, -1.0, -float(limits.upper[i])))
-    n_l = len(one_sided)
-    has_limits = n_l > 0
+                rows.append((i, -1.0, -float(limits.upper[i])))
+    return rows
 
-    # parameters, in the packing order of ChanceConstrainedMPC.solve (C order, row-major)
-    sizes = {
+
+def parameter_sizes(model: RobotModel, horizon: int, max_neighbours: int) -> dict[str, int]:
+    """Sizes of the parameter vector's parts, in packing order (each part C-ordered)."""
+    nx, nu, d = model.state_dim, model.input_dim, model.position_dim
+    n, m = horizon, max_neighbours
+    return {
         "x_init": nx,
         "u_ref": n * nu,
         "u_weight": n * nu,
         "x_ref": n * nx,
         "x_weight": n * nx,
         "slack_weights": 2,
-        "limit_weights": 2 if has_limits else 0,
+        "limit_weights": 2 if _one_sided_limits(model) else 0,
         "centres": n * m * d,
         "quadratic": n * m * d * d,
         "linear": n * m * d,
         "offset": n * m,
     }
-    p = ca.SX.sym("p", sum(sizes.values()))
-    part, start = {}, 0
+
+
+def _parameter_slices(sizes: dict[str, int]) -> dict[str, slice]:
+    slices, start = {}, 0
     for name, size in sizes.items():
-        part[name] = p[start : start + size]
+        slices[name] = slice(start, start + size)
         start += size
+    return slices
 
-    def column(name: str, rows: int, index: int) -> ca.SX:
-        # row `index` of a C-ordered (.., rows) block = column `index` of a column-major reshape
-        return ca.reshape(part[name], rows, -1)[:, index]
 
-    xs = [ca.SX.sym(f"x_{k}", nx) for k in range(n + 1)]
-    us = [ca.SX.sym(f"u_{k}", nu) for k in range(n)]
-    ss = [ca.SX.sym(f"s_{k + 1}") for k in range(n)]  # ss[k] is the slack of step k + 1
-    ls = [ca.SX.sym(f"sigma_{k + 1}") for k in range(n)] if has_limits else []  # limit slacks
+@dataclass
+class _Symbols:
+    """The named CasADi variables of one problem: parameters ``p`` (by part), states ``x_k``,
+    inputs ``u_k``, collision slacks ``s_{k+1}`` and state-limit slacks ``sigma_{k+1}``."""
 
+    p: ca.SX
+    part: dict[str, ca.SX]
+    xs: list[ca.SX]
+    us: list[ca.SX]
+    ss: list[ca.SX]  # ss[k]: the collision slack of step k + 1
+    ls: list[ca.SX]  # ls[k]: the state-limit slack of step k + 1 (empty without limits)
+
+    def column(self, name: str, rows: int, index: int) -> ca.SX:
+        """Row ``index`` of a C-ordered ``(.., rows)`` part (a column of its column-major
+        reshape)."""
+        return ca.reshape(self.part[name], rows, -1)[:, index]
+
+
+def _symbols(model: RobotModel, n: int, m: int, has_limits: bool) -> _Symbols:
+    nx, nu = model.state_dim, model.input_dim
+    sizes = parameter_sizes(model, n, m)
+    p = ca.SX.sym("p", sum(sizes.values()))
+    part = {name: p[where] for name, where in _parameter_slices(sizes).items()}
+    return _Symbols(
+        p=p,
+        part=part,
+        xs=[ca.SX.sym(f"x_{k}", nx) for k in range(n + 1)],
+        us=[ca.SX.sym(f"u_{k}", nu) for k in range(n)],
+        ss=[ca.SX.sym(f"s_{k + 1}") for k in range(n)],
+        ls=[ca.SX.sym(f"sigma_{k + 1}") for k in range(n)] if has_limits else [],
+    )
+
+
+def _cost(sym: _Symbols, nx: int, nu: int, n: int) -> ca.SX:
+    """The cost of the module docstring, accumulated stage by stage: state tracking of step
+    ``k``, then input tracking, collision-slack and state-limit-slack penalties of stage ``k``."""
+    rho_1, rho_2 = sym.part["slack_weights"][0], sym.part["slack_weights"][1]
+    if sym.ls:
+        tau_1, tau_2 = sym.part["limit_weights"][0], sym.part["limit_weights"][1]
+    cost = 0
+    for k in range(n + 1):
+        if k > 0:  # (x_k - xr_k)^T diag(wx_k) (x_k - xr_k)
+            dx = sym.xs[k] - sym.column("x_ref", nx, k - 1)
+            cost += ca.dot(sym.column("x_weight", nx, k - 1) * dx, dx)
+        if k == n:
+            break
+        du = sym.us[k] - sym.column("u_ref", nu, k)  # (u_k - ur_k)^T diag(wu_k) (u_k - ur_k)
+        cost += ca.dot(sym.column("u_weight", nu, k) * du, du) + rho_1 * sym.ss[k] + (
+            rho_2 * sym.ss[k] ** 2)  # + rho_1 s_{k+1} + rho_2 s_{k+1}^2
+        if sym.ls:  # + tau_1 sigma_{k+1} + tau_2 sigma_{k+1}^2
+            cost += tau_1 * sym.ls[k] + tau_2 * sym.ls[k] ** 2
+    return cost
+
+
+def _collision_rows(sym: _Symbols, x_next: ca.SX, k: int, d: int, m: int) -> ca.SX:
+    """``g_kj(p_{k+1} - m_kj) + s_{k+1} >= 0`` for every neighbour slot ``j``, with
+    ``p_{k+1}`` written through ``f(x_k, u_k)``."""
+    part, rows = sym.part, []
+    for j in range(m):
+        pair = k * m + j
+        rel = x_next[:d] - part["centres"][pair * d : (pair + 1) * d]
+        quad = ca.reshape(part["quadratic"][pair * d * d : (pair + 1) * d * d], d, d).T
+        lin = part["linear"][pair * d : (pair + 1) * d]
+        rows.append(casadi_constraint(rel, quad, lin, part["offset"][pair]) + sym.ss[k])
+    return ca.vertcat(*rows)
+
+
+@dataclass
+class _Rows:
+    """Decision vector ``w``, constraint vector ``g`` with its bounds, and their layout."""
+
+    w: ca.SX
+    g: ca.SX
+    lbg: np.ndarray
+    ubg: np.ndarray
+    layout: _Layout
+
+
+def _rows(model: RobotModel, sym: _Symbols, n: int, m: int) -> _Rows:
+    """``w = [x_0, (u_0, s_1[, sigma_1]), x_1, ...]`` and the rows of every stage ``k`` in
+    HPIPM order: the gap ``f(x_k, u_k) - x_{k+1} = 0``, the collision rows of step ``k + 1``
+    and its state-limit rows ``lower_i - sigma <= h_i(f(x_k, u_k)) <= upper_i + sigma``, all
+    written through ``f(x_k, u_k)`` so that every row involves stage-``k`` variables only."""
+    nx, nu, d = model.state_dim, model.input_dim, model.position_dim
+    one_sided = _one_sided_limits(model)
+    n_l = len(one_sided)
     w_parts, g_parts = [], []
     state_idx, input_idx, slack_idx, row_idx = [], [], [], []
     limit_slack_idx, limit_row_idx, limit_bounds = [], [], []
     n_w = n_g = 0
-    cost = 0
-    rho_1, rho_2 = part["slack_weights"][0], part["slack_weights"][1]
-    if has_limits:
-        tau_1, tau_2 = part["limit_weights"][0], part["limit_weights"][1]
     for k in range(n + 1):
         state_idx.append(np.arange(n_w, n_w + nx))
-        w_parts.append(xs[k])
+        w_parts.append(sym.xs[k])
         n_w += nx
-        if k > 0:
-            dx = xs[k] - column("x_ref", nx, k - 1)
-            cost += ca.dot(column("x_weight", nx, k - 1) * dx, dx)
         if k == n:
             break
-        # stage controls (u_k, s_{k+1}); rows of stage k in HPIPM order: the gap x_{k+1} =
-        # f(x_k, u_k), then the collision rows of step k + 1 written through f(x_k, u_k) so
-        # that they involve stage-k variables only
         input_idx.append(np.arange(n_w, n_w + nu))
         slack_idx.append(n_w + nu)
-        w_parts += [us[k], ss[k]]
+        w_parts += [sym.us[k], sym.ss[k]]
         n_w += nu + 1
-        du = us[k] - column("u_ref", nu, k)
-        cost += ca.dot(column("u_weight", nu, k) * du, du) + rho_1 * ss[k] + rho_2 * ss[k] ** 2
-        if has_limits:
+        if n_l:
             limit_slack_idx.append(n_w)
-            w_parts.append(ls[k])
+            w_parts.append(sym.ls[k])
             n_w += 1
-            cost += tau_1 * ls[k] + tau_2 * ls[k] ** 2
-        x_next = model.f(xs[k], us[k])
-        g_parts.append(x_next - xs[k + 1])
+        x_next = model.f(sym.xs[k], sym.us[k])
+        g_parts.append(x_next - sym.xs[k + 1])  # dynamics: x_{k+1} = f(x_k, u_k)
         n_g += nx
-        rows = []
-        for j in range(m):
-            pair = k * m + j
-            rel = x_next[:d] - part["centres"][pair * d : (pair + 1) * d]
-            quad = ca.reshape(part["quadratic"][pair * d * d : (pair + 1) * d * d], d, d).T
-            lin = part["linear"][pair * d : (pair + 1) * d]
-            rows.append(casadi_constraint(rel, quad, lin, part["offset"][pair]) + ss[k])
         row_idx.append(np.arange(n_g, n_g + m))
-        g_parts.append(ca.vertcat(*rows))
+        g_parts.append(_collision_rows(sym, x_next, k, d, m))  # chance constraints, step k+1
         n_g += m
-        if has_limits:
-            # the state limits of step k + 1, also written through f(x_k, u_k), one shared slack
-            h = limits.rows(x_next)
-            g_parts.append(ca.vertcat(*[sign * h[i] + ls[k] for i, sign, _ in one_sided]))
+        if n_l:  # state limits of step k + 1, one shared slack
+            h = model.state_limits.rows(x_next)
+            g_parts.append(ca.vertcat(*[sign * h[i] + sym.ls[k] for i, sign, _ in one_sided]))
             limit_row_idx.append(np.arange(n_g, n_g + n_l))
             limit_bounds.append([bound for _, _, bound in one_sided])
             n_g += n_l
-
-    w = ca.vertcat(*w_parts)
-    g = ca.vertcat(*g_parts)
     layout = _Layout(
         states=np.array(state_idx),
         inputs=np.array(input_idx),
         slacks=np.array(slack_idx),
         collision_rows=np.array(row_idx),
-        limit_slacks=np.array(limit_slack_idx) if has_limits else None,
-        limit_rows=np.array(limit_row_idx) if has_limits else None,
+        limit_slacks=np.array(limit_slack_idx) if n_l else None,
+        limit_rows=np.array(limit_row_idx) if n_l else None,
         n_w=n_w,
         n_g=n_g,
     )
-    lbg = np.zeros(n_g)
-    ubg = np.zeros(n_g)
+    lbg, ubg = np.zeros(n_g), np.zeros(n_g)
     ubg[layout.collision_rows] = np.inf
-    if has_limits:
+    if n_l:
         lbg[layout.limit_rows] = np.array(limit_bounds)
         ubg[layout.limit_rows] = np.inf
-    jac = ca.jacobian(g, w)
-    gap_rows = np.concatenate([np.arange(r[0] - nx, r[0]) for r in layout.collision_rows])
-    # A_k = d gap_k / d x_k, stacked side by side: (nx, N * nx)
-    blocks = ca.horzcat(*[jac[gap_rows[k * nx : (k + 1) * nx], state_idx[k]] for k in range(n)])
-    dynamics_jacobian = ca.Function("pcc_mpc_dynamics_jacobian", [w], [ca.densify(blocks)])
+    return _Rows(ca.vertcat(*w_parts), ca.vertcat(*g_parts), lbg, ubg, layout)
 
-    if solver == "ipopt":
-        nlp = ca.nlpsol(
-            "pcc_mpc_ipopt", "ipopt", {"x": w, "p": p, "f": cost, "g": g}, _IPOPT_OPTIONS
-        )
-        return _Problem(layout, None, nlp, dynamics_jacobian, lbg, ubg)
 
-    # RTI: a QP in w itself (not in a step), dynamics and collision rows linearised at w_bar
+def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX, blocks: ca.SX,
+         n: int, m: int, solver: str) -> _RTI:
+    """The RTI function: a QP in ``w`` itself (not in a step), with the dynamics and collision
+    rows linearised at ``w_bar``, solved in the same CasADi call as its data."""
+    w, g, layout = rows.w, rows.g, rows.layout
+    n_w = layout.n_w
     w_bar = ca.SX.sym("w_bar", n_w)
     hess, grad = ca.hessian(cost, w)  # constant in w: the cost is quadratic
     a = ca.substitute(jac, w, w_bar)
@@ -666,11 +719,13 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
     qp_data = ca.Function(
         "pcc_mpc_qp_data",
         [w_bar, p],
-        [hess, q, a, lbg + shift, ubg + shift, ca.substitute(blocks, w, w_bar)],
+        [hess, q, a, rows.lbg + shift, rows.ubg + shift, ca.substitute(blocks, w, w_bar)],
     )
     options = {**_QP_OPTIONS[solver], "error_on_fail": False}
     if solver == "hpipm":
-        n_c = nu + 1 + int(has_limits)  # stage controls: inputs, collision (and limit) slack
+        n_l = 0 if layout.limit_rows is None else layout.limit_rows.shape[1]
+        nx, nu = model.state_dim, model.input_dim
+        n_c = nu + 1 + int(n_l > 0)  # stage controls: inputs, collision (and limit) slack
         options.update(N=n, nx=[nx] * (n + 1), nu=[n_c] * n + [0], ng=[m + n_l] * n + [0])
     qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
     w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
@@ -685,5 +740,28 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
             [ca.densify(sol["x"]), ca.densify(sol["lam_a"]), ca.densify(blocks_)],
         )
 
-    rti = _RTI(rti_function, qp_data)
-    return _Problem(layout, rti, None, dynamics_jacobian, lbg, ubg)
+    return _RTI(rti_function, qp_data)
+
+
+@cache
+def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) -> _Problem:
+    """Build the NLP of the module docstring (SX, stage-ordered) and its solver."""
+    nx, nu = model.state_dim, model.input_dim
+    n, m = horizon, max_neighbours
+    sym = _symbols(model, n, m, bool(_one_sided_limits(model)))
+    cost = _cost(sym, nx, nu, n)
+    rows = _rows(model, sym, n, m)
+    w, g, layout = rows.w, rows.g, rows.layout
+    jac = ca.jacobian(g, w)
+    gap_rows = np.concatenate([np.arange(r[0] - nx, r[0]) for r in layout.collision_rows])
+    # A_k = d gap_k / d x_k, stacked side by side: (nx, N * nx)
+    blocks = ca.horzcat(
+        *[jac[gap_rows[k * nx : (k + 1) * nx], layout.states[k]] for k in range(n)])
+    dynamics_jacobian = ca.Function("pcc_mpc_dynamics_jacobian", [w], [ca.densify(blocks)])
+    if solver == "ipopt":
+        nlp = ca.nlpsol(
+            "pcc_mpc_ipopt", "ipopt", {"x": w, "p": sym.p, "f": cost, "g": g}, _IPOPT_OPTIONS
+        )
+        return _Problem(layout, None, nlp, dynamics_jacobian, rows.lbg, rows.ubg)
+    rti = _rti(model, rows, cost, sym.p, jac, blocks, n, m, solver)
+    return _Problem(layout, rti, None, dynamics_jacobian, rows.lbg, rows.ubg)
