@@ -18,11 +18,28 @@ import numpy as np
 from pcc_envs.kinematics import wrap_angle
 from pcc_envs.models import RobotModel
 
-__all__ = ["ExtendedKalmanFilter", "check_covariance", "wrap_angle"]
+__all__ = ["ExtendedKalmanFilter", "check_covariance", "propagate_covariance", "wrap_angle"]
 
 
 def _symmetrise(cov: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def propagate_covariance(
+    cov: np.ndarray, jacobians: np.ndarray, process_cov: np.ndarray
+) -> np.ndarray:
+    """The EKF covariance prediction ``P_{k+1} = A_k P_k A_k^T + Q`` (symmetrised) along the
+    Jacobians ``A_k`` ``(N, nx, nx)`` from ``P_0 = cov`` ``(nx, nx)``: ``(N + 1, nx, nx)``.
+
+    One robot's belief over a horizon; the recursion is sequential in ``k``. The safety
+    filter propagates its covariances with it along the previous plan's linearisation.
+    """
+    covs = np.empty((len(jacobians) + 1,) + cov.shape)
+    covs[0] = cov
+    for k, a in enumerate(jacobians):
+        nxt = a @ covs[k] @ a.T + process_cov
+        covs[k + 1] = 0.5 * (nxt + nxt.T)
+    return covs
 
 
 class ExtendedKalmanFilter:
@@ -76,15 +93,18 @@ class ExtendedKalmanFilter:
 
         ``mean`` ``(nx,)``, ``cov`` ``(nx, nx)``, ``inputs`` ``(N, nu)``; returns means
         ``(N + 1, nx)`` and covariances ``(N + 1, nx, nx)`` (index 0 is the given belief). This
-        is the paper's "last-loop" covariance propagation used by the MPC.
+        is the paper's "last-loop" covariance propagation (:func:`propagate_covariance`, the
+        one the safety filter uses) with the Jacobians along the predicted means.
         """
         means = [np.asarray(mean, dtype=float)]
-        covs = [np.asarray(cov, dtype=float)]
+        jacobians = []
         for u in np.atleast_2d(inputs):
-            m, c = self.predict(means[-1][None], covs[-1][None], u[None])
+            m, a = self.model.step_with_jacobian_batch(means[-1][None], u[None])
             means.append(m[0])
-            covs.append(c[0])
-        return np.stack(means), np.stack(covs)
+            jacobians.append(a[0])
+        cov = np.asarray(cov, dtype=float)
+        jacobians = np.array(jacobians).reshape((-1,) + cov.shape)
+        return np.stack(means), propagate_covariance(cov, jacobians, self.process_cov)
 
     def normalise(self, mean: np.ndarray) -> np.ndarray:
         """Wrap angle components and renormalise quaternions of means ``(n, nx)`` in place."""

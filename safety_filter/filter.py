@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from pcc_envs.ekf import wrap_angle
+from pcc_envs.ekf import propagate_covariance, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
@@ -146,6 +146,18 @@ class SolveInfo:
     def as_dict(self) -> dict[str, Any]:
         """The fields as a plain dict (arrays not copied), as the wrappers put it in ``infos``."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The plan a step applies: states ``(N + 1, nx)``, inputs ``(N, nu)``, the fallback
+    action (``None`` without a fallback), whether it turns away, every candidate's risk."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    action: str | None
+    turned_away: bool
+    fallback_risks: dict[str, float]
 
 
 class SafetyFilter:
@@ -333,6 +345,9 @@ class SafetyFilter:
         cold_input: np.ndarray,
         u_nominal: np.ndarray | None,
     ) -> tuple[np.ndarray, SolveInfo]:
+        """The pipeline: validate, warm start, covariances along it, per-pair probabilities,
+        constraint coefficients, solve, check, plan choice (fallback), risk accounting,
+        report."""
         start = time.perf_counter()
         mean, cov = self._checked_belief(belief)
         names, radii, means, covs = self._checked_neighbours(neighbours)
@@ -345,6 +360,27 @@ class SafetyFilter:
         self.last_problem = problem
         solution = mpc.solve(problem)
 
+        values, max_slack, reason = self._check(solution, collision)
+        plan = self._plan(mean, solution, collision, reason, robot_covs, radii, means, covs)
+        self._plan_states, self._plan_inputs = plan.states, plan.inputs
+        d = self.model.position_dim
+        applied_slack = max_slack if reason is None and not plan.turned_away else float(
+            max(-(collision.values(plan.states[1:, :d]) + self.margin).min(), 0.0))
+        u_safe = plan.inputs[0].copy()
+        step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
+        consumed, excess = self._charge(mean, cov, u_safe, radii, means, covs, step_budget)
+        return u_safe, self._report(
+            start, solution, plan, names, values, robot_covs, u_safe, u_nominal,
+            max_slack=max_slack, applied_slack=applied_slack, reason=reason,
+            step_risk=consumed, step_budget=step_budget,
+            overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
+        )
+
+    def _check(
+        self, solution: Any, collision: CollisionParameters
+    ) -> tuple[np.ndarray, float, str | None]:
+        """``g`` of the solution's rows ``(N, M)``, its largest chance-constraint violation or
+        slack (the margin is not one), and why the filter falls back (``None``: it does not)."""
         d = self.model.position_dim
         values = collision.values(solution.states[1:, :d]) + self.margin  # (N, M), g itself
         max_slack = float(max(solution.slacks.max() - self.margin, -values.min(), 0.0))
@@ -353,37 +389,58 @@ class SafetyFilter:
             reason = f"solver failed: {solution.status}"
         elif max_slack > self.slack_tolerance:
             reason = f"slack {max_slack:.3g} m"
-        fallback_risks: dict[str, float] = {}
-        escape = None
+        return values, max_slack, reason
+
+    def _plan(
+        self,
+        mean: np.ndarray,
+        solution: Any,
+        collision: CollisionParameters,
+        reason: str | None,
+        robot_covs: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+    ) -> _Plan:
+        """The plan the robot follows: the MPC's (or turning away, when the robot stands
+        facing what it is too close to), else the least-risk fallback; sets the Jacobians
+        the next warm start reuses (only the MPC plan's linearisation is kept)."""
+        d = self.model.position_dim
         if reason is None:
-            states, inputs, action = solution.states, solution.inputs, None
             self._jacobians = solution.jacobians
-            escape = recovery.turn_away(self.model, mean, states, inputs, collision)
+            escape = recovery.turn_away(self.model, mean, solution.states, solution.inputs,
+                                        collision)
             if escape is not None and collision.values(escape[0][1:, :d]).min() + self.margin < 0:
                 escape = None  # standing still would violate a chance constraint of this step
-        else:
+            if escape is None:
+                return _Plan(solution.states, solution.inputs, None, False, {})
+            self._jacobians = None
+            return _Plan(escape[0], escape[1], None, True, {})
 
-            def risk(plan_states: np.ndarray) -> np.ndarray:
-                return plan_risk(
-                    plan_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
-                    self.robot_radius, radii,
-                )
-
-            action, states, inputs, fallback_risks = self._fallback(
-                mean, solution, collision, risk
+        def risk(plan_states: np.ndarray) -> np.ndarray:
+            return plan_risk(
+                plan_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
+                self.robot_radius, radii,
             )
-            escape = (states, inputs) if action == "turn_away" else None
-            self._jacobians = None
-        if escape is not None:
-            states, inputs = escape
-            self._jacobians = None
-        self._plan_states, self._plan_inputs = states, inputs
-        applied_slack = max_slack if reason is None and escape is None else float(
-            max(-(collision.values(states[1:, :d]) + self.margin).min(), 0.0))
 
-        u_safe = inputs[0].copy()
-        step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
-        consumed, excess = self._charge(mean, cov, u_safe, radii, means, covs, step_budget)
+        action, states, inputs, fallback_risks = self._fallback(mean, solution, collision, risk)
+        self._jacobians = None
+        return _Plan(states, inputs, action, action == "turn_away", fallback_risks)
+
+    def _report(
+        self,
+        start: float,
+        solution: Any,
+        plan: _Plan,
+        names: list[str],
+        values: np.ndarray,
+        robot_covs: np.ndarray,
+        u_safe: np.ndarray,
+        u_nominal: np.ndarray | None,
+        **risk: Any,
+    ) -> SolveInfo:
+        """The :class:`SolveInfo` of one call (``risk``: the slack and risk fields)."""
+        d = self.model.position_dim
         n_active = len(names)
         active = (values[:, :n_active] <= _ACTIVE_TOLERANCE) | (
             solution.multipliers[:, :n_active] > 1e-6
@@ -393,36 +450,32 @@ class SafetyFilter:
         if u_nominal is not None:
             span = self.model.u_high - self.model.u_low
             correction = float(np.linalg.norm(2.0 * (u_safe - u_nominal) / span))
-        info = SolveInfo(
+        reason = risk.pop("reason")
+        return SolveInfo(
             status="ok" if reason is None else "fallback",
             solver_status=solution.status,
             solve_time=solution.solve_time,
             solve_cpu_time=solution.cpu_time,
             total_time=time.perf_counter() - start,
             iterations=solution.iterations,
-            max_slack=max_slack,
-            applied_slack=applied_slack,
             active_constraints=tuple(
                 (names[j], int(k) + 1) for k, j in zip(steps, slots, strict=True)
             ),
             correction_norm=correction,
-            plan_states=states,
-            plan_inputs=inputs,
-            plan_means=states[:, :d].copy(),
+            plan_states=plan.states,
+            plan_inputs=plan.inputs,
+            plan_means=plan.states[:, :d].copy(),
             plan_covs=robot_covs[:, :d, :d].copy(),
             fallback=reason is not None,
             fallback_reason=reason,
-            fallback_action=action,
-            turned_away=escape is not None,
-            step_risk=consumed,
-            step_budget=step_budget,
+            fallback_action=plan.action,
+            turned_away=plan.turned_away,
             episode_risk=self.budget.consumed,
             risk_remaining=self.budget.remaining,
             risk_excess=self.budget.excess,
-            overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
-            fallback_risks=fallback_risks,
+            fallback_risks=plan.fallback_risks,
+            **risk,
         )
-        return u_safe, info
 
     def _pair_epsilon(
         self,
@@ -523,12 +576,7 @@ class SafetyFilter:
 
     def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
         """EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` over the horizon: ``(N + 1, nx, nx)``."""
-        covs = np.empty((self.horizon + 1,) + cov.shape)
-        covs[0] = cov
-        for k, a in enumerate(jacobians):
-            nxt = a @ covs[k] @ a.T + self.process_cov
-            covs[k + 1] = 0.5 * (nxt + nxt.T)
-        return covs
+        return propagate_covariance(cov, jacobians, self.process_cov)
 
     def _collision(
         self,
