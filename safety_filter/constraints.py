@@ -340,7 +340,7 @@ def _positive_definite(matrix: np.ndarray) -> bool:
     return bool(positive.all())
 
 
-def _covariance(name: str, value: Any, dim: int) -> np.ndarray:
+def checked_covariance(name: str, value: Any, dim: int) -> np.ndarray:
     """:func:`~safety_filter.validation.check_covariance` with a fast accept.
 
     A finite, exactly symmetric array of ``(dim, dim)`` matrices that all have a Cholesky
@@ -410,8 +410,8 @@ def constraint_coefficients(
     check_method(method, CONSTRAINT_METHODS)
     d_ref = check_points("d_ref", d_ref)
     dim = d_ref.shape[-1]
-    cov_robot = _covariance("cov_robot", cov_robot, dim)
-    cov_obstacle = _covariance(
+    cov_robot = checked_covariance("cov_robot", cov_robot, dim)
+    cov_obstacle = checked_covariance(
         "cov_obstacle", np.zeros((dim, dim)) if cov_obstacle is None else cov_obstacle, dim
     )
     batch, (d_ref, covx, covs, rx, rs, eps) = _flat_batch(
@@ -425,15 +425,33 @@ def constraint_coefficients(
     radius = rx + rs
     if radius.shape != (len(d_ref),):
         radius = np.full(len(d_ref), radius)
-    pairs = probability.relative_pairs(d_ref, covx + covs, radius, batch, d_ref, covx,
-                                       np.zeros_like(d_ref), covs, eigh=_symmetric_eigh)
-    if method == "bounding_volume":
-        form = _bounding_volume_form(pairs, k_sigma)
-    else:
-        form = _FORMS[method](pairs, eps)
+    form = pair_coefficients(method, d_ref, covx, covs, radius, eps, k_sigma=k_sigma)
     quadratic, linear, offset = (np.ascontiguousarray(a).reshape(batch + a.shape[1:])
                                  for a in form)
     return ConstraintCoefficients(quadratic, linear, offset)
+
+
+def pair_coefficients(
+    method: str,
+    d_ref: np.ndarray,
+    cov_robot: np.ndarray,
+    cov_obstacle: np.ndarray,
+    radius: np.ndarray,
+    epsilon: np.ndarray,
+    *,
+    k_sigma: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`constraint_coefficients` of a flat batch of already validated pairs, without
+    the validation and broadcasting (for a caller that validated its inputs once, as the
+    safety filter does): ``d_ref (B, d)``, covariances ``(B, d, d)`` as
+    :func:`checked_covariance` returns them, combined radii ``(B,)``, ``epsilon`` a 0-d or
+    ``(B,)`` array. Returns ``quadratic (B, d, d), linear (B, d), offset (B,)``."""
+    pairs = probability.relative_pairs(d_ref, cov_robot + cov_obstacle, radius, (len(d_ref),),
+                                       d_ref, cov_robot, np.zeros_like(d_ref), cov_obstacle,
+                                       eigh=_symmetric_eigh)
+    if method == "bounding_volume":
+        return _bounding_volume_form(pairs, k_sigma)
+    return _FORMS[method](pairs, epsilon)
 
 
 def _as_casadi(value: Any) -> Any:

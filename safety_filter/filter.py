@@ -53,7 +53,7 @@ from pcc_envs.ekf import propagate_covariance, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
-from safety_filter.constraints import constraint_coefficients
+from safety_filter.constraints import checked_covariance, pair_coefficients
 from safety_filter.mpc import (
     ChanceConstrainedMPC,
     CollisionParameters,
@@ -599,26 +599,21 @@ class SafetyFilter:
         if k:
             centres[:, :k] = np.swapaxes(means[:, 1 : n + 1], 0, 1)  # (N, k, d)
             d_ref = guess_states[1:, None, :d] - centres[:, :k]
-            cov_robot = np.broadcast_to(robot_covs[1:, None, :d, :d], (n, k, d, d))
-            cov_obstacle = np.swapaxes(covs[:, 1 : n + 1], 0, 1)
+            # validated once here (PSD), then the unvalidated per-pair entry point
+            robot = checked_covariance("cov_robot", robot_covs[1:, :d, :d], d)
+            obstacle = checked_covariance("cov_obstacle", covs[:, 1 : n + 1], d)
+            cov_robot = np.broadcast_to(robot[:, None], (n, k, d, d))
+            cov_obstacle = np.swapaxes(obstacle, 0, 1)
             q, c, b = np.empty((n, k, d, d)), np.empty((n, k, d)), np.empty((n, k))
-            pair_radii = np.broadcast_to(radii, (n, k))
-            # one call per distinct probability: a uniform one uses the constraints' cached
-            # kappa table, a mixed one a slow per-value inversion
+            pair_radii = np.broadcast_to(self.robot_radius + radii, (n, k))
+            # one call per distinct probability (the forms take one epsilon for their cached
+            # kappa table)
             for value in np.unique(pair_epsilon):
                 rows = pair_epsilon == value
-                coefficients = constraint_coefficients(
-                    self.method,
-                    d_ref[rows],
-                    cov_robot[rows],
-                    cov_obstacle[rows],
-                    self.robot_radius,
-                    pair_radii[rows],
-                    float(value),
+                q[rows], c[rows], b[rows] = pair_coefficients(
+                    self.method, d_ref[rows], cov_robot[rows], cov_obstacle[rows],
+                    pair_radii[rows], np.asarray(float(value)),
                 )
-                q[rows] = coefficients.quadratic
-                c[rows] = coefficients.linear
-                b[rows] = coefficients.offset
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
             scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
             quadratic[:, :k] = q * scale[..., None, None]

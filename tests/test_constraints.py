@@ -336,7 +336,7 @@ def test_coefficients_equal_the_recorded_reference(dim, method, eps):
 def test_covariance_fast_accept_matches_the_check(dim):
     """Exactly symmetric positive definite input is accepted as is; slightly asymmetric,
     singular and zero covariances take validation's path with the same result."""
-    from safety_filter.constraints import _covariance
+    from safety_filter.constraints import checked_covariance
     from safety_filter.validation import check_covariance
 
     _, cov, _, _ = random_setup(70 + dim, 50, dim)
@@ -345,12 +345,12 @@ def test_covariance_fast_accept_matches_the_check(dim):
     asymmetric[:, 0, 1] *= 1 + 1e-12
     for value in (cov, asymmetric, np.zeros((4, dim, dim)), np.diag([0.04] + [0.0] * (dim - 1)),
                   cov.tolist()):
-        np.testing.assert_array_equal(_covariance("c", value, dim),
+        np.testing.assert_array_equal(checked_covariance("c", value, dim),
                                       check_covariance("c", value, dim))
     bad = cov.copy()
     bad[3] *= -1
     with pytest.raises(ValueError, match=r"c\[3\] is not positive semi-definite"):
-        _covariance("c", bad, dim)
+        checked_covariance("c", bad, dim)
 
 
 def test_constraints_bench_reports_every_shape():
