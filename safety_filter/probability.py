@@ -299,6 +299,18 @@ def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
     return pairs.to_world(candidates[:, best, columns].T), values[best, columns]
 
 
+def halfspace_floor(pairs: Pairs) -> np.ndarray:
+    """A lower bound ``(B,)`` of the optimal half-space bound (so of the half-space
+    probability of every direction): for every unit ``a``, ``(r - a^T mu) / sqrt(a^T S a)
+    >= (r - |mu|) / sqrt(lambda_min(S))`` where ``|mu| > r`` (a negative numerator over the
+    smallest standard deviation), and ``>= 0`` (a bound ``>= 1/2``) where ``|mu| <= r``.
+    Lets a caller skip :func:`optimal_halfspace` where it cannot be the smallest bound."""
+    gap = pairs.radius - np.linalg.norm(pairs.mean, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = special.ndtr(gap / np.sqrt(pairs.eigval[:, 0]))
+    return np.where(gap < 0, np.where(np.isfinite(floor), floor, 0.0), 0.5)
+
+
 def zhu_direction(pairs: Pairs) -> np.ndarray:
     """Zhu 2019's half-space normal ``mu / ||mu||`` (eigenbasis); the top eigenvector of ``S``
     where the means coincide (any unit vector gives a valid bound; this one the tightest)."""

@@ -208,7 +208,7 @@ def step_risk(
         # pcc_bound = min(ncx2_bound, halfspace_bound): the optimal half-space only where
         # its lower bound does not already put it above the least of the others
         least = np.minimum(bound[close], probability.evaluate(pairs, "ncx2_bound"))
-        needed = np.flatnonzero(_halfspace_floor(pairs) <= least * (1.0 + 1e-9))
+        needed = np.flatnonzero(probability.halfspace_floor(pairs) <= least * (1.0 + 1e-9))
         if needed.size:
             optimal = probability.optimal_halfspace(pairs.take(needed))[1]
             least[needed] = np.minimum(least[needed], optimal)
@@ -218,17 +218,6 @@ def step_risk(
             least[undecided] = np.minimum(least[undecided], exact + EXACT_TOLERANCE)
         bound[close] = least
     return bound
-
-
-def _halfspace_floor(pairs: probability.Pairs) -> np.ndarray:
-    """A lower bound ``(B,)`` of the optimal half-space bound: for every unit ``a``,
-    ``(r - a^T mu) / sqrt(a^T S a) >= (r - |mu|) / sqrt(lambda_min(S))`` where ``|mu| > r``
-    (a negative numerator over the smallest standard deviation), and ``>= 0`` (so the bound
-    is ``>= 1/2``) where ``|mu| <= r``."""
-    gap = pairs.radius - np.linalg.norm(pairs.mean, axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        floor = special.ndtr(gap / np.sqrt(pairs.eigval[:, 0]))
-    return np.where(gap < 0, np.where(np.isfinite(floor), floor, 0.0), 0.5)
 
 
 def plan_risk(
