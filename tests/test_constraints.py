@@ -361,3 +361,19 @@ def test_constraints_bench_reports_every_shape():
     for row in result["rows"]:
         assert row["method"] == "pcc_bound" and row["pairs"] == row["horizon"] * row["neighbours"]
         assert row["median_ms"] > 0 and row["ratio_median"] > 0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lazy_kappa_table_gives_the_numbers_of_the_whole_table(dim):
+    """The table fills the intervals a query needs; filled piecewise, in any order, its
+    numbers are those of the table filled at once."""
+    from safety_filter.constraints import _KappaTable
+
+    eps = 0.0371
+    whole, piecewise = _KappaTable(dim, eps), _KappaTable(dim, eps)
+    every = np.concatenate([np.arange(0, 40), np.arange(300, 330), [whole.intervals - 1]])
+    reference = whole.coefficients(every)
+    rng = np.random.default_rng(dim)
+    for part in np.array_split(rng.permutation(every), 7):
+        np.testing.assert_array_equal(piecewise.coefficients(part), reference[part])
+    np.testing.assert_array_equal(piecewise.coefficients(every), reference)

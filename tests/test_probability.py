@@ -396,3 +396,37 @@ def test_unknown_method_and_options_are_rejected():
         collision_probability(**GOOD, method="monte_carlo", n_samples=0)
     with pytest.raises(ValueError, match="k_sigma must be >= 0"):
         collision_probability(**GOOD, method="bounding_volume", k_sigma=-1)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_halfspace_floor_is_below_every_halfspace_bound(dim):
+    """The lower bound that lets callers skip the half-space optimiser holds for the optimal
+    direction and for random directions, and is tight for isotropic covariances."""
+    rng = np.random.default_rng(40 + dim)
+    mean, cov, radius = random_cases(rng, 400, dim)
+    pairs = probability_module.make_pairs(mean, cov, np.zeros(dim), None, radius, 0.0)
+    floor = probability_module.halfspace_floor(pairs)
+    optimal = probability_module.optimal_halfspace(pairs)[1]
+    assert np.all(floor <= optimal * (1 + 1e-12) + 1e-300)
+    directions = rng.normal(size=(400, 8, dim))
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    values = probability_module.halfspace_probability(directions, pairs.m, pairs.eigval,
+                                                      pairs.radius)
+    assert np.all(floor[:, None] <= values * (1 + 1e-12) + 1e-300)
+    iso = probability_module.make_pairs(mean, np.tile(0.01 * np.eye(dim), (400, 1, 1)),
+                                        np.zeros(dim), None, radius, 0.0)
+    outside = np.linalg.norm(mean, axis=1) > radius
+    np.testing.assert_allclose(probability_module.halfspace_floor(iso)[outside],
+                               probability_module.optimal_halfspace(iso)[1][outside], rtol=1e-9)
+
+
+def test_pairs_take_selects_pairs():
+    rng = np.random.default_rng(5)
+    mean, cov, radius = random_cases(rng, 10, 3)
+    pairs = probability_module.make_pairs(mean, cov, np.zeros(3), None, radius, 0.0)
+    index = np.array([7, 2])
+    part = pairs.take(index)
+    assert part.batch_shape == (2,)
+    np.testing.assert_array_equal(part.m, pairs.m[index])
+    np.testing.assert_array_equal(probability_module.evaluate(part, "exact"),
+                                  probability_module.evaluate(pairs, "exact")[index])

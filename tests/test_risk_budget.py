@@ -10,7 +10,7 @@ from pcc_envs.predictions import Belief, Neighbour
 from pcc_envs.scenarios import Scenario
 from safety_filter.filter import SafetyFilter
 from safety_filter.probability import collision_probability
-from safety_filter.risk import RiskBudget, grid_floor, split_budget, step_risk
+from safety_filter.risk import EXACT_TOLERANCE, RiskBudget, grid_floor, split_budget, step_risk
 from safety_filter.wrappers import SafetyFilterWrapper
 
 N = 10
@@ -60,6 +60,32 @@ def test_step_risk_is_an_upper_bound_of_the_exact_probability():
                                   means, covs, 0.2, np.full(3, 0.2), method="exact")
     assert np.all(risk >= exact - 1e-12) and np.all(risk <= exact + 2e-6)
     assert risk[0] > 0.01 and risk[2] < 1e-12
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_step_risk_is_the_least_of_its_three_bounds(dim):
+    """The shortcuts (pcc_bound's half-space only where it can be the least, the exact value
+    only where no bound is below EXACT_TOLERANCE) give min(halfspace, pcc_bound, exact + tol)
+    of every pair, near and far."""
+    rng = np.random.default_rng(dim)
+    m = 40
+    rotation = np.linalg.qr(rng.normal(size=(m, dim, dim)))[0]
+    covs = np.einsum("bij,bj,bkj->bik", rotation, 10 ** rng.uniform(-3, -1, (m, dim)), rotation)
+    covs = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+    direction = rng.normal(size=(m, dim))
+    means = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(
+        0.2, 3.0, (m, 1))
+    robot_cov, radii = np.diag(rng.uniform(0.002, 0.02, dim)), rng.uniform(0.1, 0.3, m)
+    risk = step_risk(np.zeros(dim), robot_cov, means, covs, 0.2, radii)
+    pairs = (np.zeros((m, dim)), np.broadcast_to(robot_cov, covs.shape), means, covs, 0.2, radii)
+    exact = collision_probability(*pairs, method="exact")
+    expected = np.minimum.reduce([
+        collision_probability(*pairs, method="zhu2019"),
+        collision_probability(*pairs, method="pcc_bound"), exact + EXACT_TOLERANCE])
+    close = expected > 1e-9  # below it the half-space bound is charged as it is
+    assert close.sum() > 10 and (~close).sum() > 5
+    np.testing.assert_allclose(risk[close], expected[close], rtol=1e-12, atol=0)
+    assert np.all(risk[~close] <= 1e-9) and np.all(risk >= exact - 1e-8)
 
 
 def test_episode_budget_accounting_against_the_exact_probability():
