@@ -374,6 +374,6 @@ def test_lazy_kappa_table_gives_the_numbers_of_the_whole_table(dim):
     every = np.concatenate([np.arange(0, 40), np.arange(300, 330), [whole.intervals - 1]])
     reference = whole.coefficients(every)
     rng = np.random.default_rng(dim)
-    for part in np.array_split(rng.permutation(every), 7):
-        np.testing.assert_array_equal(piecewise.coefficients(part), reference[part])
+    for part in np.array_split(rng.permutation(len(every)), 7):
+        np.testing.assert_array_equal(piecewise.coefficients(every[part]), reference[part])
     np.testing.assert_array_equal(piecewise.coefficients(every), reference)
