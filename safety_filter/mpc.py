@@ -65,7 +65,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -266,8 +265,9 @@ class ChanceConstrainedMPC:
             nonlinear model. ``None`` switches this off. The collision rows stay valid for
             any linearisation point (they are convex).
 
-    The CasADi functions are built once per ``(model, horizon, max_neighbours, solver)`` and
-    shared by every instance. Copies and pickles carry the arguments and rebuild (cached).
+    The CasADi functions are built once per ``(model dynamics, horizon, max_neighbours,
+    solver)`` and shared by every instance (models compared by value, :func:`_model_key`).
+    Copies and pickles carry the arguments and rebuild (cached).
     """
 
     def __init__(
@@ -299,7 +299,7 @@ class ChanceConstrainedMPC:
             raise ValueError(f"relinearise_above must be >= 0 or None, got {relinearise_above}")
         self.relinearise_above = None if relinearise_above is None else float(relinearise_above)
         self._limits = model.state_limits
-        self._problem = _build(model, self.horizon, self.max_neighbours, solver)
+        self._problem = _problem_for(model, self.horizon, self.max_neighbours, solver)
         layout = self._problem.layout
         self._lbx = np.full(layout.n_w, -np.inf)
         self._ubx = np.full(layout.n_w, np.inf)
@@ -743,7 +743,30 @@ def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX, bloc
     return _RTI(rti_function, qp_data)
 
 
-@cache
+def _model_key(model: RobotModel) -> tuple:
+    """What the built problem depends on of a model, by value: its name, dynamics, input
+    bounds and state limits (CasADi functions by their serialisation)."""
+    limits = model.state_limits
+    return (
+        model.name, model.state_dim, model.input_dim, model.position_dim, model.f.serialize(),
+        model.u_low.tobytes(), model.u_high.tobytes(),
+        None if limits is None else (limits.rows.serialize(), limits.lower.tobytes(),
+                                     limits.upper.tobytes(), tuple(limits.attitude_rows)),
+    )
+
+
+_PROBLEMS: dict[tuple, _Problem] = {}
+
+
+def _problem_for(model: RobotModel, horizon: int, max_neighbours: int, solver: str) -> _Problem:
+    """The built problem of this size, shared by every model with the same dynamics (every
+    env makes its own model object; a rebuild costs far more than a filter step)."""
+    key = (_model_key(model), horizon, max_neighbours, solver)
+    if key not in _PROBLEMS:
+        _PROBLEMS[key] = _build(model, horizon, max_neighbours, solver)
+    return _PROBLEMS[key]
+
+
 def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) -> _Problem:
     """Build the NLP of the module docstring (SX, stage-ordered) and its solver."""
     nx, nu = model.state_dim, model.input_dim

@@ -126,7 +126,7 @@ def test_compiled_qp_data_gives_the_same_plans(cache, monkeypatch, model, n_agen
     for how in ("0", "sync"):
         monkeypatch.setenv("PCC_CODEGEN", how)
         solver = mpc.ChanceConstrainedMPC(*arguments)
-        solver._problem = mpc._build.__wrapped__(*arguments, "hpipm")  # not the shared cache
+        solver._problem = mpc._build(*arguments, "hpipm")  # not the shared cache
         solvers[how] = solver
     assert not solvers["0"]._problem.rti.compiled and solvers["sync"]._problem.rti.compiled
     for problem in problems:
