@@ -526,6 +526,7 @@ def _exact_single(
         return None
     cov = cov_r if cov_o is None else cov_r + cov_o
     mean = mean_r - mean_o
+    # in Python floats from here: the operations of the batched path, element by element
     if dim == 2:  # the closed form of symmetric_eigh, in scalars
         a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
         half_gap = math.hypot(0.5 * (a - c), b)
@@ -533,20 +534,21 @@ def _exact_single(
         small = (a * c - b * b) / big if big > 0 else 0.5 * (a + c) - half_gap
         angle = 0.5 * math.atan2(2.0 * b, a - c)
         cos, sin = math.cos(angle), math.sin(angle)
-        eigval = np.array([small, big])
-        m = np.array([cos * mean[1] - sin * mean[0], cos * mean[0] + sin * mean[1]])
+        x, y = float(mean[0]), float(mean[1])
+        eigval, m = [small, big], [cos * y - sin * x, cos * x + sin * y]
     else:
-        eigval, eigvec = np.linalg.eigh(cov)
-        m = eigvec.T @ mean
+        values, vectors = np.linalg.eigh(cov)
+        eigval, m = values.tolist(), (vectors.T @ mean).tolist()
     scale = max(eigval[-1], radius**2)
-    eigval = np.where(eigval > _ZERO_EIGENVALUE_RTOL * scale, eigval, 0.0)
+    eigval = [v if v > _ZERO_EIGENVALUE_RTOL * scale else 0.0 for v in eigval]
     if eigval[0] > 0 and eigval[-1] - eigval[0] <= _ISOTROPIC_RTOL * eigval[-1]:
-        return float(_isotropic(m, eigval[-1], radius))
-    std = np.sqrt(eigval)
-    m = np.abs(m)
-    key = std * (m + std)  # the order of _axis_order (a stable sort)
-    order = sorted(range(dim), key=key.__getitem__)
-    value = _ball_single(radius, m[order], std[order], _EXACT_NODES[dim])
+        return float(_isotropic(np.array(m), eigval[-1], radius))
+    std = [math.sqrt(v) for v in eigval]
+    m = [abs(v) for v in m]
+    key = [s * (v + s) for v, s in zip(m, std, strict=True)]  # the order of _axis_order
+    order = sorted(range(dim), key=key.__getitem__)  # (a stable sort)
+    value = _ball_single(radius, np.array([m[i] for i in order]),
+                         np.array([std[i] for i in order]), _EXACT_NODES[dim])
     return min(max(value, 0.0), 1.0)
 
 
@@ -576,21 +578,26 @@ def _ball_single(
 def _plainly_psd(cov: np.ndarray) -> np.ndarray | None:
     """``cov`` symmetrised as :func:`~safety_filter.validation.check_covariance` does, if it is
     finite, symmetric to that check's tolerance and has all principal minors >= 0 (so it is
-    positive semi-definite); else ``None``."""
-    if not np.isfinite(cov).all():
-        return None
-    scale = float(np.abs(cov).max())
-    if float(np.abs(cov - cov.T).max()) > SYMMETRY_RTOL * scale + _ATOL:
-        return None
-    cov = 0.5 * (cov + cov.T)
+    positive semi-definite); else ``None``. (In Python floats: the same IEEE operations as
+    the array expressions, without their per-call overhead on a 2x2 or 3x3 matrix.)"""
     c = cov.tolist()
-    if len(c) == 2:
+    n = len(c)
+    entries = [v for row in c for v in row]
+    if not all(math.isfinite(v) for v in entries):
+        return None
+    scale = max(abs(v) for v in entries)
+    asymmetry = max(abs(c[i][j] - c[j][i]) for i in range(n) for j in range(n))
+    if asymmetry > SYMMETRY_RTOL * scale + _ATOL:
+        return None
+    c = [[0.5 * (c[i][j] + c[j][i]) for j in range(n)] for i in range(n)]
+    if n == 2:
         (a, b), (_, d) = c
-        return cov if a >= 0 and d >= 0 and a * d - b * b >= 0 else None
+        return np.array(c) if a >= 0 and d >= 0 and a * d - b * b >= 0 else None
     (a, b, e), (_, d, f), (_, _, g) = c
     if min(a, d, g, a * d - b * b, a * g - e * e, d * g - f * f) < 0:
         return None
-    return cov if a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e) >= 0 else None
+    determinant = a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e)
+    return np.array(c) if determinant >= 0 else None
 
 
 def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:
