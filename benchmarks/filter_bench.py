@@ -15,6 +15,13 @@ solve inside it (QP data and QP). Per setup (``unicycle-4-swap``, ``quadrotor-6-
 
 ``--plot FILE`` adds the scaling sweep (per-robot whole-call median against the number of
 neighbours: 2-16 unicycles, 2-10 quadrotors) and draws it.
+
+``--risk`` adds the episode-risk accounting of every robot-step of the 4-unicycle and
+6-quadrotor swaps (:func:`safety_filter.risk.step_risk` at the EKF prediction of the executed
+step, as the filter charges it), recorded in the swap and replayed, interleaved, beside the
+baseline: the same value computed by evaluating the exact probability and ``pcc_bound`` for
+every pair whose half-space bound is not negligible (the accounting before it skipped what a
+bound decides): CPU microseconds per call, their ratio and the largest difference.
 """
 
 from __future__ import annotations
@@ -38,6 +45,8 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
     parser.add_argument("--max-steps", type=int, default=150,
                         help="steps per swap (default 150 = 15 s)")
     parser.add_argument("--plot", metavar="FILE", help="also run the scaling sweep, write a PNG")
+    parser.add_argument("--risk", action="store_true",
+                        help="also time the risk accounting against its baseline")
     parser.set_defaults(func=run)
 
 
@@ -96,6 +105,78 @@ def bench_setup(model: str, n_agents: int, seed: int = 0, max_steps: int = 150) 
     }
 
 
+def _risk_inputs(model: str, n_agents: int, seed: int, max_steps: int) -> list[tuple]:
+    """``step_risk`` arguments of every robot-step of one filtered swap (the filter's own
+    charge: the belief predicted under the safe input, the neighbours at index 1)."""
+    import numpy as np
+
+    import pcc_envs
+    from agents.goal_seeking import GoalSeeking
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
+                                                    scenario="swap", max_steps=max_steps))
+    base, policy = env.unwrapped, GoalSeeking(keep_right=0.5)
+    observations, _ = env.reset(seed=seed)
+    d, inputs = base.model.position_dim, []
+    while env.agents:
+        before = {agent: (base.belief(agent), base.neighbour_predictions(
+            agent, env.filters[agent].horizon)) for agent in env.agents}
+        observations, _, _, _, infos = env.step(policy.act(observations, env))
+        for agent, (belief, neighbours) in before.items():
+            if agent not in infos or not neighbours:
+                continue
+            u_safe = infos[agent]["filter"]["plan_inputs"][0]
+            mean, jac = base.model.step_with_jacobian_batch(belief.mean[None], u_safe[None])
+            cov = jac[0] @ belief.cov @ jac[0].T + env.filters[agent].process_cov
+            cov = 0.5 * (cov + cov.T)
+            inputs.append((mean[0, :d], cov[:d, :d], np.array([b.means[1] for b in neighbours]),
+                           np.array([b.covs[1] for b in neighbours]), base.robot_radius,
+                           np.array([b.radius for b in neighbours])))
+    return inputs
+
+
+def _baseline_step_risk(robot_mean, robot_cov, means, covs, robot_radius, radii):
+    """The accounting the baseline did: exact and ``pcc_bound`` of every pair whose
+    half-space bound exceeds 1e-9 (one validated call each), least of the three bounds."""
+    import numpy as np
+
+    from safety_filter.probability import collision_probability
+    from safety_filter.risk import EXACT_TOLERANCE, halfspace_tail
+
+    bound = halfspace_tail(robot_mean - means, robot_cov + covs, robot_radius + radii)
+    close = bound > 1e-9
+    if close.any():
+        pairs = (np.broadcast_to(robot_mean, means.shape)[close],
+                 np.broadcast_to(robot_cov, covs.shape)[close], means[close], covs[close],
+                 robot_radius, radii[close])
+        exact = np.atleast_1d(collision_probability(*pairs, method="exact"))
+        pcc = np.atleast_1d(collision_probability(*pairs, method="pcc_bound"))
+        bound[close] = np.minimum(np.minimum(bound[close], pcc), exact + EXACT_TOLERANCE)
+    return bound
+
+
+def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 60,
+                    repeats: int = 3) -> dict[str, Any]:
+    """Risk accounting per robot-step, ours beside the baseline (CPU time, interleaved)."""
+    import numpy as np
+
+    from safety_filter.risk import step_risk
+
+    inputs = _risk_inputs(model, n_agents, seed, max_steps)
+    times = {"ours": 0.0, "baseline": 0.0}
+    for _ in range(repeats):
+        for name, function in (("ours", step_risk), ("baseline", _baseline_step_risk)):
+            start = time.process_time()
+            for arguments in inputs:
+                function(*arguments)
+            times[name] += time.process_time() - start
+    diff = max(float(np.abs(step_risk(*a) - _baseline_step_risk(*a)).max()) for a in inputs)
+    ours, baseline = (1e6 * times[k] / (repeats * len(inputs)) for k in ("ours", "baseline"))
+    return {"setup": f"{model}-{n_agents}-swap", "calls": len(inputs), "ours_cpu_us": ours,
+            "baseline_cpu_us": baseline, "speedup": baseline / ours, "max_abs_diff": diff}
+
+
 def scaling(seed: int = 0, max_steps: int = 60) -> list[dict[str, Any]]:
     """Per-robot whole-call median against the neighbour count, both models."""
     import numpy as np
@@ -141,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         result["scaling"] = scaling(args.seed)
         plot_scaling(result["scaling"], args.plot)
+    if args.risk:
+        result["risk"] = [risk_accounting(model, n, args.seed, min(args.max_steps, 60))
+                          for model, n in SETUPS[:2]]
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
         return 0
@@ -151,4 +235,8 @@ def run(args: argparse.Namespace) -> int:
               f"{row['qp_median_ms']:>7.2f} {row['outside_qp_share']:>8.0%} "
               f"{row['env_step_ms_per_agent']:>10.3f} {row['filter_over_env']:>9.1f}x")
     print("(ms per robot-step, medians; outside = share of the call outside the MPC solve)")
+    for row in result.get("risk", []):
+        print(f"risk accounting {row['setup']}: {row['ours_cpu_us']:.0f} us per robot-step "
+              f"against the baseline's {row['baseline_cpu_us']:.0f} us "
+              f"({row['speedup']:.1f}x, CPU; largest difference {row['max_abs_diff']:.1g})")
     return 0

@@ -16,6 +16,15 @@ def test_bench_filter_row_is_consistent():
     assert row["filter_over_env"] > 0
 
 
+def test_bench_filter_risk_row_matches_its_baseline():
+    """The risk accounting and its baseline charge the same numbers on the recorded steps."""
+    from benchmarks.filter_bench import risk_accounting
+
+    row = risk_accounting("unicycle", 3, seed=0, max_steps=8, repeats=1)
+    assert row["setup"] == "unicycle-3-swap" and row["calls"] == 3 * 8
+    assert row["max_abs_diff"] == 0.0 and row["ours_cpu_us"] > 0 and row["baseline_cpu_us"] > 0
+
+
 @pytest.mark.parametrize("argv, message", [
     (["bench", "filter", "--max-steps", "0"], "--max-steps must be a positive integer"),
     (["bench", "constraints", "--repeats", "0"], "--repeats must be a positive integer"),
