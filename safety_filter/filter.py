@@ -677,7 +677,32 @@ class SafetyFilter:
     def _checked_neighbours(
         self, neighbours: Sequence[Any]
     ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-        """Names, radii ``(k,)``, means ``(k, N+1, d)`` and covariances ``(k, N+1, d, d)``."""
+        """Names, radii ``(k,)``, means ``(k, N+1, d)`` and covariances ``(k, N+1, d, d)``.
+
+        Predictions of one length (the env's) are checked together; anything else, and any
+        invalid input, goes through :meth:`_checked_one_by_one`, which names the neighbour."""
+        n, d = self.horizon, self.model.position_dim
+        try:
+            names = [str(neighbour.name) for neighbour in neighbours]
+            radii = np.array([float(neighbour.radius) for neighbour in neighbours])
+            means = np.array([neighbour.means for neighbour in neighbours], dtype=float)
+            covs = np.array([neighbour.covs for neighbour in neighbours], dtype=float)
+        except (AttributeError, TypeError, ValueError):
+            return self._checked_one_by_one(neighbours)
+        if not names:
+            return names, np.zeros(0), np.zeros((0, n + 1, d)), np.zeros((0, n + 1, d, d))
+        steps = means.shape[1] if means.ndim == 3 else 0
+        if not (means.ndim == 3 and steps >= n + 1 and means.shape[2] == d
+                and covs.shape == (len(names), steps, d, d) and np.all(radii > 0)
+                and np.isfinite(means).all() and np.isfinite(covs).all()):
+            return self._checked_one_by_one(neighbours)
+        return (names, radii, np.ascontiguousarray(means[:, : n + 1]),
+                np.ascontiguousarray(covs[:, : n + 1]))
+
+    def _checked_one_by_one(
+        self, neighbours: Sequence[Any]
+    ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_checked_neighbours` neighbour by neighbour (errors name the neighbour)."""
         n, d = self.horizon, self.model.position_dim
         names, radii, means, covs = [], [], [], []
         for i, neighbour in enumerate(neighbours):
