@@ -337,7 +337,7 @@ def test_coefficients_equal_the_recorded_reference(dim, method, eps):
 def test_covariance_fast_accept_matches_the_check(dim):
     """Exactly symmetric positive definite input is accepted as is; slightly asymmetric,
     singular and zero covariances take validation's path with the same result."""
-    from safety_filter.constraints import _covariance
+    from safety_filter.constraints import checked_covariance
     from safety_filter.validation import check_covariance
 
     _, cov, _, _ = random_setup(70 + dim, 50, dim)
@@ -346,12 +346,12 @@ def test_covariance_fast_accept_matches_the_check(dim):
     asymmetric[:, 0, 1] *= 1 + 1e-12
     for value in (cov, asymmetric, np.zeros((4, dim, dim)), np.diag([0.04] + [0.0] * (dim - 1)),
                   cov.tolist()):
-        np.testing.assert_array_equal(_covariance("c", value, dim),
+        np.testing.assert_array_equal(checked_covariance("c", value, dim),
                                       check_covariance("c", value, dim))
     bad = cov.copy()
     bad[3] *= -1
     with pytest.raises(ValueError, match=r"c\[3\] is not positive semi-definite"):
-        _covariance("c", bad, dim)
+        checked_covariance("c", bad, dim)
 
 
 def test_constraints_bench_reports_every_shape():
@@ -362,3 +362,19 @@ def test_constraints_bench_reports_every_shape():
     for row in result["rows"]:
         assert row["method"] == "pcc_bound" and row["pairs"] == row["horizon"] * row["neighbours"]
         assert row["median_ms"] > 0 and row["ratio_median"] > 0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lazy_kappa_table_gives_the_numbers_of_the_whole_table(dim):
+    """The table fills the intervals a query needs; filled piecewise, in any order, its
+    numbers are those of the table filled at once."""
+    from safety_filter.constraints import _KappaTable
+
+    eps = 0.0371
+    whole, piecewise = _KappaTable(dim, eps), _KappaTable(dim, eps)
+    every = np.concatenate([np.arange(0, 40), np.arange(300, 330), [whole.intervals - 1]])
+    reference = whole.coefficients(every)
+    rng = np.random.default_rng(dim)
+    for part in np.array_split(rng.permutation(len(every)), 7):
+        np.testing.assert_array_equal(piecewise.coefficients(every[part]), reference[part])
+    np.testing.assert_array_equal(piecewise.coefficients(every), reference)
