@@ -15,13 +15,6 @@ PACKAGES = ("pcc_envs", "safety_filter", "agents", "train", "experiments", "benc
 MAX_FUNCTION_LINES = 80
 MODEL_MODULE = Path("pcc_envs", "models.py")
 
-# Functions allowed to be longer for now, (module, function name). Both are being split on
-# another branch; remove each entry once that work is merged.
-LONG_FUNCTIONS_ALLOWED = {
-    (Path("safety_filter", "mpc.py"), "_build"),
-    (Path("safety_filter", "filter.py"), "_step"),
-}
-
 
 def _modules() -> list[Path]:
     return sorted(path.relative_to(ROOT) for package in PACKAGES
@@ -52,7 +45,6 @@ def test_no_function_is_longer_than_80_lines(module):
         for node in ast.walk(_tree(module))
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
         and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
-        and (module, node.name) not in LONG_FUNCTIONS_ALLOWED
     ]
     assert not long, f"{module}: split {', '.join(long)}"
 
@@ -67,11 +59,3 @@ def test_no_branch_on_a_model_name_outside_the_models_module(module):
         and any(_names_a_model(operand) for operand in (node.left, *node.comparators))
     ]
     assert not found, f"{module} compares a model name at {', '.join(found)}"
-
-
-def test_the_allowed_long_functions_still_exist():
-    # an entry left behind after its function was split or renamed hides nothing, but misleads
-    for module, name in LONG_FUNCTIONS_ALLOWED:
-        names = {node.name for node in ast.walk(_tree(module))
-                 if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))}
-        assert name in names, f"{module}: {name} is gone; drop it from LONG_FUNCTIONS_ALLOWED"
