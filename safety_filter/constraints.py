@@ -58,6 +58,7 @@ from safety_filter.validation import (
     check_method,
     check_points,
     check_radius,
+    eigh2,
 )
 
 #: The methods with an MPC form (:data:`safety_filter.methods.METHODS`).
@@ -306,18 +307,6 @@ def _flat_batch(**arrays: tuple[np.ndarray, int]) -> tuple[tuple[int, ...], list
     return batch, flat
 
 
-def _eigh2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Eigenvalues ``small <= big`` of ``[[a, b], [b, c]]`` and ``(cos, sin)`` of the angle of
-    the big one's eigenvector: the formulas of :func:`~safety_filter.validation.symmetric_eigh`
-    (the small eigenvalue from the determinant, accurate near singular) on component arrays."""
-    half_gap = np.hypot(0.5 * (a - c), b)
-    big = 0.5 * (a + c) + half_gap
-    with np.errstate(divide="ignore", invalid="ignore"):
-        small = np.where(big > 0, (a * c - b * b) / big, 0.5 * (a + c) - half_gap)
-    angle = 0.5 * np.arctan2(2.0 * b, a - c)
-    return small, big, np.cos(angle), np.sin(angle)
-
-
 def _positive_definite(matrix: np.ndarray) -> bool:
     """Whether every symmetric ``(..., d, d)`` matrix has a floating-point Cholesky (LDL^T)
     factorisation with positive pivots (unrolled for d = 2, 3)."""
@@ -353,12 +342,12 @@ def checked_covariance(name: str, value: Any, dim: int) -> np.ndarray:
 
 def _symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Symmetric eigen-decomposition ``(values (B, d) ascending, vectors (B, d, d))``: the
-    closed form :func:`_eigh2` in 2-D (the numbers of ``validation.symmetric_eigh``, without
-    its stacking), LAPACK in 3-D (a closed-form 3x3 solver measured no faster on 100-200
-    matrices: it takes ~200 small-array operations)."""
+    closed form :func:`~safety_filter.validation.eigh2` in 2-D (the numbers of
+    ``validation.symmetric_eigh``, without its stacking), LAPACK in 3-D (a closed-form 3x3
+    solver takes ~200 small-array operations and is no faster on the filter's batches)."""
     if matrix.shape[-1] == 3:
         return np.linalg.eigh(matrix)
-    small, big, cos, sin = _eigh2(matrix[:, 0, 0], matrix[:, 0, 1], matrix[:, 1, 1])
+    small, big, cos, sin = eigh2(matrix[:, 0, 0], matrix[:, 0, 1], matrix[:, 1, 1])
     values = np.empty((len(small), 2))
     vectors = np.empty((len(small), 2, 2))
     values[:, 0], values[:, 1] = small, big

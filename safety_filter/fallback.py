@@ -40,14 +40,6 @@ ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away
 _TIE = 1e-6  # relative tolerance of equal risks
 
 
-def rollout(model: RobotModel, mean: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """States ``(len(inputs) + 1, nx)`` of ``inputs`` applied from ``mean`` (no noise)."""
-    states = [np.asarray(mean, dtype=float)]
-    for u in inputs:
-        states.append(model.step(states[-1], u))
-    return np.array(states)
-
-
 def stop_plan(model: RobotModel, mean: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """The stop (brake / level out) from ``mean``: states ``(N + 1, nx)``, inputs ``(N, nu)``."""
     return level_out_rollout(model, mean, horizon)
@@ -61,7 +53,7 @@ def shifted_plan(
     if inputs is None:
         return None
     shifted = np.vstack([inputs[1:], inputs[-1:]])
-    return rollout(model, mean, shifted), shifted
+    return model.rollout(mean, shifted), shifted
 
 
 def turn_away(
@@ -109,7 +101,7 @@ def turn_away(
     if n_full < horizon:
         omegas[n_full] = np.sign(rate) * rest / model.dt
     new_inputs = np.column_stack([np.zeros(horizon), omegas])
-    return rollout(model, mean, new_inputs), new_inputs
+    return model.rollout(mean, new_inputs), new_inputs
 
 
 def least_risk(

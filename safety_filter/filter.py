@@ -554,7 +554,7 @@ class SafetyFilter:
         if self._plan_states is None:
             cold = cold_input if model.state_limits is None else model.fallback_input
             inputs = np.tile(model.clip_input(cold), (self.horizon, 1))
-            states = recovery.rollout(model, mean, inputs)
+            states = model.rollout(mean, inputs)
             return states, inputs, model.jacobians_batch(states[:-1], inputs)[0]
         prev_states, prev_inputs = self._plan_states, self._plan_inputs
         last = model.step(prev_states[-1], prev_inputs[-1])
@@ -634,7 +634,7 @@ class SafetyFilter:
         model, n = self.model, self.horizon
         candidates: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         if solution.success:
-            candidates["recovery"] = (recovery.rollout(model, mean, solution.inputs),
+            candidates["recovery"] = (model.rollout(mean, solution.inputs),
                                       solution.inputs)
         shifted = recovery.shifted_plan(model, mean, self._plan_inputs)
         if shifted is not None:

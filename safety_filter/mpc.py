@@ -69,7 +69,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from pcc_envs.models import RobotModel
+from pcc_envs.models import BufferedFunction, RobotModel
 from pcc_envs.scripted import level_out_rollout
 from safety_filter import codegen
 from safety_filter.constraints import casadi_constraint
@@ -469,36 +469,10 @@ def _named_status(status: object) -> str:
     return f"{code} ({_HPIPM_STATUS[code]})" if code in _HPIPM_STATUS else text
 
 
-class _Buffered:
-    """Call a CasADi function with dense inputs/outputs through its zero-copy buffers.
-
-    Avoids the ``DM`` conversions of a normal call (a noticeable share of a solve). Not
-    re-entrant: one call at a time (the MPC is single-threaded).
-    """
-
-    def __init__(self, function: ca.Function):
-        self._buffer, self._evaluate = function.buffer()
-        self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
-        self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
-        for i, array in enumerate(self._inputs):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self._outputs):
-            self._buffer.set_res(i, memoryview(array))
-
-    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        for array, value in zip(self._inputs, args, strict=True):
-            array[...] = value
-        self._evaluate()
-        return [out.copy() for out in self._outputs]
-
-    def stats(self) -> dict:
-        """Statistics of the last call (for ``pcc_mpc_rti``: those of its QP solver)."""
-        return self._buffer.stats()
-
-
 class _RTI:
     """The RTI function ``rti(w_bar, p, lbx, ubx) -> (w, lam_a, A)`` called through
-    :class:`_Buffered`, with the QP data compiled to C (:mod:`safety_filter.codegen`).
+    :class:`~pcc_envs.models.BufferedFunction`, with the QP data compiled to C
+    (:mod:`safety_filter.codegen`).
 
     Until the compiled library of the QP-data function is ready (built in the background on
     first use, then cached on disk) the interpreted function is used; the switch happens
@@ -510,7 +484,7 @@ class _RTI:
         self._make = make
         self.build = codegen.build(qp_data, _CODEGEN_MIN_INSTRUCTIONS)
         compiled = self.build.poll()
-        self._call = _Buffered(make(compiled if compiled is not None else qp_data))
+        self._call = BufferedFunction(make(compiled if compiled is not None else qp_data))
         self._pending = compiled is None and self.build.reason == "pending"
 
     @property
@@ -522,7 +496,7 @@ class _RTI:
         if self._pending:
             compiled = self.build.poll()
             if compiled is not None:
-                self._call = _Buffered(self._make(compiled))
+                self._call = BufferedFunction(self._make(compiled))
             self._pending = compiled is None and self.build.reason == "pending"
         return self._call(*args)
 
