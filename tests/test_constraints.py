@@ -310,7 +310,7 @@ REFERENCE = Path(__file__).parent / "data" / "constraint_reference.npz"
 def test_coefficients_equal_the_recorded_reference(dim, method, eps):
     """The coefficients equal those of the implementation before the closed-form speed-up
     (every tenth pair recorded in tests/data/constraint_reference.npz, at commit 51f0f2a)."""
-    from benchmarks.constraints_bench import filter_like_inputs
+    from safety_filter.testing import filter_like_inputs
 
     reference = np.load(REFERENCE)
     d_ref, cov_robot, cov_obstacle, radius = equivalence_cases(60 + dim, 400, dim)
