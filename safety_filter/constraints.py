@@ -287,26 +287,6 @@ def _bounding_volume_form(pairs: probability.Pairs, k_sigma: float) -> tuple:
     return _quadratic_form(inverse, np.where(singular, 0.0, 1.0))
 
 
-def _flat_batch(**arrays: tuple[np.ndarray, int]) -> tuple[tuple[int, ...], list[np.ndarray]]:
-    """:func:`~safety_filter.validation.broadcast_batch` (same errors), then each array
-    flattened to ``(B,) + core shape``; scalars (0-d) stay scalars for numpy to broadcast."""
-    shapes = [a.shape[:a.ndim - core] for a, core in arrays.values()]
-    try:
-        batch = np.broadcast_shapes(*shapes)
-    except ValueError:
-        broadcast_batch(**arrays)  # raises the error that lists every batch shape
-        raise
-    flat = []
-    for (array, core), shape in zip(arrays.values(), shapes, strict=True):
-        if array.ndim == 0:
-            flat.append(array)
-            continue
-        if shape != batch:
-            array = np.broadcast_to(array, batch + array.shape[array.ndim - core:])
-        flat.append(array.reshape((-1,) + array.shape[len(batch):]))
-    return batch, flat
-
-
 def _positive_definite(matrix: np.ndarray) -> bool:
     """Whether every symmetric ``(..., d, d)`` matrix has a floating-point Cholesky (LDL^T)
     factorisation with positive pivots (unrolled for d = 2, 3)."""
@@ -391,7 +371,8 @@ def constraint_coefficients(
     cov_obstacle = checked_covariance(
         "cov_obstacle", np.zeros((dim, dim)) if cov_obstacle is None else cov_obstacle, dim
     )
-    batch, (d_ref, covx, covs, rx, rs, eps) = _flat_batch(
+    batch, (d_ref, covx, covs, rx, rs, eps) = broadcast_batch(
+        flat=True,
         d_ref=(d_ref, 1),
         cov_robot=(cov_robot, 2),
         cov_obstacle=(cov_obstacle, 2),

@@ -158,13 +158,16 @@ def check_method(method: Any, methods: Iterable[str], name: str = "method") -> s
     return method
 
 
-def broadcast_batch(**arrays: tuple[np.ndarray, int]) -> tuple[tuple[int, ...], list[np.ndarray]]:
+def broadcast_batch(
+    flat: bool = False, **arrays: tuple[np.ndarray, int]
+) -> tuple[tuple[int, ...], list[np.ndarray]]:
     """Broadcast the leading (batch) axes of several arrays.
 
     Each keyword is ``name=(array, core_ndim)`` where the last ``core_ndim`` axes are not
     batched (1 for points, 2 for covariances, 0 for radii). Returns the common batch shape and
-    the arrays broadcast to ``batch + core shape``; raises a ``ValueError`` that lists every
-    batch shape if they do not broadcast.
+    the arrays broadcast to ``batch + core shape`` (``flat``: flattened to ``(B,) + core
+    shape``, with 0-d arrays left as scalars for numpy to broadcast); raises a ``ValueError``
+    that lists every batch shape if they do not broadcast.
     """
     batches = {
         name: array.shape[: array.ndim - core] for name, (array, core) in arrays.items()
@@ -174,8 +177,12 @@ def broadcast_batch(**arrays: tuple[np.ndarray, int]) -> tuple[tuple[int, ...], 
     except ValueError:
         listed = ", ".join(f"{name} {shape}" for name, shape in batches.items())
         raise ValueError(f"batch shapes do not broadcast: {listed}") from None
-    out = [
-        np.broadcast_to(array, batch + array.shape[array.ndim - core:])
-        for array, core in arrays.values()
-    ]
+    out = []
+    for (array, core), shape in zip(arrays.values(), batches.values(), strict=True):
+        if flat and array.ndim == 0:
+            out.append(array)
+            continue
+        if not flat or shape != batch:
+            array = np.broadcast_to(array, batch + array.shape[array.ndim - core:])
+        out.append(array.reshape((-1,) + array.shape[len(batch):]) if flat else array)
     return batch, out
