@@ -57,6 +57,10 @@ ROW_KEYS = (
 
 DEFAULT_BIN_EDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0)
 
+BASE_CONFIG = FilterConfig(risk_allocation="episode")
+"""The filter options ``pcc calibrate`` starts from (its options override them): epsilon is the
+episode budget whatever the library default of ``risk_allocation``."""
+
 NOMINAL = "unfiltered"
 """The ``method`` of the reference row: the same seeded episodes with the nominal policy alone
 (no filter; ``budget`` is ``None``), so that rates and time to goal have a baseline."""
@@ -386,7 +390,7 @@ def command_of(result: dict[str, Any]) -> str:
               f"--episodes {rows[0]['episodes'] + rows[0].get('lost_episodes', 0)}",
               f"--seed {result['seed']}"]
     parts += [f"--env {key}={json.dumps(value)}" for key, value in spec["env_options"].items()]
-    defaults = FilterConfig(risk_allocation="episode")
+    defaults = BASE_CONFIG
     for name, value in config.items():
         if name not in ("epsilon", "method") and value != getattr(defaults, name):
             parts.append(f"--{name.replace('_', '-')} {value}")

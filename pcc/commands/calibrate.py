@@ -52,17 +52,16 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     from agents.run import RunSpec
     from experiments.calibration import (
+        BASE_CONFIG,
         calibrate,
         make_episode_runner,
         plot_reliability,
         step_calibration,
     )
-    from safety_filter.config import FilterConfig
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
-    base = FilterConfig(risk_allocation="episode")
-    config = options.filter_config(args, base)
+    config = options.filter_config(args, BASE_CONFIG)
     for budget in args.budgets:
         config.replace(epsilon=budget)  # validates every budget before anything runs
     for method in args.methods:

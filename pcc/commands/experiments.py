@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction,
         description="Seeded swaps at eps from 0.01 to 0.3 for thomas2021 and pcc_bound: "
         "success rate and the per-step collision probability under the robots' beliefs "
         "(Monte Carlo) against eps. Unset options take experiments.epsilon_sweep.SWEEP "
-        "(4 unicycles, a small 0.03 m filter margin).")
+        "(4 unicycles, the paper's per-step reading without a margin: PAPER_READING).")
     sweep.add_argument("--runs", type=int, default=5, help="runs per point (default 5)")
     sweep.add_argument("--epsilons", nargs="+", type=float, default=None,
                        help="thresholds (default 0.01 0.02 0.05 0.1 0.15 0.2 0.25 0.3)")
