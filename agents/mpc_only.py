@@ -50,7 +50,7 @@ class MPCOnly:
             )
             actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
         for agent, info in infos.items():
-            base.publish_plan(agent, info.plan_means, info.plan_covs)
+            base.publish_plan(agent, info.plan_means, info.publish_covs)
         self.last_infos = infos
         return actions
 

@@ -26,19 +26,40 @@ def _symmetrise(cov: np.ndarray) -> np.ndarray:
 
 
 def propagate_covariance(
-    cov: np.ndarray, jacobians: np.ndarray, process_cov: np.ndarray
+    cov: np.ndarray,
+    jacobians: np.ndarray,
+    process_cov: np.ndarray,
+    measurement: tuple[tuple[int, ...], np.ndarray] | None = None,
 ) -> np.ndarray:
-    """The EKF covariance prediction ``P_{k+1} = A_k P_k A_k^T + Q`` (symmetrised) along the
-    Jacobians ``A_k`` ``(N, nx, nx)`` from ``P_0 = cov`` ``(nx, nx)``: ``(N + 1, nx, nx)``.
+    """The EKF's predicted covariances along the Jacobians ``A_k`` ``(N, nx, nx)`` from
+    ``P_0 = cov`` ``(nx, nx)``: ``(N + 1, nx, nx)`` (symmetrised).
 
-    One robot's belief over a horizon; the recursion is sequential in ``k``. The safety
-    filter propagates its covariances with it along the previous plan's linearisation.
+    Without ``measurement``: the open-loop prediction ``P_{k+1} = A_k P_k A_k^T + Q`` (the
+    paper's "last-loop" propagation), the covariance of the state ``k`` steps ahead given only
+    what is known now. With ``measurement = (measured indices, R)``: the covariance the EKF will
+    *predict* at step ``k`` when the pose is measured at every step in between (the Riccati
+    recursion ``P_{k+1} = A_k P_k^+ A_k^T + Q``, ``P_k^+`` the Joseph-form update of ``P_k``
+    for ``k >= 1``; ``P_1`` is the same in both). Covariances do not depend on the measured
+    values, so these are the one-step covariances the robot will plan and account with when
+    it reaches step ``k``. The recursion is sequential in ``k``.
     """
     covs = np.empty((len(jacobians) + 1,) + cov.shape)
     covs[0] = cov
+    if measurement is not None:
+        indices, noise = measurement
+        measured = np.asarray(indices)
+        h = np.zeros((len(measured), cov.shape[0]))
+        h[np.arange(len(measured)), measured] = 1.0
+        eye = np.eye(cov.shape[0])
+    prior = cov
     for k, a in enumerate(jacobians):
-        nxt = a @ covs[k] @ a.T + process_cov
-        covs[k + 1] = 0.5 * (nxt + nxt.T)
+        if measurement is not None and k > 0:
+            cov_h = prior[:, measured]  # P H^T
+            gain = cov_h @ np.linalg.inv(cov_h[measured] + noise)
+            i_kh = eye - gain @ h
+            prior = i_kh @ prior @ i_kh.T + gain @ noise @ gain.T
+        nxt = a @ prior @ a.T + process_cov
+        prior = covs[k + 1] = 0.5 * (nxt + nxt.T)
     return covs
 
 

@@ -24,6 +24,14 @@ reading); ``"horizon"`` -- any of the ``N`` planned steps, by Boole's inequality
 gets ``epsilon / N``; ``"episode"`` -- any collision of this robot with anything during the
 episode (:mod:`safety_filter.risk`)."""
 
+PLAN_UNCERTAINTIES = ("replanning", "open_loop")
+"""How a plan's uncertainty is predicted: ``"replanning"`` -- the robot's covariances along the
+plan are those its EKF will predict at each step (pose measured at every step,
+:func:`pcc_envs.ekf.propagate_covariance` with the measurement), and the plan it publishes
+carries the measured deviation of re-planning on top (:mod:`safety_filter.replanning`), so
+that neighbours plan against where it will really be; ``"open_loop"`` -- the paper's
+"last-loop" propagation without measurements, published as it is."""
+
 MIN_EPSILON = 1e-9
 """Smallest accepted ``epsilon``: below it ``1 - epsilon`` is too close to 1 in double precision
 for the chi-square quantiles of the constraint forms."""
@@ -49,6 +57,8 @@ class FilterConfig:
         slack_tolerance: largest slack (m) still counted as zero.
         risk_allocation: one of :data:`RISK_ALLOCATIONS` (default ``"episode"``; ``"step"`` is
             the paper's reading).
+        plan_uncertainty: one of :data:`PLAN_UNCERTAINTIES` (default ``"replanning"``;
+            ``"open_loop"`` is the paper's propagation).
     """
 
     epsilon: float = field(default=0.05, metadata={
@@ -67,6 +77,11 @@ class FilterConfig:
         "help": "what epsilon bounds: one planned step and neighbour (step), any step of the "
                 "plan (horizon), or any collision in the episode (episode)",
         "choices": RISK_ALLOCATIONS})
+    plan_uncertainty: str = field(default="replanning", metadata={
+        "help": "uncertainty of a plan: filtered covariances plus the measured deviation of "
+                "re-planning in published plans (replanning), or the paper's open-loop "
+                "propagation (open_loop)",
+        "choices": PLAN_UNCERTAINTIES})
 
     def __post_init__(self) -> None:
         _check_real("epsilon", self.epsilon)
@@ -76,6 +91,7 @@ class FilterConfig:
         _check_choice("method", self.method, CONSTRAINT_METHODS)
         _check_choice("solver", self.solver, SOLVERS)
         _check_choice("risk_allocation", self.risk_allocation, RISK_ALLOCATIONS)
+        _check_choice("plan_uncertainty", self.plan_uncertainty, PLAN_UNCERTAINTIES)
         if self.horizon is not None and not (
             isinstance(self.horizon, numbers.Integral) and not isinstance(self.horizon, bool)
             and self.horizon >= 1

@@ -18,9 +18,17 @@ each step is planned with the remaining budget spread over the remaining steps
 (:mod:`safety_filter.risk`, derivation in ``docs/safety_filter.md``).
 
 Beliefs over the horizon ("last loop", as in the paper): the robot's covariance is propagated by
-the EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` with the Jacobians ``A_k`` of the previous
-solve's linearisation (the previous plan, shifted by one step), so covariances are numbers
-during a solve. The constraint coefficients of each (step, neighbour) pair come from
+the EKF prediction with the Jacobians ``A_k`` of the previous solve's linearisation (the
+previous plan, shifted by one step), so covariances are numbers during a solve. With
+``plan_uncertainty="replanning"`` (default) and a known measurement covariance the prediction
+expects the pose to be measured at every step (:func:`pcc_envs.ekf.propagate_covariance`):
+the row of planned step ``k`` uses the one-step covariance the robot will account with when
+it gets there, so a plan that is feasible now stays feasible for the beliefs it predicts, and
+the plan it publishes carries the measured re-planning deviation on top
+(:mod:`safety_filter.replanning`). ``"open_loop"`` is the paper's
+``P_{k+1} = A_k P_k A_k^T + Q`` without measurements, published as it is.
+
+The constraint coefficients of each (step, neighbour) pair come from
 :func:`safety_filter.constraints.constraint_coefficients` at the warm-start relative mean; each
 row is scaled by the inverse norm of its gradient there, so constraint values and slacks are
 approximately distances to the constraint boundary in metres.
@@ -62,11 +70,13 @@ from safety_filter.mpc import (
     filter_cost,
     goal_cost,
 )
+from safety_filter.replanning import PlanDeviation
 from safety_filter.risk import RiskBudget, plan_risk, reach_relevance, split_budget, step_risk
 
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _OVERSPEND_TOLERANCE = 1e-3  # relative: step risk above budget * (1 + this) is overspent
+_COPIED_STATE = ("budget", "deviation")  # state objects a step mutates (see snapshot)
 _LIMIT_TOLERANCE = 0.1  # row units (rad, m, m/s): state-limit violation a fallback may plan
 
 
@@ -91,7 +101,10 @@ class SolveInfo:
         correction_norm: ``||a_safe - a_nominal||_2`` in action units (the env's ``[-1, 1]`` box).
         plan_states: the plan the robot follows ``(N + 1, nx)``; plan_inputs: ``(N, nu)``.
         plan_means: its positions ``(N + 1, d)`` (m), for publication.
-        plan_covs: their covariances ``(N + 1, d, d)`` (m^2), for publication.
+        plan_covs: their covariances ``(N + 1, d, d)`` (m^2), those the rows were planned with.
+        publish_covs: the covariances the plan is published with (what neighbours plan
+            against): ``plan_covs`` plus the measured re-planning deviation
+            (:mod:`safety_filter.replanning`) with ``plan_uncertainty="replanning"``.
         fallback: whether a fallback action was applied.
         fallback_reason: why (``"solver failed: ..."`` or ``"slack ..."``), else ``None``.
         fallback_action: the plan applied on a fallback, the least-risk candidate of
@@ -130,6 +143,7 @@ class SolveInfo:
     plan_inputs: np.ndarray
     plan_means: np.ndarray
     plan_covs: np.ndarray
+    publish_covs: np.ndarray
     fallback: bool
     fallback_reason: str | None
     fallback_action: str | None
@@ -178,6 +192,10 @@ class SafetyFilter:
         robot_radius: radius of the robot sphere (m).
         process_cov: per-step process-noise covariance ``(nx, nx)`` of the EKF prediction over
             the horizon (default: zero, i.e. the covariance is only transported).
+        measurement_cov: covariance ``(nz, nz)`` of the pose measurement (``model``'s
+            ``measurement_indices``), for the filtered prediction of ``plan_uncertainty=
+            "replanning"`` (:meth:`for_env` takes the env's; default ``None``: not known, the
+            robot's own covariances are predicted open-loop, which is more conservative).
         max_neighbours: neighbour slots of the MPC (default: the number seen at the first call;
             more neighbours later rebuild it once, cached).
         episode_steps: ``T``, the episode length (steps) the ``"episode"`` budget is spread
@@ -194,6 +212,7 @@ class SafetyFilter:
         *,
         robot_radius: float = 0.2,
         process_cov: np.ndarray | None = None,
+        measurement_cov: np.ndarray | None = None,
         max_neighbours: int | None = None,
         episode_steps: int | None = None,
         **options: Any,
@@ -214,6 +233,13 @@ class SafetyFilter:
         process_cov = np.asarray(process_cov, dtype=float)
         if process_cov.shape != (nx, nx) or not np.all(np.isfinite(process_cov)):
             raise ValueError(f"process_cov must be a finite ({nx}, {nx}) matrix")
+        if measurement_cov is not None:
+            nz = model.measurement_dim
+            measurement_cov = np.asarray(measurement_cov, dtype=float)
+            if measurement_cov.shape != (nz, nz) or not np.all(np.isfinite(measurement_cov)):
+                raise ValueError(f"measurement_cov must be a finite ({nz}, {nz}) matrix")
+            if np.linalg.eigvalsh(0.5 * (measurement_cov + measurement_cov.T)).min() <= 0:
+                raise ValueError("measurement_cov must be positive definite")
         self.model = model
         self.config = config
         self.epsilon = config.epsilon
@@ -223,6 +249,11 @@ class SafetyFilter:
         self.solver = config.solver
         self.robot_radius = float(robot_radius)
         self.process_cov = process_cov
+        self.plan_uncertainty = config.plan_uncertainty
+        self._measurement = None
+        if measurement_cov is not None and self.plan_uncertainty == "replanning":
+            self._measurement = (tuple(model.measurement_indices), measurement_cov)
+        self.deviation = PlanDeviation(self.horizon, model.position_dim)
         self.margin = config.margin
         self.slack_tolerance = config.slack_tolerance
         self.episode_steps = None if episode_steps is None else int(episode_steps)
@@ -244,28 +275,31 @@ class SafetyFilter:
         """A filter for a robot of a ``pcc_envs`` env (or a wrapper of one).
 
         Takes ``model`` and ``robot_radius`` from ``env.unwrapped`` and the per-step process
-        noise from its configuration (``config.process_cov()``, for the single-agent envs that
-        of ``parallel_env``) when it has one, and, for ``risk_allocation="episode"``,
+        noise and measurement covariance from its configuration (``config.process_cov()``,
+        ``config.measurement_cov()``; for the single-agent envs those of ``parallel_env``) when
+        it has one, and, for ``risk_allocation="episode"``,
         ``episode_steps`` from its ``max_steps`` unless given; ``config`` and ``options`` as the
         constructor's.
         """
         base = env.unwrapped
         env_config = getattr(getattr(base, "parallel_env", base), "config", None)
         process_cov = env_config.process_cov() if env_config is not None else None
+        measurement_cov = env_config.measurement_cov() if env_config is not None else None
         episode_steps = options.pop("episode_steps", None)
         config = make_config(config, **options)
         if episode_steps is None and env_config is not None and config.risk_allocation == "episode":
             episode_steps = env_config.max_steps
         return cls(base.model, config, robot_radius=base.robot_radius, process_cov=process_cov,
-                   episode_steps=episode_steps)
+                   measurement_cov=measurement_cov, episode_steps=episode_steps)
 
     def snapshot(self) -> dict[str, Any]:
         """The filter's episode state (previous plan, risk budget and what else a step
         updates), for :meth:`restore`; lets a wrapper make a multi-robot step all-or-nothing.
-        State attributes are rebound, never mutated in place, except the budget, which is
-        copied."""
+        State attributes are rebound, never mutated in place, except the budget and the
+        re-planning deviation, which are copied."""
         state = dict(vars(self))
-        state["budget"] = copy.deepcopy(self.budget)
+        for name in _COPIED_STATE:
+            state[name] = copy.deepcopy(state[name])
         return state
 
     def restore(self, snapshot: dict[str, Any]) -> None:
@@ -273,7 +307,8 @@ class SafetyFilter:
         mpc = self._mpc
         vars(self).clear()
         vars(self).update(snapshot)
-        vars(self)["budget"] = copy.deepcopy(snapshot["budget"])
+        for name in _COPIED_STATE:
+            vars(self)[name] = copy.deepcopy(snapshot[name])
         if mpc is not None and (self._mpc is None or self._mpc.max_neighbours < mpc.max_neighbours):
             self._mpc = mpc
 
@@ -289,6 +324,7 @@ class SafetyFilter:
         self._jacobians: np.ndarray | None = None
         self.last_problem = None
         self.budget.reset()
+        self.deviation.reset()
 
     def certify_action(
         self, belief: Any, u_nominal: np.ndarray, neighbours: Sequence[Any]
@@ -463,6 +499,7 @@ class SafetyFilter:
             plan_inputs=plan.inputs,
             plan_means=plan.states[:, :d].copy(),
             plan_covs=robot_covs[:, :d, :d].copy(),
+            publish_covs=self._published_covs(plan.states[:, :d], robot_covs[:, :d, :d]),
             fallback=reason is not None,
             fallback_reason=reason,
             fallback_action=plan.action,
@@ -473,6 +510,15 @@ class SafetyFilter:
             fallback_risks=plan.fallback_risks,
             **risk,
         )
+
+    def _published_covs(self, plan_means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """The covariances the plan is published with: ``covs (N + 1, d, d)``, plus the
+        measured re-planning deviation with ``plan_uncertainty="replanning"`` (which this
+        updates with the belief mean now, ``plan_means[0]``)."""
+        if self.plan_uncertainty != "replanning":
+            return covs.copy()
+        self.deviation.update(plan_means[0], plan_means)
+        return covs + self.deviation.covariances()
 
     def _pair_epsilon(
         self,
@@ -572,8 +618,9 @@ class SafetyFilter:
         return states, inputs, jacobians
 
     def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
-        """EKF prediction ``P_{k+1} = A_k P_k A_k^T + Q`` over the horizon: ``(N + 1, nx, nx)``."""
-        return propagate_covariance(cov, jacobians, self.process_cov)
+        """The EKF's predicted covariances over the horizon ``(N + 1, nx, nx)`` (open-loop, or
+        with the expected measurements, see the module docstring)."""
+        return propagate_covariance(cov, jacobians, self.process_cov, self._measurement)
 
     def _collision(
         self,

@@ -272,7 +272,7 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
                 safety_filter.restore(snapshot)
             raise
         for agent, report in zip(live, reports, strict=True):  # then publish every plan
-            base.publish_plan(agent, report.plan_means, report.plan_covs)
+            base.publish_plan(agent, report.plan_means, report.publish_covs)
         safe_actions = dict(zip(live, safe, strict=True))
         observations, rewards, terminations, truncations, infos = super().step(safe_actions)
         for i, agent in enumerate(live):
@@ -340,7 +340,7 @@ class SafetyFilterGymWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 base.belief(),
                 base.neighbour_predictions(self.filter.horizon),
             )
-            base.publish_plan(report.plan_means, report.plan_covs)
+            base.publish_plan(report.plan_means, report.publish_covs)
             observation, reward, terminated, truncated, info = self.env.step(safe)
         except BaseException:
             self.filter.restore(snapshot)

@@ -49,7 +49,13 @@ def test_far_neighbours_leave_the_nominal_input_unchanged(safety_filter):
         assert info.correction_norm < 1e-3 and info.max_slack < 1e-12 and info.applied_slack < 1e-12
         assert info.active_constraints == ()
     assert info.plan_means.shape == (N + 1, 2) and info.plan_covs.shape == (N + 1, 2, 2)
-    assert np.all(np.diff(info.plan_covs[:, 0, 0]) > 0)  # process noise grows the covariance
+    # without a measurement covariance the own covariance is predicted open-loop: process noise
+    # grows it; the published one adds the re-planning deviation (the belief did not move here,
+    # so the plans' predicted motion is all deviation)
+    assert np.all(np.diff(info.plan_covs[:, 0, 0]) > 0)
+    deviation = safety_filter.deviation.covariances()
+    np.testing.assert_allclose(info.publish_covs, info.plan_covs + deviation)
+    assert deviation[0, 0, 0] == 0 and deviation[1, 0, 0] > 0
 
 
 def test_no_neighbours_at_all(safety_filter):
@@ -355,7 +361,7 @@ def _swap_probabilities(method: str, seeds, model="unicycle", n_agents=4) -> tup
                 )
                 worst = max(worst, float(np.max(p)))
             for agent, info in plans.items():
-                base.publish_plan(agent, info.plan_means, info.plan_covs)
+                base.publish_plan(agent, info.plan_means, info.publish_covs)
             observations, *_ = env.step(actions)
     return worst, solves
 

@@ -47,7 +47,7 @@ def test_filter_infos_and_published_plans():
     # robot_1 now predicts robot_0 by robot_0's published plan, shifted by the elapsed step
     seen = {n.name: n for n in env.unwrapped.neighbour_predictions("robot_1", 10)}["robot_0"]
     np.testing.assert_allclose(seen.means[:10], report["plan_means"][1:])
-    np.testing.assert_allclose(seen.covs[:10], report["plan_covs"][1:])
+    np.testing.assert_allclose(seen.covs[:10], report["publish_covs"][1:])
 
 
 def test_defaults_leave_readout_and_timings_out():
