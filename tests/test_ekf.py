@@ -115,3 +115,36 @@ def test_ekf_is_consistent_average_nees_in_the_95_percent_band(model, u, basis, 
     assert low < average.mean() < high
     # per step, the run-average is inside its 95% band most of the time (steps are correlated)
     assert np.mean((average > low) & (average < high)) >= 0.8
+
+
+@pytest.mark.parametrize("model", [unicycle(), quadrotor()], ids=["unicycle", "quadrotor"])
+def test_filtered_propagation_is_the_ekf_predict_update_recursion(model):
+    """With a measurement, propagate_covariance is predict, then (from step 1 on) the EKF's
+    Joseph update before every further predict; step 1 equals the open-loop prediction and
+    every later covariance is smaller than the open-loop one (measurements only inform)."""
+    from pcc_envs.ekf import propagate_covariance
+
+    rng = np.random.default_rng(4)
+    nx, nz = model.state_dim, model.measurement_dim
+    q = np.diag(rng.uniform(1e-5, 1e-3, nx))
+    r = np.diag(rng.uniform(1e-3, 1e-2, nz))
+    ekf = ExtendedKalmanFilter(model, q, r)
+    x0 = {3: np.array([0.0, 0.0, 0.3]),  # unicycle: heading 0.3 rad
+          10: np.array([0, 0, 1.0, 1, 0, 0, 0, 0.5, 0, 0])}[nx]  # quadrotor: level, moving
+    inputs = np.tile(model.clip_input(model.u_low + 0.7 * (model.u_high - model.u_low)), (6, 1))
+    states = model.rollout(x0, inputs)
+    jacobians = model.jacobians_batch(states[:-1], inputs)[0]
+    cov0 = np.diag(rng.uniform(1e-3, 1e-2, nx))
+    filtered = propagate_covariance(cov0, jacobians, q, (model.measurement_indices, r))
+    open_loop = propagate_covariance(cov0, jacobians, q)
+    expected, cov = [cov0], cov0[None]
+    for k in range(len(inputs)):
+        if k > 0:  # the measured value does not change the covariance
+            cov = ekf.update(states[k][None], cov, states[k][None, list(model.measurement_indices)])[1]
+        a = jacobians[k]
+        cov = (a @ cov[0] @ a.T + q)[None]
+        expected.append(cov[0])
+    np.testing.assert_allclose(filtered, np.array(expected), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(filtered[:2], open_loop[:2], rtol=1e-12)
+    gap = np.linalg.eigvalsh(open_loop[2:] - filtered[2:])
+    assert gap.min() > -1e-12 and gap.max() > 0
