@@ -140,7 +140,8 @@ def test_filtered_propagation_is_the_ekf_predict_update_recursion(model):
     expected, cov = [cov0], cov0[None]
     for k in range(len(inputs)):
         if k > 0:  # the measured value does not change the covariance
-            cov = ekf.update(states[k][None], cov, states[k][None, list(model.measurement_indices)])[1]
+            z = states[k][None, list(model.measurement_indices)]
+            cov = ekf.update(states[k][None], cov, z)[1]
         a = jacobians[k]
         cov = (a @ cov[0] @ a.T + q)[None]
         expected.append(cov[0])
