@@ -124,7 +124,10 @@ def summarise(method: str, budget: float | None,
               records: Sequence[EpisodeRecord]) -> dict[str, Any]:
     """One calibration row (keys :data:`ROW_KEYS`, then ``agent_collision_rate``,
     ``agent_ci_low``/``agent_ci_high``, ``overspent_rate``, ``max_episode_risk``,
-    ``excess_episode_rate``: episodes in which some robot spent beyond its budget).
+    ``excess_episode_rate``: episodes in which some robot spent beyond its budget,
+    ``mean_excess``: the mean over episodes of the largest per-robot excess, so that
+    ``budget + mean_excess`` bounds what the budget formally promises each robot,
+    ``P(collision) <= epsilon + E[excess]``; ``docs/safety_filter.md``).
 
     Rates are fractions in [0, 1]; ``mean_time_to_goal`` in seconds (``None`` when no robot
     reached its goal); intervention, fallback and overspent rates per filtered robot-step.
@@ -159,6 +162,7 @@ def summarise(method: str, budget: float | None,
         "excess_episode_rate": (
             sum(r.max_excess > 0 for r in records) / n if n else None
         ),
+        "mean_excess": float(np.mean([r.max_excess for r in records])) if n else None,
     }
 
 
@@ -402,20 +406,23 @@ def command_of(result: dict[str, Any]) -> str:
 def markdown_table(result: dict[str, Any]) -> str:
     """``result``'s rows as a markdown table: budget, episodes, collision episodes with their
     95 % interval, whether the rate is within the budget, robot collision rate, goal rate,
-    mean time to goal (s), fallback rate and the largest per-robot risk account."""
+    mean time to goal (s), fallback rate, the largest per-robot risk account and the mean
+    excess (rows written before it existed show ``-``)."""
     lines = ["| method | budget | episodes | collision episodes (95 % CI) | rate <= budget | "
              "robot collision rate | goal rate | mean time to goal (s) | fallback rate | "
-             "max episode risk |", "|" + " --- |" * 10]
+             "max episode risk | mean excess |", "|" + " --- |" * 11]
     for row in result["rows"]:
         budget = row["budget"]
         rate = row["collision_episode_rate"]
         within = "-" if budget is None or rate is None else ("yes" if rate <= budget else "**no**")
         time_to_goal = row["mean_time_to_goal"]
+        excess = row.get("mean_excess")
         lines.append(
             f"| {row['method']} | {'-' if budget is None else f'{budget:g}'} | "
             f"{row['episodes']} | {row['collision_episodes']} / {row['episodes']} "
             f"({row['ci_low']:.3f}-{row['ci_high']:.3f}) | {within} | "
             f"{row['agent_collision_rate']:.4f} | {row['goal_rate']:.3f} | "
             f"{'-' if time_to_goal is None else f'{time_to_goal:.1f}'} | "
-            f"{row['fallback_rate']:.3f} | {row['max_episode_risk']:.3g} |")
+            f"{row['fallback_rate']:.3f} | {row['max_episode_risk']:.3g} | "
+            f"{'-' if excess is None else f'{excess:.3g}'} |")
     return "\n".join(lines)

@@ -60,6 +60,9 @@ def test_summarise_row_keys_and_rates():
     assert row["goal_rate"] == 5 / 8 and row["mean_time_to_goal"] == 5.0
     assert row["intervention_rate"] == 0.4 and row["fallback_rate"] == 2 / 40
     assert row["agent_collision_rate"] == 1 / 8
+    records[0].max_excess, records[1].max_excess = 0.03, 0.01
+    row = summarise("pcc_bound", 0.05, records)
+    assert row["excess_episode_rate"] == 0.5 and row["mean_excess"] == pytest.approx(0.01)
 
 
 def test_calibrate_uses_the_same_seeds_for_every_budget():
