@@ -15,10 +15,7 @@ Python, CasADi and numpy versions) -- nothing else about the environment.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import string
-import subprocess
 from dataclasses import asdict, dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -38,6 +35,7 @@ from experiments.epsilon_sweep import (
     sweep_table,
 )
 from experiments.parallel import Executor
+from experiments.provenance import machine
 from experiments.runner import with_mode
 from experiments.swap import SWAP, plot_scaling, plot_swap, robot_table, run_swap, swap_table
 from experiments.table2 import CROSSING, plot_table2, run_table2, table2_table
@@ -183,13 +181,16 @@ def markdown(results: dict[str, Any], calibrations: dict[str, dict[str, Any]] | 
 
 def calibration_text(calibrations: dict[str, dict[str, Any]]) -> str:
     """One section per ``pcc calibrate`` result (``OUT/calibration/NAME/calibration.json``, with
-    its ``reliability.png``): the command that reproduces it and its rows."""
+    its ``reliability.png``): the command that reproduces it (and the commit it ran at, when
+    recorded) and its rows."""
     if not calibrations:
         return (f"No calibration results in `{CALIBRATION}/` (write them with `pcc calibrate ... "
                 f"--out {CALIBRATION}/NAME` in the report's directory).")
     parts = []
     for name, result in calibrations.items():
-        parts.append(f"### {name}\n\n`{calibration.command_of(result)}`\n\n"
+        commit = result.get("machine", {}).get("commit")
+        at = f" (at commit `{commit}`)" if commit else ""
+        parts.append(f"### {name}\n\n`{calibration.command_of(result)}`{at}\n\n"
                      f"{calibration.markdown_table(result)}\n\n"
                      f"![{name}]({CALIBRATION}/{name}/reliability.png)")
     return "\n\n".join(parts)
@@ -225,33 +226,6 @@ def _driver(spec: dict[str, Any], swept: bool = False) -> str:
     if spec["mode"] == "mpc-only":
         return f"the paper's goal-tracking MPC ({what})"
     return f"{nominal} through the safety filter ({what})"
-
-
-def machine() -> dict[str, Any]:
-    """CPU model and count, versions and the git commit (nothing else of the environment)."""
-    import casadi
-    import numpy
-
-    cpu = platform.processor() or platform.machine()
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        names = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
-                 if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
-    if _git("status", "--porcelain", "--untracked-files=no"):
-        commit += " + uncommitted changes"
-    return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(),
-            "casadi": casadi.__version__, "numpy": numpy.__version__, "commit": commit}
-
-
-def _git(*args: str) -> str | None:
-    """Output of a git command in this package's checkout, or ``None`` without git."""
-    try:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def _findings(results: dict[str, Any]) -> list[str]:

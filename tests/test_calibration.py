@@ -143,6 +143,7 @@ def test_pcc_calibrate_writes_rows_and_the_diagram(tmp_path, capsys):
         assert row["episodes"] == 2 and row["lost_episodes"] == 0
         assert 0.0 <= row["ci_low"] <= row["collision_episode_rate"] <= row["ci_high"] <= 1.0
     assert result["spec"]["filter"]["risk_allocation"] == "episode"
+    assert result["machine"]["commit"] and result["machine"]["cpus"] >= 1  # provenance
     assert (tmp_path / "reliability.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((tmp_path / "calibration.json").read_text())["rows"] == result["rows"]
     # the command recorded for the docs reproduces the result, and its table has every row

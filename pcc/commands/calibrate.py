@@ -58,6 +58,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         plot_reliability,
         step_calibration,
     )
+    from experiments.provenance import machine
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
@@ -79,7 +80,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         risk = np.concatenate([r.step_risk for r in done]) if done else np.zeros(0)
         hits = np.concatenate([r.step_collided for r in done]) if done else np.zeros(0, bool)
         steps[f"{method}@{budget:g}"] = step_calibration(risk, hits)
-    result = {"spec": spec.to_dict(), "seed": args.seed, "rows": rows, "step_calibration": steps}
+    result = {"spec": spec.to_dict(), "seed": args.seed, "machine": machine(), "rows": rows,
+              "step_calibration": steps}
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "calibration.json").write_text(options.dumps(result, indent=2))
