@@ -206,6 +206,9 @@ class RobotModel:
             (:class:`pcc_envs.kinematics.Kinematics`).
         default_horizon: MPC planning steps when none is asked for (the paper's 1 s for the
             unicycle, 2 s for the quadrotor).
+        default_refinements: extra real-time iterations the safety filter spends on a step
+            whose first plan needs slack, when none is asked for (quadrotor 2: its attitude
+            dynamics move far from one linearisation in aggressive flight; unicycle 0).
         stop_action: name of the model's last-resort fallback manoeuvre, as the safety filter
             reports it (unicycle ``"brake"``, quadrotor ``"level_out"``: decelerate and level).
     """
@@ -225,6 +228,7 @@ class RobotModel:
     _transition: ca.Function = field(repr=False)
     kinematics: Kinematics = field(default_factory=PlanarKinematics, repr=False)
     default_horizon: int = 10
+    default_refinements: int = 0
     stop_action: str = "brake"
     state_limits: StateLimits | None = None
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
@@ -434,6 +438,7 @@ def quadrotor(
         fallback_input=np.array([GRAVITY, 0.0, 0.0, 0.0]),
         kinematics=kinematics("quadrotor"),
         default_horizon=20,
+        default_refinements=2,
         stop_action="level_out",
         state_limits=limits,
     )

@@ -59,6 +59,9 @@ class FilterConfig:
             the paper's reading).
         plan_uncertainty: one of :data:`PLAN_UNCERTAINTIES` (default ``"replanning"``;
             ``"open_loop"`` is the paper's propagation).
+        rti_refinements: with a real-time-iteration solver, how many more QPs a step may
+            solve, each linearised at the previous solution, while its plan still needs slack
+            (before falling back); ``None``: the model's ``default_refinements``.
     """
 
     epsilon: float = field(default=0.05, metadata={
@@ -83,6 +86,10 @@ class FilterConfig:
                 "propagation (open_loop)",
         "choices": PLAN_UNCERTAINTIES})
 
+    rti_refinements: int | None = field(default=None, metadata={
+        "help": "extra real-time iterations (QPs re-linearised at the last solution) while a "
+                "step's plan needs slack (default: the model's; quadrotor 2, unicycle 0)"})
+
     def __post_init__(self) -> None:
         _check_real("epsilon", self.epsilon)
         if not MIN_EPSILON <= self.epsilon < 1.0:
@@ -97,6 +104,12 @@ class FilterConfig:
             and self.horizon >= 1
         ):
             raise ValueError(f"horizon must be a positive integer or None, got {self.horizon!r}")
+        if self.rti_refinements is not None and not (
+            isinstance(self.rti_refinements, numbers.Integral)
+            and not isinstance(self.rti_refinements, bool) and self.rti_refinements >= 0
+        ):
+            raise ValueError(
+                f"rti_refinements must be an integer >= 0 or None, got {self.rti_refinements!r}")
         for name in ("margin", "slack_tolerance"):
             value = getattr(self, name)
             _check_real(name, value)

@@ -63,6 +63,7 @@ from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
 from safety_filter.constraints import checked_covariance, pair_coefficients
 from safety_filter.mpc import (
+    RTI_SOLVERS,
     ChanceConstrainedMPC,
     CollisionParameters,
     CostParameters,
@@ -102,6 +103,9 @@ class SolveInfo:
         plan_states: the plan the robot follows ``(N + 1, nx)``; plan_inputs: ``(N, nu)``.
         plan_means: its positions ``(N + 1, d)`` (m), for publication.
         plan_covs: their covariances ``(N + 1, d, d)`` (m^2), those the rows were planned with.
+        refinements: extra real-time iterations this step solved because its plan needed
+            slack (``FilterConfig.rti_refinements``); the reported solve is the last one
+            kept (the one with the least slack).
         publish_covs: the covariances the plan is published with (what neighbours plan
             against): ``plan_covs`` plus the measured re-planning deviation
             (:mod:`safety_filter.replanning`) with ``plan_uncertainty="replanning"``.
@@ -144,6 +148,7 @@ class SolveInfo:
     plan_means: np.ndarray
     plan_covs: np.ndarray
     publish_covs: np.ndarray
+    refinements: int
     fallback: bool
     fallback_reason: str | None
     fallback_action: str | None
@@ -247,6 +252,9 @@ class SafetyFilter:
         self.method = config.method
         self.horizon = model.default_horizon if config.horizon is None else int(config.horizon)
         self.solver = config.solver
+        self.refinements = 0 if config.solver not in RTI_SOLVERS else (
+            model.default_refinements if config.rti_refinements is None
+            else int(config.rti_refinements))
         self.robot_radius = float(robot_radius)
         self.process_cov = process_cov
         self.plan_uncertainty = config.plan_uncertainty
@@ -392,8 +400,21 @@ class SafetyFilter:
         problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
         self.last_problem = problem
         solution = mpc.solve(problem)
-
         values, max_slack, reason = self._check(solution, collision)
+        refinements = 0
+        for _ in range(self.refinements if reason is not None and solution.success else 0):
+            # the plan needs slack: re-linearise at it and solve again while that helps
+            refined, refined_rows, refined_covs, refined_problem = self._refine(
+                mean, solution, cost, mpc, pair_epsilon, cov, radii, means, covs)
+            check = self._check(refined, refined_rows)
+            refinements += 1
+            if not refined.success or check[1] >= max_slack:
+                break
+            solution, collision, robot_covs = refined, refined_rows, refined_covs
+            values, max_slack, reason = check
+            self.last_problem = refined_problem
+            if reason is None:
+                break
         plan = self._plan(mean, solution, collision, reason, robot_covs, radii, means, covs)
         self._plan_states, self._plan_inputs = plan.states, plan.inputs
         d = self.model.position_dim
@@ -405,9 +426,32 @@ class SafetyFilter:
         return u_safe, self._report(
             start, solution, plan, names, values, robot_covs, u_safe, u_nominal,
             max_slack=max_slack, applied_slack=applied_slack, reason=reason,
-            step_risk=consumed, step_budget=step_budget,
+            step_risk=consumed, step_budget=step_budget, refinements=refinements,
             overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
         )
+
+    def _refine(
+        self,
+        mean: np.ndarray,
+        solution: Any,
+        cost: CostParameters,
+        mpc: ChanceConstrainedMPC,
+        pair_epsilon: np.ndarray,
+        cov: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+    ) -> tuple[Any, CollisionParameters, np.ndarray, MPCProblem]:
+        """One more real-time iteration: the problem linearised at ``solution`` (dynamics,
+        covariances along it and collision rows, the same per-pair probabilities) and solved
+        again; returns the solution, its collision rows, covariances and problem."""
+        states, inputs = solution.states.copy(), solution.inputs
+        states[0] = mean
+        jacobians = self.model.jacobians_batch(states[:-1], inputs)[0]
+        robot_covs = self._propagate(cov, jacobians)
+        collision = self._collision(states, robot_covs, radii, means, covs, mpc, pair_epsilon)
+        problem = MPCProblem(mean, states, inputs, cost, collision)
+        return mpc.solve(problem), collision, robot_covs, problem
 
     def _check(
         self, solution: Any, collision: CollisionParameters

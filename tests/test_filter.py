@@ -391,3 +391,42 @@ def test_pcc_bound_validity_quadrotor():
         f"pcc_bound {worst / 0.1:.2f}, thomas2021 {paper / 0.1:.2f}"
     )
     assert paper > 0.1
+
+
+def _quadrotor_swap_fallbacks(refinements: int, seed: int = 0) -> tuple[int, int, float]:
+    """Fallback steps, steps that refined, and the summed max_slack of a seeded 30-step
+    6-quadrotor swap under the default filter with ``rti_refinements``."""
+    from safety_filter.config import FilterConfig
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(
+        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=30),
+        FilterConfig(rti_refinements=refinements),
+    )
+    observations, _ = env.reset(seed=seed)
+    policy = GoalSeeking()
+    policy.reset(seed)
+    fallbacks = refined = 0
+    slack = 0.0
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy.act(observations, env))
+        for info in infos.values():
+            report = info.get("filter")
+            if report is not None:
+                fallbacks += report["fallback"]
+                refined += report["refinements"] > 0
+                slack += report["max_slack"]
+    return fallbacks, refined, slack
+
+
+@pytest.mark.slow
+def test_rti_refinements_turn_quadrotor_fallbacks_into_plans():
+    """A quadrotor's attitude dynamics leave one linearisation behind in a dense swap: a step
+    whose first QP needs slack re-linearises at its solution (the model's default, 2 more QPs)
+    and falls back at most half as often, with a fifth of the summed slack, of the same
+    seeded episode solved with one QP per step."""
+    assert SafetyFilter(quadrotor()).refinements == 2 and SafetyFilter(unicycle()).refinements == 0
+    single, never, single_slack = _quadrotor_swap_fallbacks(0)
+    default, refined, default_slack = _quadrotor_swap_fallbacks(None)
+    assert never == 0 and refined > 0
+    assert default <= 0.5 * single and default_slack <= 0.2 * single_slack

@@ -18,12 +18,12 @@ DATA = Path(__file__).parent / "data" / "filter_reference.npz"
 
 # the filter defaults when the reference was recorded (36c0bda); "_default" below means these
 RECORDED_DEFAULTS = {"epsilon": 0.1, "margin": 0.2, "risk_allocation": "step",
-                     "plan_uncertainty": "open_loop"}
+                     "plan_uncertainty": "open_loop", "rti_refinements": 0}
 # name: (model, robots, scenario, steps, filter options, goal-seeking keep_right)
 EPISODES = {
     "unicycle4_random_episode": ("unicycle", 4, "random", 40,
                                  {"epsilon": 0.05, "risk_allocation": "episode", "margin": 0.0,
-                                  "plan_uncertainty": "open_loop"},
+                                  "plan_uncertainty": "open_loop", "rti_refinements": 0},
                                  0.8),
     "unicycle4_swap_default": ("unicycle", 4, "swap", 40, RECORDED_DEFAULTS, 0.8),
     "quadrotor3_swap_default": ("quadrotor", 3, "swap", 25, RECORDED_DEFAULTS, 0.5),
