@@ -91,3 +91,24 @@ def test_published_plans_make_robot_neighbour_predictions_consistent():
     assert len(replanning) > 500
     assert replanning.mean() <= 2.0 and np.mean(replanning > 9.21) <= 0.01
     assert open_loop.mean() > 2.0
+
+
+def test_snapshot_and_restore_rewind_the_deviation_with_the_budget():
+    """A wrapper's all-or-nothing step restores every filter: the re-planning deviation (and
+    the budget) must come back to the snapshot, not keep the undone step."""
+    from pcc_envs.models import unicycle
+    from pcc_envs.predictions import Belief
+    from safety_filter.filter import SafetyFilter
+
+    safety_filter = SafetyFilter(unicycle(), process_cov=np.diag([1e-4, 1e-4, 3e-4]))
+    belief = Belief(np.zeros(3), np.diag([2e-3, 2e-3, 1e-4]))
+    for _ in range(3):  # the belief stays put while the plans move: a deviation builds up
+        safety_filter.certify_action(belief, np.array([0.5, 0.0]), [])
+    saved = safety_filter.snapshot()
+    before = safety_filter.deviation.covariances().copy()
+    consumed = safety_filter.budget.step
+    safety_filter.certify_action(belief, np.array([0.5, 0.0]), [])
+    assert not np.allclose(safety_filter.deviation.covariances(), before)
+    safety_filter.restore(saved)
+    np.testing.assert_array_equal(safety_filter.deviation.covariances(), before)
+    assert safety_filter.budget.step == consumed
