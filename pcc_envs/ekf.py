@@ -18,11 +18,27 @@ import numpy as np
 from pcc_envs.kinematics import wrap_angle
 from pcc_envs.models import RobotModel
 
-__all__ = ["ExtendedKalmanFilter", "check_covariance", "propagate_covariance", "wrap_angle"]
+__all__ = ["ExtendedKalmanFilter", "check_covariance", "joseph_update", "propagate_covariance",
+           "wrap_angle"]
 
 
 def _symmetrise(cov: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def joseph_update(
+    cov: np.ndarray, measured: np.ndarray, noise: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman gain and the Joseph-form updated covariance of a measurement of the state
+    components ``measured`` with noise covariance ``noise`` ``(nz, nz)``, for covariances
+    ``cov`` ``(..., nx, nx)``: ``K = P H^T (H P H^T + R)^-1``,
+    ``P+ = (I - K H) P (I - K H)^T + K R K^T`` (``H`` selects ``measured``)."""
+    cov_h = cov[..., :, measured]  # P H^T
+    gain = cov_h @ np.linalg.inv(cov_h[..., measured, :] + noise)
+    i_kh = np.eye(cov.shape[-1]) - gain @ np.eye(cov.shape[-1])[measured]
+    updated = (i_kh @ cov @ np.swapaxes(i_kh, -1, -2)
+               + gain @ noise @ np.swapaxes(gain, -1, -2))
+    return gain, updated
 
 
 def propagate_covariance(
@@ -45,19 +61,10 @@ def propagate_covariance(
     """
     covs = np.empty((len(jacobians) + 1,) + cov.shape)
     covs[0] = cov
-    if measurement is not None:
-        indices, noise = measurement
-        measured = np.asarray(indices)
-        h = np.zeros((len(measured), cov.shape[0]))
-        h[np.arange(len(measured)), measured] = 1.0
-        eye = np.eye(cov.shape[0])
     prior = cov
     for k, a in enumerate(jacobians):
         if measurement is not None and k > 0:
-            cov_h = prior[:, measured]  # P H^T
-            gain = cov_h @ np.linalg.inv(cov_h[measured] + noise)
-            i_kh = eye - gain @ h
-            prior = i_kh @ prior @ i_kh.T + gain @ noise @ gain.T
+            prior = joseph_update(prior, np.asarray(measurement[0]), measurement[1])[1]
         nxt = a @ prior @ a.T + process_cov
         prior = covs[k + 1] = 0.5 * (nxt + nxt.T)
     return covs
@@ -78,10 +85,7 @@ class ExtendedKalmanFilter:
         self.measurement_cov = check_covariance(
             measurement_cov, model.measurement_dim, "measurement_cov", definite=True
         )
-        self._h = np.zeros((model.measurement_dim, model.state_dim))
-        self._h[np.arange(model.measurement_dim), list(model.measurement_indices)] = 1.0
         self._measured = np.array(model.measurement_indices)
-        self._eye = np.eye(model.state_dim)
         self._angle_rows = [model.measurement_indices.index(i) for i in model.angle_indices]
 
     def predict(
@@ -100,11 +104,8 @@ class ExtendedKalmanFilter:
         innovation = z - mean[:, measured]
         if self._angle_rows:
             innovation[:, self._angle_rows] = wrap_angle(innovation[:, self._angle_rows])
-        cov_h = cov[:, :, measured]  # P H^T, H selects the measured components
-        gain = cov_h @ np.linalg.inv(cov_h[:, measured, :] + noise)  # P H^T (H P H^T + R)^-1
+        gain, cov_next = joseph_update(cov, measured, noise)
         mean_next = mean + (gain @ innovation[:, :, None])[:, :, 0]
-        i_kh = self._eye - gain @ self._h
-        cov_next = i_kh @ cov @ i_kh.transpose(0, 2, 1) + gain @ noise @ gain.transpose(0, 2, 1)
         return self.normalise(mean_next), _symmetrise(cov_next)
 
     def predict_along(

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from pcc_envs.ekf import propagate_covariance, wrap_angle
+from pcc_envs.ekf import check_covariance, propagate_covariance, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
@@ -239,12 +239,8 @@ class SafetyFilter:
         if process_cov.shape != (nx, nx) or not np.all(np.isfinite(process_cov)):
             raise ValueError(f"process_cov must be a finite ({nx}, {nx}) matrix")
         if measurement_cov is not None:
-            nz = model.measurement_dim
-            measurement_cov = np.asarray(measurement_cov, dtype=float)
-            if measurement_cov.shape != (nz, nz) or not np.all(np.isfinite(measurement_cov)):
-                raise ValueError(f"measurement_cov must be a finite ({nz}, {nz}) matrix")
-            if np.linalg.eigvalsh(0.5 * (measurement_cov + measurement_cov.T)).min() <= 0:
-                raise ValueError("measurement_cov must be positive definite")
+            measurement_cov = check_covariance(measurement_cov, model.measurement_dim,
+                                               "measurement_cov", definite=True)
         self.model = model
         self.config = config
         self.epsilon = config.epsilon
