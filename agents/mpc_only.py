@@ -2,8 +2,10 @@
 
 Every robot plans with :meth:`safety_filter.filter.SafetyFilter.plan_to_goal` (goal tracking
 under the same chance constraints, fallback and report as the safety filter) against the
-others' communicated plans; after all robots have planned, each plan is published to the env
-(``env.unwrapped.publish_plan``), as in the paper. The per-agent reports of the last call are in
+others' communicated plans (``coordination="simultaneous"``, as in the paper: the previous
+step's; ``"sequential"``: this step's of the robots that planned before it,
+:mod:`safety_filter.coordination`); after all robots have planned, each plan is published to
+the env (``env.unwrapped.publish_plan``). The per-agent reports of the last call are in
 ``last_infos``.
 """
 
@@ -14,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from safety_filter.config import FilterConfig, make_config
+from safety_filter.coordination import with_fresh_plans
 from safety_filter.filter import SafetyFilter, SolveInfo
 
 
@@ -41,14 +44,15 @@ class MPCOnly:
         """Plan every agent in ``observations`` to its goal; publish the plans."""
         base = env.unwrapped
         actions, infos = {}, {}
+        fresh: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # this step's plans (sequential)
         for agent in observations:
             safety_filter = self._filter(agent, base)
+            neighbours = base.neighbour_predictions(agent, safety_filter.horizon)
             u, infos[agent] = safety_filter.plan_to_goal(
-                base.belief(agent),
-                base.goal(agent),
-                base.neighbour_predictions(agent, safety_filter.horizon),
-            )
+                base.belief(agent), base.goal(agent), with_fresh_plans(neighbours, fresh))
             actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
+            if safety_filter.coordination == "sequential":
+                fresh[agent] = (infos[agent].plan_means, infos[agent].publish_covs)
         for agent, info in infos.items():
             base.publish_plan(agent, info.plan_means, info.publish_covs)
         self.last_infos = infos

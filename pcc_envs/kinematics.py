@@ -15,7 +15,7 @@ vector ``v`` is ``R^T v`` in the body frame. Units: m, s, rad.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -28,6 +28,25 @@ _KP_NEAR, _FORCE_NEAR = 8.0, 1.2  # stiffness near the goal and where it saturat
 _KD_NEAR, _DAMPING_RADIUS = 3.5, 0.5  # velocity gain at the goal, ramp radius
 _ACCEL_MAX = 4.0
 _ATTITUDE_GAIN = 10.0
+# weight of the quadrotor's come-to-rest continuation relative to the first input's projection
+_CONTINUATION_SCALE = 0.01
+
+
+class Continuation(NamedTuple):
+    """The safety filter's plan after its first input (:meth:`Kinematics.filter_continuation`).
+
+    Attributes:
+        inputs: input reference ``(nu,)`` of planned steps ``1..N-1`` (physical units).
+        input_scale: factor on those inputs' weights (the filter's plan weight times the
+            action-unit metric).
+        states: state reference ``(nx,)`` of planned states ``2..N``.
+        state_weights: their diagonal weights ``(nx,)``.
+    """
+
+    inputs: np.ndarray
+    input_scale: float
+    states: np.ndarray
+    state_weights: np.ndarray
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -113,6 +132,17 @@ class Kinematics:
     def level_out_inputs(self, model: Any, means: np.ndarray) -> np.ndarray:
         """Recovery inputs ``(n, nu)``: come to rest (and level) from belief means."""
         return np.tile(model.fallback_input, (len(means), 1))
+
+    def filter_continuation(self, model: Any, u_nominal: np.ndarray) -> Continuation:
+        """What the safety filter's plan is pulled towards after its first input.
+
+        The filter projects the first input onto the safe set; the planned steps ``1..N-1``
+        are the robot's certificate that it can go on safely and the prediction it publishes.
+        Default: hold the nominal input at full plan weight, no state term (a unicycle holding
+        ``(v, omega)`` drives a constant arc, a faithful continuation).
+        """
+        zeros = np.zeros(self.state_dim)
+        return Continuation(np.asarray(u_nominal, dtype=float), 1.0, zeros, zeros)
 
     def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
         """State reference and weights ``(nx,)`` of the MPC's goal-tracking cost: the goal
@@ -259,6 +289,26 @@ class RigidBodyKinematics(Kinematics):
         rates = _ATTITUDE_GAIN * np.einsum("nji,nj->ni", rotation, tilt)
         u = np.column_stack([thrust, rates[:, 0], rates[:, 1], np.zeros(len(means))])
         return model.clip_input(u)
+
+    def filter_continuation(self, model: Any, u_nominal: np.ndarray) -> Continuation:
+        """Come to rest: hover inputs, a level attitude and zero velocity (the state weights
+        of :meth:`goal_reference` without its position term), all scaled by
+        :data:`_CONTINUATION_SCALE`.
+
+        Holding the nominal input would hold its body rates, which tumbles the plan within a
+        fraction of the horizon: the plan then lives on its tilt limits, is a poor
+        linearisation point and a poor prediction for the neighbours, and quadrotors meeting
+        in a swap ran into infeasible plans and fallbacks. A plan that comes to rest after
+        its first input is the predictive safety filter's backup: a robot that can stop
+        within its chance constraints has a safe way on. The state terms reach back to the
+        first input through the dynamics; the scale keeps them a tie-breaker among
+        continuations, so that an unconstrained step returns the nominal command to well
+        within the intervention tolerance of :mod:`agents.episode`.
+        """
+        x_ref, x_weight = self.goal_reference(np.zeros(self.position_dim), 1.0)
+        x_weight[: self.position_dim] = 0.0
+        return Continuation(np.asarray(model.fallback_input, dtype=float),
+                            _CONTINUATION_SCALE, x_ref, _CONTINUATION_SCALE * x_weight)
 
     def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
         """Also a level attitude ``q = (1, 0, 0, 0)`` and zero velocity, with small weights, so

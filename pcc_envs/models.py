@@ -211,6 +211,10 @@ class RobotModel:
             dynamics move far from one linearisation in aggressive flight; unicycle 0).
         stop_action: name of the model's last-resort fallback manoeuvre, as the safety filter
             reports it (unicycle ``"brake"``, quadrotor ``"level_out"``: decelerate and level).
+        default_coordination: how robots of this model plan within one env step when none is
+            asked for (:mod:`safety_filter.coordination`; quadrotor ``"sequential"``: fast
+            3-D re-planning made simultaneous planners swerve into each other; unicycle
+            ``"simultaneous"``).
     """
 
     name: str
@@ -230,6 +234,7 @@ class RobotModel:
     default_horizon: int = 10
     default_refinements: int = 0
     stop_action: str = "brake"
+    default_coordination: str = "simultaneous"
     state_limits: StateLimits | None = None
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
 
@@ -440,6 +445,7 @@ def quadrotor(
         default_horizon=20,
         default_refinements=2,
         stop_action="level_out",
+        default_coordination="sequential",
         state_limits=limits,
     )
 

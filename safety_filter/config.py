@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from safety_filter.constraints import CONSTRAINT_METHODS
+from safety_filter.coordination import COORDINATIONS
 from safety_filter.mpc import SOLVERS
 
 RISK_ALLOCATIONS = ("step", "horizon", "episode")
@@ -62,6 +63,11 @@ class FilterConfig:
         rti_refinements: with a real-time-iteration solver, how many more QPs a step may
             solve, each linearised at the previous solution, while its plan still needs slack
             (before falling back); ``None``: the model's ``default_refinements``.
+        coordination: one of :data:`safety_filter.coordination.COORDINATIONS`, how the
+            robots of one env step plan (``"sequential"``: in turn, each seeing this step's
+            plans of those before it; ``"simultaneous"``: all against last step's plans, as
+            in the paper); ``None``: the model's ``default_coordination``. Read by the
+            multi-robot wrapper and :class:`agents.mpc_only.MPCOnly`.
     """
 
     epsilon: float = field(default=0.05, metadata={
@@ -89,6 +95,12 @@ class FilterConfig:
     rti_refinements: int | None = field(default=None, metadata={
         "help": "extra real-time iterations (QPs re-linearised at the last solution) while a "
                 "step's plan needs slack (default: the model's; quadrotor 2, unicycle 0)"})
+    coordination: str | None = field(default=None, metadata={
+        "help": "how the robots of a step plan: in turn, each seeing this step's plans of "
+                "those before it (sequential), or all against last step's plans "
+                "(simultaneous, the paper's); default: the model's (quadrotor sequential, "
+                "unicycle simultaneous)",
+        "choices": COORDINATIONS})
 
     def __post_init__(self) -> None:
         _check_real("epsilon", self.epsilon)
@@ -99,6 +111,8 @@ class FilterConfig:
         _check_choice("solver", self.solver, SOLVERS)
         _check_choice("risk_allocation", self.risk_allocation, RISK_ALLOCATIONS)
         _check_choice("plan_uncertainty", self.plan_uncertainty, PLAN_UNCERTAINTIES)
+        if self.coordination is not None:
+            _check_choice("coordination", self.coordination, COORDINATIONS)
         if self.horizon is not None and not (
             isinstance(self.horizon, numbers.Integral) and not isinstance(self.horizon, bool)
             and self.horizon >= 1

@@ -251,6 +251,8 @@ class SafetyFilter:
         self.refinements = 0 if config.solver not in RTI_SOLVERS else (
             model.default_refinements if config.rti_refinements is None
             else int(config.rti_refinements))
+        self.coordination = (model.default_coordination if config.coordination is None
+                             else config.coordination)
         self.robot_radius = float(robot_radius)
         self.process_cov = process_cov
         self.plan_uncertainty = config.plan_uncertainty

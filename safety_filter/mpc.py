@@ -195,20 +195,29 @@ def filter_cost(
     u_nominal: np.ndarray,
     plan_weight: float = 0.05,
 ) -> CostParameters:
-    """Safety-filter cost: ``||u_0 - u_nominal||^2_W + plan_weight sum_k ||u_k - u_nominal||^2_W``.
+    """Safety-filter cost: ``||u_0 - u_nominal||^2_W`` plus the continuation terms
+    ``s_c plan_weight sum_{k>=1} ||u_k - u_c||^2_W + sum_{k>=2} ||x_k - x_c||^2_{Q_c}``.
 
     ``W = diag(4 / (u_high - u_low)^2)`` measures inputs in action units (the env's ``[-1, 1]``
-    box), so the first input is projected onto the safe set in that metric while the rest of
-    the plan stays near the nominal command.
+    box), so the first input is projected onto the safe set in that metric. The rest of the
+    plan follows the model's continuation ``(u_c, x_c, Q_c)`` with its input weights scaled
+    by ``s_c`` (:meth:`pcc_envs.kinematics.Kinematics.filter_continuation`: the unicycle holds
+    the nominal command, ``u_c = u_nominal``, ``s_c = 1``, ``Q_c = 0``; the quadrotor comes
+    to rest).
     """
     weight = _input_weight(model)
-    u_weight = np.tile(plan_weight * weight, (horizon, 1))
+    continuation = model.kinematics.filter_continuation(model, u_nominal)
+    u_weight = np.tile(continuation.input_scale * plan_weight * weight, (horizon, 1))
     u_weight[0] = weight
+    u_ref = np.tile(continuation.inputs, (horizon, 1))
+    u_ref[0] = u_nominal
+    x_weight = np.tile(continuation.state_weights, (horizon, 1))
+    x_weight[0] = 0.0  # no state term on x_1: u_0 is the nominal command projected, alone
     return CostParameters(
-        u_ref=np.tile(np.asarray(u_nominal, dtype=float), (horizon, 1)),
+        u_ref=u_ref,
         u_weight=u_weight,
-        x_ref=np.zeros((horizon, model.state_dim)),
-        x_weight=np.zeros((horizon, model.state_dim)),
+        x_ref=np.tile(continuation.states, (horizon, 1)),
+        x_weight=x_weight,
     )
 
 

@@ -8,9 +8,11 @@
 * :class:`SafetyFilterWrapper` (PettingZoo) filters every live agent's action through its own
   :class:`~safety_filter.filter.SafetyFilter` inside ``step``, all or nothing: every action is
   validated, then every robot is certified on the same beliefs and neighbour predictions (each
-  filter's state is snapshot first and restored if any robot's certification raises), then
-  every robot's plan is published (``env.publish_plan``) so the others see it at the next
-  step, then the env steps with the safe actions. A ``step`` that raises before the env steps
+  filter's state is snapshot first and restored if any robot's certification raises; with
+  ``coordination="sequential"`` each robot also sees this step's plans of the robots
+  certified before it, :mod:`safety_filter.coordination`), then every robot's plan is
+  published (``env.publish_plan``) so the others see it at the next step, then the env steps
+  with the safe actions. A ``step`` that raises before the env steps
   leaves the env and every filter as they were, so retrying it gives the trajectory of a clean
   run.
 * :class:`SafetyFilterGymWrapper` does the same for the single-agent Gymnasium envs
@@ -49,6 +51,7 @@ from pettingzoo.utils import BaseParallelWrapper
 
 from pcc_envs.actions import check_action, stack_actions
 from safety_filter.config import FilterConfig
+from safety_filter.coordination import with_fresh_plans
 from safety_filter.filter import SafetyFilter, SolveInfo
 from safety_filter.probability import METHODS, collision_probability
 from safety_filter.validation import check_method
@@ -257,16 +260,17 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         filters = [self.filters[agent] for agent in live]
         snapshots = [safety_filter.snapshot() for safety_filter in filters]
         safe, reports = np.empty_like(nominal), []
-        try:  # certify all robots on the same beliefs and predictions ...
+        fresh: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # this step's plans (sequential)
+        try:  # certify all robots on the same beliefs (in turn: safety_filter.coordination) ...
             for i, (agent, safety_filter) in enumerate(zip(live, filters, strict=True)):
+                neighbours = base.neighbour_predictions(agent, safety_filter.horizon)
                 safe[i], report = _certify(
-                    safety_filter,
-                    base,
-                    nominal[i],
-                    base.belief(agent),
-                    base.neighbour_predictions(agent, safety_filter.horizon),
+                    safety_filter, base, nominal[i], base.belief(agent),
+                    with_fresh_plans(neighbours, fresh),
                 )
                 reports.append(report)
+                if safety_filter.coordination == "sequential":
+                    fresh[agent] = (report.plan_means, report.publish_covs)
         except BaseException:  # ... or none: every filter back to its state before the step
             for safety_filter, snapshot in zip(filters, snapshots, strict=True):
                 safety_filter.restore(snapshot)

@@ -393,40 +393,45 @@ def test_pcc_bound_validity_quadrotor():
     assert paper > 0.1
 
 
-def _quadrotor_swap_fallbacks(refinements: int, seed: int = 0) -> tuple[int, int, float]:
-    """Fallback steps, steps that refined, and the summed max_slack of a seeded 30-step
-    6-quadrotor swap under the default filter with ``rti_refinements``."""
+@pytest.mark.slow
+def test_rti_refinements_keep_the_solve_with_the_least_slack():
+    """A quadrotor's attitude dynamics leave one linearisation behind in a dense swap: a step
+    whose first QP needs slack re-linearises at its solution (the model's default, 2 more QPs)
+    and keeps the solve with the least slack. On every robot-step of a seeded 6-quadrotor swap
+    (margin 0; simultaneous planning, so that the env's predictions are what every robot
+    saw) the default filter's slack is at most that of one QP from the same filter state,
+    belief and neighbours, strictly smaller on some steps, and equal where one QP needed
+    none."""
     from safety_filter.config import FilterConfig
     from safety_filter.wrappers import SafetyFilterWrapper
 
-    env = SafetyFilterWrapper(
-        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=30),
-        FilterConfig(rti_refinements=refinements),
-    )
-    observations, _ = env.reset(seed=seed)
-    policy = GoalSeeking()
-    policy.reset(seed)
-    fallbacks = refined = 0
-    slack = 0.0
-    while env.agents:
-        observations, _, _, _, infos = env.step(policy.act(observations, env))
-        for info in infos.values():
-            report = info.get("filter")
-            if report is not None:
-                fallbacks += report["fallback"]
-                refined += report["refinements"] > 0
-                slack += report["max_slack"]
-    return fallbacks, refined, slack
-
-
-@pytest.mark.slow
-def test_rti_refinements_turn_quadrotor_fallbacks_into_plans():
-    """A quadrotor's attitude dynamics leave one linearisation behind in a dense swap: a step
-    whose first QP needs slack re-linearises at its solution (the model's default, 2 more QPs)
-    and falls back at most half as often, with a fifth of the summed slack, of the same
-    seeded episode solved with one QP per step."""
     assert SafetyFilter(quadrotor()).refinements == 2 and SafetyFilter(unicycle()).refinements == 0
-    single, never, single_slack = _quadrotor_swap_fallbacks(0)
-    default, refined, default_slack = _quadrotor_swap_fallbacks(None)
-    assert never == 0 and refined > 0
-    assert default <= 0.5 * single and default_slack <= 0.2 * single_slack
+    env = SafetyFilterWrapper(
+        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=40),
+        FilterConfig(margin=0.0, coordination="simultaneous"),
+    )
+    base = env.unwrapped
+    observations, _ = env.reset(seed=3)
+    policy = GoalSeeking()
+    policy.reset(3)
+    pairs = []  # (slack of one QP, slack with refinements, refinements used)
+    while env.agents:
+        actions = policy.act(observations, env)
+        inputs = {agent: (base.belief(agent), base.neighbour_predictions(agent, 20),
+                          base.action_to_input(np.clip(actions[agent], -1, 1)),
+                          env.filters[agent].snapshot()) for agent in env.agents}
+        observations, _, _, _, infos = env.step(actions)
+        for agent, (belief, neighbours, nominal, before) in inputs.items():
+            safety_filter = env.filters[agent]
+            after = safety_filter.snapshot()
+            safety_filter.restore(before)
+            safety_filter.refinements = 0
+            _, single = safety_filter.certify_action(belief, nominal, neighbours)
+            safety_filter.restore(after)
+            report = infos[agent]["filter"]
+            pairs.append((single.max_slack, report["max_slack"], report["refinements"]))
+    single, refined, used = np.array(pairs).T
+    assert np.all(refined <= single + 1e-9)
+    assert np.any(refined < single - 1e-3)
+    held = single <= 1e-6
+    assert np.all(used[held] == 0) and np.all(refined[held] == single[held])

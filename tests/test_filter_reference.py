@@ -3,7 +3,10 @@
 The test replays them and compares with the stored numbers (to 1e-6), so that a change meant
 to make the filter faster cannot change what it decides. The stored file was written by
 ``python tests/test_filter_reference.py`` at commit 36c0bda (before the performance
-work of issue 14); rerun it only for a change that is *meant* to change decisions.
+work of issue 14); rerun it only for a change that is *meant* to change decisions. The
+quadrotor episode was re-recorded when the filter's plan after its first input became the
+model's continuation (``Kinematics.filter_continuation``: a quadrotor plan comes to rest);
+the unicycle episodes are still those of 36c0bda.
 """
 
 from __future__ import annotations
@@ -18,12 +21,14 @@ DATA = Path(__file__).parent / "data" / "filter_reference.npz"
 
 # the filter defaults when the reference was recorded (36c0bda); "_default" below means these
 RECORDED_DEFAULTS = {"epsilon": 0.1, "margin": 0.2, "risk_allocation": "step",
-                     "plan_uncertainty": "open_loop", "rti_refinements": 0}
+                     "plan_uncertainty": "open_loop", "rti_refinements": 0,
+                     "coordination": "simultaneous"}
 # name: (model, robots, scenario, steps, filter options, goal-seeking keep_right)
 EPISODES = {
     "unicycle4_random_episode": ("unicycle", 4, "random", 40,
                                  {"epsilon": 0.05, "risk_allocation": "episode", "margin": 0.0,
-                                  "plan_uncertainty": "open_loop", "rti_refinements": 0},
+                                  "plan_uncertainty": "open_loop", "rti_refinements": 0,
+                     "coordination": "simultaneous"},
                                  0.8),
     "unicycle4_swap_default": ("unicycle", 4, "swap", 40, RECORDED_DEFAULTS, 0.8),
     "quadrotor3_swap_default": ("quadrotor", 3, "swap", 25, RECORDED_DEFAULTS, 0.5),

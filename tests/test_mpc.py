@@ -59,13 +59,23 @@ def _free_quadrotor():
 @pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("make_model, horizon", [(unicycle, 10), (_free_quadrotor, 20)])
 def test_unconstrained_filter_returns_nominal(solver, make_model, horizon):
+    """With no active constraint the filter passes the nominal command through: exactly for
+    the unicycle (its cost is separable in the inputs), and for the quadrotor, whose
+    come-to-rest continuation reaches back to the first input through the dynamics, within
+    a third of the episode's intervention tolerance (action units)."""
+    from agents.episode import INTERVENTION_TOLERANCE
+
     model = make_model()
     u_nominal = model.u_low + np.linspace(0.3, 0.7, model.input_dim) * (model.u_high - model.u_low)
     cost = filter_cost(model, horizon, u_nominal)
     problem = _problem(model, horizon, cost, _inactive(horizon, 2, model.position_dim))
     solution = ChanceConstrainedMPC(model, horizon, 2, solver).solve(problem)
     assert solution.success, solution.status
-    np.testing.assert_allclose(solution.inputs[0], u_nominal, atol=1e-4 * np.abs(u_nominal).max())
+    error = np.linalg.norm(2 * (solution.inputs[0] - u_nominal) / (model.u_high - model.u_low))
+    assert error <= (1e-5 if model.name == "unicycle" else INTERVENTION_TOLERANCE / 3)
+    if model.name == "quadrotor":  # the plan after the first input comes to rest
+        speeds = np.linalg.norm(solution.states[:, 7:10], axis=1)
+        assert speeds[-1] < 0.5 * speeds[5]
     assert solution.slacks.max() < 1e-6
 
 

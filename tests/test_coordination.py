@@ -1,0 +1,109 @@
+"""Sequential planning within an env step (``safety_filter.coordination``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import pcc_envs
+from agents.goal_seeking import GoalSeeking
+from agents.mpc_only import MPCOnly
+from pcc_envs.models import quadrotor, unicycle
+from pcc_envs.predictions import Neighbour
+from safety_filter.config import FilterConfig
+from safety_filter.coordination import with_fresh_plans
+from safety_filter.filter import SafetyFilter
+from safety_filter.wrappers import SafetyFilterWrapper
+
+
+def test_fresh_plans_replace_only_the_named_robots_over_the_same_steps():
+    old = Neighbour("robot_1", "robot", 0.2, np.zeros((4, 2)), np.tile(np.eye(2), (4, 1, 1)))
+    obstacle = Neighbour("obstacle_0", "obstacle", 0.3, np.ones((4, 2)), np.zeros((4, 2, 2)))
+    means = np.arange(6.0).reshape(3, 2)  # a shorter plan is padded with its last entry
+    covs = np.stack([k * np.eye(2) for k in range(1, 4)])
+    new = with_fresh_plans([old, obstacle], {"robot_1": (means, covs), "robot_9": (means, covs)})
+    assert [n.name for n in new] == ["robot_1", "obstacle_0"] and new[1] is obstacle
+    np.testing.assert_array_equal(new[0].means, means[[0, 1, 2, 2]])
+    np.testing.assert_array_equal(new[0].covs, covs[[0, 1, 2, 2]])
+    assert with_fresh_plans([old], {})[0] is old
+
+
+def test_coordination_defaults_to_the_model_and_is_validated():
+    assert SafetyFilter(quadrotor()).coordination == "sequential"
+    assert SafetyFilter(unicycle()).coordination == "simultaneous"
+    assert SafetyFilter(unicycle(), coordination="sequential").coordination == "sequential"
+    with pytest.raises(ValueError, match="coordination"):
+        FilterConfig(coordination="round_robin")
+
+
+def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
+    """One step of a 3-unicycle swap; what each robot planned against, and its plan."""
+    seen = {}
+    for method in ("certify_action", "plan_to_goal"):
+        original = getattr(SafetyFilter, method)
+
+        def record(self, belief, target, neighbours, _original=original):
+            u, info = _original(self, belief, target, neighbours)
+            seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
+            return u, info
+
+        monkeypatch.setattr(SafetyFilter, method, record)
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="swap", max_steps=5)
+    config = FilterConfig(coordination=coordination)
+    if policy_kind == "wrapper":
+        env = SafetyFilterWrapper(env, config)
+        observations, _ = env.reset(seed=0)
+        env.step(GoalSeeking().act(observations, env))
+    else:
+        observations, _ = env.reset(seed=0)
+        MPCOnly(config).act(observations, env)
+    return seen
+
+
+@pytest.mark.parametrize("policy_kind", ["wrapper", "mpc_only"])
+def test_sequential_robots_see_this_steps_plans_of_those_before_them(monkeypatch, policy_kind):
+    sequential = _seen_neighbours(monkeypatch, "sequential", policy_kind)
+    simultaneous = _seen_neighbours(monkeypatch, "simultaneous", policy_kind)
+    plans = [sequential[i][1] for i in range(3)]
+    # robot_2 saw robot_0's and robot_1's plans of this step, robot_1 saw robot_0's ...
+    np.testing.assert_array_equal(sequential[2][0]["robot_0"], plans[0])
+    np.testing.assert_array_equal(sequential[2][0]["robot_1"], plans[1])
+    np.testing.assert_array_equal(sequential[1][0]["robot_0"], plans[0])
+    # ... and the first robot, like every robot when simultaneous, the env's predictions
+    np.testing.assert_array_equal(sequential[0][0]["robot_1"], simultaneous[0][0]["robot_1"])
+    assert not np.allclose(simultaneous[2][0]["robot_0"], plans[0])
+
+
+def _quadrotor_swap(seed: int, coordination: str | None) -> tuple[bool, float, int]:
+    """A seeded 60-step 6-quadrotor swap under the chance constraint alone (margin 0,
+    episode budget 0.05): any collision, the largest episode risk, fallback steps."""
+    env = SafetyFilterWrapper(
+        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=60),
+        FilterConfig(margin=0.0, epsilon=0.05, coordination=coordination),
+    )
+    observations, _ = env.reset(seed=seed)
+    policy = GoalSeeking()
+    policy.reset(seed)
+    collided, risk, fallbacks = False, 0.0, 0
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy.act(observations, env))
+        for info in infos.values():
+            collided |= bool(info["collided"])
+            report = info.get("filter")
+            if report is not None:
+                risk = max(risk, report["episode_risk"])
+                fallbacks += report["fallback"]
+    return collided, risk, fallbacks
+
+
+@pytest.mark.slow
+def test_sequential_quadrotors_pass_each_other_in_a_swap():
+    """Where simultaneous re-planning made two quadrotors of a 6-swap swerve into each other
+    (seeded: it collides in one of these two episodes), planning in turn takes every robot
+    through with its believed episode risk within the budget."""
+    simultaneous = [_quadrotor_swap(seed, "simultaneous") for seed in (7, 9)]
+    sequential = [_quadrotor_swap(seed, None) for seed in (7, 9)]
+    assert any(collided for collided, _, _ in simultaneous)
+    for collided, risk, _ in sequential:
+        assert not collided and risk <= 0.05
+    assert sum(f for *_, f in sequential) < sum(f for *_, f in simultaneous)
