@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from safety_filter.config import FilterConfig, make_config
-from safety_filter.coordination import with_fresh_plans
+from safety_filter.coordination import StepPlans
 from safety_filter.filter import SafetyFilter, SolveInfo
 
 
@@ -44,15 +44,14 @@ class MPCOnly:
         """Plan every agent in ``observations`` to its goal; publish the plans."""
         base = env.unwrapped
         actions, infos = {}, {}
-        fresh: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # this step's plans (sequential)
+        plans = StepPlans()
         for agent in observations:
             safety_filter = self._filter(agent, base)
-            neighbours = base.neighbour_predictions(agent, safety_filter.horizon)
             u, infos[agent] = safety_filter.plan_to_goal(
-                base.belief(agent), base.goal(agent), with_fresh_plans(neighbours, fresh))
+                base.belief(agent), base.goal(agent),
+                plans.neighbours(base, agent, safety_filter.horizon))
             actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
-            if safety_filter.coordination == "sequential":
-                fresh[agent] = (infos[agent].plan_means, infos[agent].publish_covs)
+            plans.add(agent, safety_filter.coordination, infos[agent])
         for agent, info in infos.items():
             base.publish_plan(agent, info.plan_means, info.publish_covs)
         self.last_infos = infos

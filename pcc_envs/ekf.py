@@ -61,10 +61,11 @@ def propagate_covariance(
     """
     covs = np.empty((len(jacobians) + 1,) + cov.shape)
     covs[0] = cov
+    measured = None if measurement is None else np.asarray(measurement[0])
     prior = cov
     for k, a in enumerate(jacobians):
-        if measurement is not None and k > 0:
-            prior = joseph_update(prior, np.asarray(measurement[0]), measurement[1])[1]
+        if measured is not None and k > 0:
+            prior = joseph_update(prior, measured, measurement[1])[1]
         nxt = a @ prior @ a.T + process_cov
         prior = covs[k + 1] = 0.5 * (nxt + nxt.T)
     return covs

@@ -22,6 +22,7 @@ sequentially, the unicycle simultaneously (the set-up its calibration measured).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -45,3 +46,22 @@ def with_fresh_plans(
             neighbour = neighbour._replace(means=means[index], covs=covs[index])
         result.append(neighbour)
     return result
+
+
+class StepPlans:
+    """The plans made so far in one env step, for the robots that plan after them: one per
+    step, shared by the robots of that step (:class:`~safety_filter.wrappers.
+    SafetyFilterWrapper`, :class:`agents.mpc_only.MPCOnly`)."""
+
+    def __init__(self) -> None:
+        self._plans: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def neighbours(self, env: Any, agent: str, horizon: int) -> list[Neighbour]:
+        """``env.neighbour_predictions(agent, horizon)`` with this step's plans so far."""
+        return with_fresh_plans(env.neighbour_predictions(agent, horizon), self._plans)
+
+    def add(self, agent: str, coordination: str, report: Any) -> None:
+        """Record ``agent``'s plan (a ``SolveInfo``'s ``plan_means``/``publish_covs``) for
+        those planning after it, if its ``coordination`` is ``"sequential"``."""
+        if coordination == "sequential":
+            self._plans[agent] = (report.plan_means, report.publish_covs)

@@ -51,7 +51,7 @@ from pettingzoo.utils import BaseParallelWrapper
 
 from pcc_envs.actions import check_action, stack_actions
 from safety_filter.config import FilterConfig
-from safety_filter.coordination import with_fresh_plans
+from safety_filter.coordination import StepPlans
 from safety_filter.filter import SafetyFilter, SolveInfo
 from safety_filter.probability import METHODS, collision_probability
 from safety_filter.validation import check_method
@@ -260,17 +260,15 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         filters = [self.filters[agent] for agent in live]
         snapshots = [safety_filter.snapshot() for safety_filter in filters]
         safe, reports = np.empty_like(nominal), []
-        fresh: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # this step's plans (sequential)
+        plans = StepPlans()
         try:  # certify all robots on the same beliefs (in turn: safety_filter.coordination) ...
             for i, (agent, safety_filter) in enumerate(zip(live, filters, strict=True)):
-                neighbours = base.neighbour_predictions(agent, safety_filter.horizon)
                 safe[i], report = _certify(
                     safety_filter, base, nominal[i], base.belief(agent),
-                    with_fresh_plans(neighbours, fresh),
+                    plans.neighbours(base, agent, safety_filter.horizon),
                 )
                 reports.append(report)
-                if safety_filter.coordination == "sequential":
-                    fresh[agent] = (report.plan_means, report.publish_covs)
+                plans.add(agent, safety_filter.coordination, report)
         except BaseException:  # ... or none: every filter back to its state before the step
             for safety_filter, snapshot in zip(filters, snapshots, strict=True):
                 safety_filter.restore(snapshot)
