@@ -13,10 +13,13 @@ renormalised after the update.
 
 from __future__ import annotations
 
+import functools
+
+import casadi as ca
 import numpy as np
 
 from pcc_envs.kinematics import wrap_angle
-from pcc_envs.models import RobotModel
+from pcc_envs.models import BufferedFunction, RobotModel
 
 __all__ = ["ExtendedKalmanFilter", "check_covariance", "joseph_update", "propagate_covariance",
            "wrap_angle"]
@@ -46,9 +49,10 @@ def propagate_covariance(
     jacobians: np.ndarray,
     process_cov: np.ndarray,
     measurement: tuple[tuple[int, ...], np.ndarray] | None = None,
+    template: np.ndarray | None = None,
 ) -> np.ndarray:
     """The EKF's predicted covariances along the Jacobians ``A_k`` ``(N, nx, nx)`` from
-    ``P_0 = cov`` ``(nx, nx)``: ``(N + 1, nx, nx)`` (symmetrised).
+    ``P_0 = cov`` ``(nx, nx)``: ``(N + 1, nx, nx)`` (exactly symmetric for ``k >= 1``).
 
     Without ``measurement``: the open-loop prediction ``P_{k+1} = A_k P_k A_k^T + Q`` (the
     paper's "last-loop" propagation), the covariance of the state ``k`` steps ahead given only
@@ -57,18 +61,100 @@ def propagate_covariance(
     recursion ``P_{k+1} = A_k P_k^+ A_k^T + Q``, ``P_k^+`` the Joseph-form update of ``P_k``
     for ``k >= 1``; ``P_1`` is the same in both). Covariances do not depend on the measured
     values, so these are the one-step covariances the robot will plan and account with when
-    it reaches step ``k``. The recursion is sequential in ``k``.
+    it reaches step ``k``.
+
+    The recursion is sequential in ``k``, so it runs as one CasADi function per ``(nx, N,
+    measured indices, template)`` (built once per process, :func:`_riccati`) instead of tens
+    of small numpy operations per step. ``template`` (a model's
+    :attr:`~pcc_envs.models.RobotModel.jacobian_template`) lets that function skip the
+    arithmetic of the Jacobians' constant entries; it is used only when every ``A_k`` has
+    exactly those constants (else the dense function runs).
     """
-    covs = np.empty((len(jacobians) + 1,) + cov.shape)
-    covs[0] = cov
-    measured = None if measurement is None else np.asarray(measurement[0])
-    prior = cov
-    for k, a in enumerate(jacobians):
+    cov = np.asarray(cov, dtype=float)
+    jacobians = np.asarray(jacobians, dtype=float)
+    nx, steps = cov.shape[-1], len(jacobians)
+    if template is not None and ((jacobians != template) & ~np.isnan(template)).any():
+        template = None  # a constant entry differs: these are not the template's Jacobians
+    measured = None if measurement is None else tuple(int(i) for i in measurement[0])
+    riccati = _riccati(nx, steps, measured,
+                       None if template is None else np.asarray(template, float).tobytes())
+    args = [cov, jacobians, process_cov] + ([measurement[1]] if measured is not None else [])
+    out = riccati.evaluate(*(np.ravel(np.asarray(a, dtype=float)) for a in args))[0]
+    return out.reshape(steps + 1, nx, nx).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _riccati(nx: int, steps: int, measured: tuple[int, ...] | None,
+             template: bytes | None) -> BufferedFunction:
+    """The recursion of :func:`propagate_covariance` as a buffered CasADi function of the
+    row-major flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``.
+
+    Only the lower triangle of every ``P_k`` is computed (``SX`` functions evaluate only what
+    their outputs depend on); the gain solves ``S K^T = H P`` by Cholesky (``S = H P H^T + R``
+    is positive definite for a definite ``R``). Not re-entrant, like every
+    :class:`~pcc_envs.models.BufferedFunction`.
+    """
+    p0, a, q = ca.SX.sym("p0", nx * nx), ca.SX.sym("a", steps * nx * nx), ca.SX.sym("q", nx * nx)
+    inputs = [p0, a, q]
+    constants = None if template is None else np.frombuffer(template).reshape(nx, nx)
+    prior, process = _row_major(p0, nx, nx), _row_major(q, nx, nx)
+    outputs = [ca.reshape(prior.T, -1, 1)]
+    if measured is not None:
+        nz = len(measured)
+        r = ca.SX.sym("r", nz * nz)
+        inputs.append(r)
+        noise = _row_major(r, nz, nz)
+        select = ca.DM.zeros(nz, nx)
+        for row, column in enumerate(measured):
+            select[row, column] = 1.0
+        identity = ca.DM.eye(nx)
+    for k in range(steps):
         if measured is not None and k > 0:
-            prior = joseph_update(prior, measured, measurement[1])[1]
-        nxt = a @ prior @ a.T + process_cov
-        prior = covs[k + 1] = 0.5 * (nxt + nxt.T)
-    return covs
+            innovation = _symmetric(ca.mtimes([select, prior, select.T]) + noise)
+            gain = _cholesky_solve(innovation, ca.mtimes(select, prior)).T
+            i_kh = identity - ca.mtimes(gain, select)
+            prior = _symmetric(ca.mtimes([i_kh, prior, i_kh.T])
+                               + ca.mtimes([gain, noise, gain.T]))
+        block = _row_major(a[k * nx * nx:(k + 1) * nx * nx], nx, nx)
+        if constants is not None:  # structural zeros, constants and the varying entries
+            entries = block
+            block = ca.SX(nx, nx)
+            for i, j in zip(*np.nonzero(constants != 0.0), strict=True):
+                block[int(i), int(j)] = (entries[int(i), int(j)] if np.isnan(constants[i, j])
+                                         else constants[i, j])
+        prior = _symmetric(ca.mtimes([block, prior, block.T]) + process)
+        outputs.append(ca.reshape(prior.T, -1, 1))
+    return BufferedFunction(ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)]))
+
+
+def _row_major(flat: ca.SX, rows: int, columns: int) -> ca.SX:
+    """A matrix from its row-major flattened entries (CasADi reshapes column-major)."""
+    return ca.reshape(flat, columns, rows).T
+
+
+def _symmetric(matrix: ca.SX) -> ca.SX:
+    """The symmetric matrix of ``matrix``'s lower triangle."""
+    return ca.tril2symm(ca.tril(matrix))
+
+
+def _cholesky_solve(matrix: ca.SX, rhs: ca.SX) -> ca.SX:
+    """``matrix^-1 rhs`` for a symmetric positive definite ``matrix`` ``(n, n)``: Cholesky
+    ``L L^T``, then forward and back substitution, row by row."""
+    n = matrix.shape[0]
+    lower = ca.SX(n, n)
+    for j in range(n):
+        lower[j, j] = ca.sqrt(matrix[j, j] - ca.sumsqr(lower[j, :j]))
+        if j + 1 < n:
+            lower[j + 1:, j] = (matrix[j + 1:, j]
+                                - ca.mtimes(lower[j + 1:, :j], lower[j, :j].T)) / lower[j, j]
+    forward = ca.SX(rhs.shape[0], rhs.shape[1])
+    for i in range(n):
+        forward[i, :] = (rhs[i, :] - ca.mtimes(lower[i, :i], forward[:i, :])) / lower[i, i]
+    solution = ca.SX(rhs.shape[0], rhs.shape[1])
+    for i in reversed(range(n)):
+        solution[i, :] = (forward[i, :]
+                          - ca.mtimes(lower[i + 1:, i].T, solution[i + 1:, :])) / lower[i, i]
+    return solution
 
 
 class ExtendedKalmanFilter:
@@ -127,7 +213,8 @@ class ExtendedKalmanFilter:
             jacobians.append(a[0])
         cov = np.asarray(cov, dtype=float)
         jacobians = np.array(jacobians).reshape((-1,) + cov.shape)
-        return np.stack(means), propagate_covariance(cov, jacobians, self.process_cov)
+        return np.stack(means), propagate_covariance(cov, jacobians, self.process_cov,
+                                                      template=self.model.jacobian_template)
 
     def normalise(self, mean: np.ndarray) -> np.ndarray:
         """Wrap angle components and renormalise quaternions of means ``(n, nx)`` in place."""

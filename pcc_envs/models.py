@@ -215,6 +215,10 @@ class RobotModel:
             asked for (:mod:`safety_filter.coordination`; quadrotor ``"sequential"``: fast
             3-D re-planning made simultaneous planners swerve into each other; unicycle
             ``"simultaneous"``).
+        jacobian_template: the structure of ``A = df/dx`` ``(nx, nx)``: the value of every
+            entry that does not depend on ``(x, u)`` (structural zeros included) and ``nan``
+            where it does; :func:`pcc_envs.ekf.propagate_covariance` skips the arithmetic
+            that the constant entries make unnecessary.
     """
 
     name: str
@@ -236,6 +240,7 @@ class RobotModel:
     stop_action: str = "brake"
     default_coordination: str = "simultaneous"
     state_limits: StateLimits | None = None
+    jacobian_template: np.ndarray | None = field(default=None, repr=False)
     _evaluators: _EvaluatorCache = field(default_factory=_EvaluatorCache, repr=False)
 
     @property
@@ -308,7 +313,19 @@ def _finish(name: str, x: ca.SX, u: ca.SX, x_next: ca.SX, **fields) -> RobotMode
         f"{name}_jacobians", [x, u], [a, ca.densify(ca.jacobian(x_next, u))], ["x", "u"], ["A", "B"]
     )
     transition = ca.Function(f"{name}_transition", [x, u], [x_next, a], ["x", "u"], ["x_next", "A"])
-    return RobotModel(name=name, f=f, _jacobians=jacobians, _transition=transition, **fields)
+    return RobotModel(name=name, f=f, _jacobians=jacobians, _transition=transition,
+                      jacobian_template=_constant_entries(a), **fields)
+
+
+def _constant_entries(matrix: ca.SX) -> np.ndarray:
+    """The entries of a dense ``SX`` matrix that are constants, ``nan`` where they are not."""
+    values = np.full(matrix.shape, np.nan)
+    for i in range(matrix.shape[0]):
+        for j in range(matrix.shape[1]):
+            entry = matrix[i, j]
+            if entry.is_constant():
+                values[i, j] = float(entry)
+    return values
 
 
 def unicycle(

@@ -662,7 +662,8 @@ class SafetyFilter:
     def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
         """The EKF's predicted covariances over the horizon ``(N + 1, nx, nx)`` (open-loop, or
         with the expected measurements, see the module docstring)."""
-        return propagate_covariance(cov, jacobians, self.process_cov, self._measurement)
+        return propagate_covariance(cov, jacobians, self.process_cov, self._measurement,
+                                    self.model.jacobian_template)
 
     def _collision(
         self,

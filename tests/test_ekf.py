@@ -117,12 +117,17 @@ def test_ekf_is_consistent_average_nees_in_the_95_percent_band(model, u, basis, 
     assert np.mean((average > low) & (average < high)) >= 0.8
 
 
+@pytest.mark.parametrize("use_template", [False, True], ids=["dense", "template"])
 @pytest.mark.parametrize("model", [unicycle(), quadrotor()], ids=["unicycle", "quadrotor"])
-def test_filtered_propagation_is_the_ekf_predict_update_recursion(model):
+def test_filtered_propagation_is_the_ekf_predict_update_recursion(model, use_template):
     """With a measurement, propagate_covariance is predict, then (from step 1 on) the EKF's
     Joseph update before every further predict; step 1 equals the open-loop prediction and
-    every later covariance is smaller than the open-loop one (measurements only inform)."""
+    every later covariance is smaller than the open-loop one (measurements only inform). The
+    model's Jacobian template (constant entries skipped) gives the same numbers, to rounding;
+    the covariances are exactly symmetric."""
     from pcc_envs.ekf import propagate_covariance
+
+    template = model.jacobian_template if use_template else None
 
     rng = np.random.default_rng(4)
     nx, nz = model.state_dim, model.measurement_dim
@@ -135,8 +140,9 @@ def test_filtered_propagation_is_the_ekf_predict_update_recursion(model):
     states = model.rollout(x0, inputs)
     jacobians = model.jacobians_batch(states[:-1], inputs)[0]
     cov0 = np.diag(rng.uniform(1e-3, 1e-2, nx))
-    filtered = propagate_covariance(cov0, jacobians, q, (model.measurement_indices, r))
-    open_loop = propagate_covariance(cov0, jacobians, q)
+    filtered = propagate_covariance(cov0, jacobians, q, (model.measurement_indices, r),
+                                    template)
+    open_loop = propagate_covariance(cov0, jacobians, q, template=template)
     expected, cov = [cov0], cov0[None]
     for k in range(len(inputs)):
         if k > 0:  # the measured value does not change the covariance
@@ -149,3 +155,25 @@ def test_filtered_propagation_is_the_ekf_predict_update_recursion(model):
     np.testing.assert_allclose(filtered[:2], open_loop[:2], rtol=1e-12)
     gap = np.linalg.eigvalsh(open_loop[2:] - filtered[2:])
     assert gap.min() > -1e-12 and gap.max() > 0
+    for covs in (filtered, open_loop):
+        np.testing.assert_array_equal(covs, np.swapaxes(covs, 1, 2))
+
+
+def test_propagation_template_applies_only_to_jacobians_with_its_constants():
+    """A template whose constant entries the Jacobians do not have is not used: the result is
+    the dense recursion's (a constant entry silently assumed would be wrong by 0.5 here)."""
+    from pcc_envs.ekf import propagate_covariance
+
+    model = unicycle()
+    template = model.jacobian_template
+    assert np.isnan(template).any() and (template == 0).any()  # varying and zero entries
+    rng = np.random.default_rng(5)
+    jacobians = np.where(np.isnan(template), rng.normal(size=(4, 3, 3)), template)
+    jacobians[2, 1, 0] = 0.5  # a structural zero of the model
+    cov0, q = np.diag([1e-2, 2e-2, 3e-3]), np.diag([1e-4, 1e-4, 1e-5])
+    expected = [cov0]
+    for a in jacobians:
+        expected.append(a @ expected[-1] @ a.T + q)
+    np.testing.assert_allclose(propagate_covariance(cov0, jacobians, q, template=template),
+                               np.array(expected), rtol=1e-12)
+    assert propagate_covariance(cov0, jacobians[:0], q, template=template).shape == (1, 3, 3)
