@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -56,12 +59,14 @@ def rollout(venv, seed: int, n_steps: int) -> list[np.ndarray]:
     return trace
 
 
-def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance):
+@pytest.mark.parametrize("transport", ["socket", "ray"])
+def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance, transport):
     fns = [PLAIN.make_env] * 3
     local = ParallelVecEnv(fns)
     expected = rollout(local, seed=5, n_steps=30)  # max_steps 12: auto-resets on the way
-    venv = RayVecEnv(fns, workers=2, cpus_per_worker=CPUS)
+    venv = RayVecEnv(fns, workers=2, cpus_per_worker=CPUS, transport=transport)
     try:
+        assert venv.transports == [transport] * 2
         assert venv.workers == 2 and len(set(venv.worker_pids())) == 2  # copies 0, 2 share one
         assert venv.num_envs == 6 and venv.observation_space == local.observation_space
         got = rollout(venv, seed=5, n_steps=30)
@@ -81,6 +86,30 @@ def test_actors_match_in_process_rollouts_and_attribute_access(ray_instance):
     assert ray.is_initialized()  # not started by the VecEnv, so not shut down by it
 
 
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_dead_actor_raises_rays_actor_error_on_the_socket_transport(ray_instance):
+    venv = RayVecEnv([PLAIN.make_env] * 2, workers=2, cpus_per_worker=CPUS, transport="socket")
+    try:
+        venv.reset()
+        pid = venv.worker_pids()[1]
+        ray.kill(venv._actors[1])  # asynchronous: wait for the process to be gone
+        deadline = time.monotonic() + 30
+        while _running(pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        with pytest.raises(ray.exceptions.RayActorError):
+            venv.step(np.zeros((venv.num_envs, *venv.action_space.shape)))
+    finally:
+        with contextlib.suppress(ray.exceptions.RayActorError):  # closing the dead copy
+            venv.close()
+
+
 def test_factory_error_is_raised_and_actors_are_released(ray_instance):
     with pytest.raises(ValueError, match="max_steps"):
         RayVecEnv([PLAIN.make_env, PLAIN.replace(env_options={"max_steps": 0}).make_env],
@@ -89,6 +118,8 @@ def test_factory_error_is_raised_and_actors_are_released(ray_instance):
         RayVecEnv([PLAIN.make_env], workers=0)
     with pytest.raises(ValueError, match="env_fns"):
         RayVecEnv([])
+    with pytest.raises(ValueError, match="transport"):
+        RayVecEnv([PLAIN.make_env], transport="pipe")
     with pytest.raises(ValueError, match="exceed the Ray cluster"):
         RayVecEnv([PLAIN.make_env] * 2, cpus_per_worker=1e6)
 

@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import os
 import pickle
+import socket
+import threading
 import time
+import traceback
+from multiprocessing.connection import Listener
 from typing import Any
 
 import numpy as np
@@ -133,10 +137,17 @@ class AgentSlots:
 
 class SlotsHost:
     """Several copies' :class:`AgentSlots` in one worker, addressed by copy index: the body of
-    a Ray actor of :class:`train.ray_vec_env.RayVecEnv`."""
+    a Ray actor of :class:`train.ray_vec_env.RayVecEnv`.
+
+    Calls arrive either as Ray actor calls (:meth:`call_pickled`) or, after :meth:`listen`,
+    over one authenticated TCP connection served by a thread of the worker (the ``socket``
+    transport of ``RayVecEnv``): requests ``(index, method, args)``, replies ``("ok", value)``
+    or ``("error", exception)``, in order, each one pickled message.
+    """
 
     def __init__(self) -> None:
         self._slots: dict[int, AgentSlots] = {}
+        self._server: threading.Thread | None = None
 
     def add(self, index: int, factory: Any, success_key: str | None) -> None:
         """Build copy ``index`` with ``factory()``."""
@@ -151,9 +162,70 @@ class SlotsHost:
         is cheaper for Ray than its own serialisation of the many small arrays of an info."""
         return pickle.dumps(self.call(index, method, *args), protocol=pickle.HIGHEST_PROTOCOL)
 
+    def listen(self, authkey: bytes) -> tuple[str, int]:
+        """Serve :meth:`call` over TCP for the first client that proves it knows ``authkey``
+        (``multiprocessing.connection``'s HMAC challenge); returns ``(host, port)``, the host
+        being this node's address as Ray sees it. The connection is served by a daemon thread
+        until the client closes it."""
+        if self._server is not None:
+            raise RuntimeError("listen: already serving a connection")
+        listener = Listener(("0.0.0.0", 0), family="AF_INET", authkey=authkey)
+        port = listener.address[1]
+        self._server = threading.Thread(target=self._serve, args=(listener,), daemon=True,
+                                        name="SlotsHost-server")
+        self._server.start()
+        return _node_address(), port
+
+    def _serve(self, listener: Listener) -> None:
+        with listener:
+            while True:
+                try:
+                    connection = listener.accept()
+                    break
+                except OSError:  # AuthenticationError included: wait for the right client
+                    continue
+        # small replies go out at once (no Nagle delay waiting for the caller's ACK)
+        with socket.socket(fileno=os.dup(connection.fileno())) as sock:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with connection:
+            while True:
+                try:
+                    index, method, args = pickle.loads(connection.recv_bytes())
+                except (EOFError, OSError):
+                    return
+                try:
+                    reply = pickle.dumps(("ok", self.call(index, method, *args)),
+                                         protocol=pickle.HIGHEST_PROTOCOL)
+                except Exception as error:  # re-raised by the caller, as its own type
+                    reply = _pickled_error(error)
+                try:
+                    connection.send_bytes(reply)
+                except OSError:
+                    return
+
     def pid(self) -> int:
         return os.getpid()
 
     def cpu_time(self) -> float:
         """CPU seconds this worker process has used (user + system)."""
         return time.process_time()
+
+
+def _pickled_error(error: Exception) -> bytes:
+    """``("error", error)`` pickled, the worker's traceback in a note; an error that does not
+    pickle is sent as a ``RuntimeError`` with its text."""
+    error.add_note(f"in RayVecEnv actor:\n{traceback.format_exc()}")
+    try:
+        return pickle.dumps(("error", error), protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:
+        text = "".join(traceback.format_exception(error))
+        return pickle.dumps(("error", RuntimeError(text)), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _node_address() -> str:
+    """This node's IP address as Ray reports it (loopback outside Ray)."""
+    try:
+        import ray.util
+    except ImportError:  # pragma: no cover - SlotsHost runs in Ray actors
+        return "127.0.0.1"
+    return ray.util.get_node_ip_address()

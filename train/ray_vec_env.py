@@ -15,6 +15,14 @@ rewards, dones, infos (the filter's ``info["filter"]`` included) and the live-ag
 workers import ``pcc`` themselves, so on a cluster it must be installed on every node (or shipped
 with ``runtime_env={"working_dir": ...}``).
 
+Transport: Ray places, builds and kills the actors, but by default the per-step calls do not go
+through Ray's task machinery, whose fixed CPU cost per actor call (in the actor's core-worker
+threads and in this process) is a sizeable fraction of a filtered env step. Each actor serves
+one authenticated TCP connection instead (:meth:`~train.agent_slots.SlotsHost.listen`; the key
+is a random secret sent through Ray), carrying the same pickled requests and results.
+``transport="ray"`` keeps Ray actor calls; ``"auto"`` falls back to them for an actor this
+process cannot connect to (e.g. through Ray Client).
+
 Ray: if it is already initialised in this process it is used as is; otherwise ``ray_address``
 joins a running cluster (``ray start --head`` prints the address; ``"auto"`` finds one on this
 machine) or, without it, a local instance with ``workers * cpus_per_worker`` CPUs (at least 1)
@@ -29,7 +37,11 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import secrets
+import socket
+import warnings
 from collections.abc import Sequence
+from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from typing import Any
 
 from train.agent_slots import SlotsHost
@@ -61,6 +73,42 @@ class _RayCopy:
         self.result()
 
 
+class _SocketCopy:
+    """One env copy on a :class:`~train.agent_slots.SlotsHost` actor, called over the actor's
+    TCP connection (:meth:`SlotsHost.listen`) instead of by Ray actor calls; the copies of one
+    actor share its connection, whose replies come back in request order."""
+
+    def __init__(self, ray: Any, actor: Any, connection: Connection, index: int) -> None:
+        self._ray, self._actor, self._connection, self._index = ray, actor, connection, index
+
+    def request(self, method: str, *args: Any) -> None:
+        try:
+            self._connection.send_bytes(pickle.dumps((self._index, method, args),
+                                                     protocol=pickle.HIGHEST_PROTOCOL))
+        except OSError:
+            self._actor_error()
+            raise
+
+    def result(self) -> Any:
+        try:
+            status, value = pickle.loads(self._connection.recv_bytes())
+        except (EOFError, OSError):
+            self._actor_error()
+            raise
+        if status == "error":
+            raise value
+        return value
+
+    def close(self) -> None:
+        self.request("close")
+        self.result()
+
+    def _actor_error(self) -> None:
+        """Raise Ray's error for the actor (e.g. ``RayActorError`` when it died) if it has
+        one; the connection's own error is raised otherwise."""
+        self._ray.get(self._actor.pid.remote())
+
+
 class RayVecEnv(ParallelVecEnv):
     """A :class:`~train.vec_env.ParallelVecEnv` whose env copies are stepped by Ray actors.
 
@@ -74,16 +122,27 @@ class RayVecEnv(ParallelVecEnv):
         cpus_per_worker: CPUs each actor reserves (a fraction lets more actors than CPUs run).
         runtime_env: Ray ``runtime_env`` of the actors (e.g. ``{"working_dir": "."}`` to ship
             the code to a cluster).
+        transport: how the per-step calls reach the actors. ``"socket"``: over one
+            authenticated TCP connection per actor (:meth:`SlotsHost.listen`), which costs far
+            less CPU per call than a Ray actor call; ``"ray"``: Ray actor calls;
+            ``"auto"`` (default): the socket where this process can connect to the actor
+            (within ``CONNECT_TIMEOUT`` seconds), else Ray calls, with a warning. Ray still
+            places, builds and kills the actors either way; the results are the same.
 
     Attributes (besides those of ``ParallelVecEnv``):
         workers: the number of actors.
         started_ray: whether this object started Ray (then :meth:`close` shuts it down).
+        transports: per actor, ``"socket"`` or ``"ray"`` (what ``transport`` gave).
     """
+
+    CONNECT_TIMEOUT = 10.0  # s to connect to an actor's socket and authenticate
 
     def __init__(self, env_fns: Sequence[EnvFactory], workers: int | None = None,
                  ray_address: str | None = None, success_key: str | None = None,
                  cpus_per_worker: float = 1.0,
-                 runtime_env: dict[str, Any] | None = None) -> None:
+                 runtime_env: dict[str, Any] | None = None, transport: str = "auto") -> None:
+        if transport not in ("auto", "socket", "ray"):
+            raise ValueError(f"transport: must be 'auto', 'socket' or 'ray', got {transport!r}")
         if not env_fns:
             raise ValueError("env_fns: need at least one env factory")
         if workers is None:
@@ -95,6 +154,9 @@ class RayVecEnv(ParallelVecEnv):
         self.workers = min(workers, len(env_fns))
         self._cpus_per_worker = float(cpus_per_worker)
         self._runtime_env = runtime_env
+        self._transport = transport
+        self.transports: list[str] = []
+        self._connections: list[Connection] = []
         self._actors: list[Any] = []
         self.started_ray = False
         self._ray = _import_ray()
@@ -132,7 +194,35 @@ class RayVecEnv(ParallelVecEnv):
         added = [self._actors[k % self.workers].add.remote(k, fn, success_key)
                  for k, fn in enumerate(env_fns)]
         ray.get(added)  # builds the envs concurrently; a factory's error is raised here
-        return [_RayCopy(ray, self._actors[k % self.workers], k) for k in range(len(env_fns))]
+        connections = self._connect() if self._transport != "ray" else [None] * self.workers
+        self.transports = ["ray" if c is None else "socket" for c in connections]
+        copies: list[EnvCopy] = []
+        for k in range(len(env_fns)):
+            actor, connection = self._actors[k % self.workers], connections[k % self.workers]
+            copies.append(_RayCopy(ray, actor, k) if connection is None
+                          else _SocketCopy(ray, actor, connection, k))
+        return copies
+
+    def _connect(self) -> list[Connection | None]:
+        """One authenticated connection per actor (``None`` where ``transport="auto"`` could
+        not connect; ``transport="socket"`` raises instead)."""
+        authkey = secrets.token_bytes(32)
+        addresses = self._ray.get([actor.listen.remote(authkey) for actor in self._actors])
+        connections: list[Connection | None] = []
+        for host, port in addresses:
+            try:
+                connection = _connect(host, port, authkey, self.CONNECT_TIMEOUT)
+            except OSError as error:  # AuthenticationError included
+                if self._transport == "socket":
+                    raise ConnectionError(f"transport='socket': cannot connect to the actor at "
+                                          f"{host}:{port}: {error}") from error
+                warnings.warn(f"RayVecEnv: cannot connect to the actor at {host}:{port} "
+                              f"({error}); using Ray actor calls for it", stacklevel=4)
+                connection = None
+            else:
+                self._connections.append(connection)
+            connections.append(connection)
+        return connections
 
     def worker_pids(self) -> list[int]:
         """The process id of every actor (e.g. to check that the copies are spread out)."""
@@ -153,12 +243,31 @@ class RayVecEnv(ParallelVecEnv):
     def _stop(self) -> None:
         """Kill the actors, and shut Ray down if this object started it."""
         self._closed = True
+        for connection in self._connections:
+            connection.close()
+        self._connections = []
         for actor in self._actors:
             self._ray.kill(actor)
         self._actors = []
         if self.started_ray:
             self._ray.shutdown()
             self.started_ray = False
+
+
+def _connect(host: str, port: int, authkey: bytes, timeout: float) -> Connection:
+    """A ``multiprocessing.connection`` client of ``SlotsHost.listen``, connecting and
+    authenticating within ``timeout`` seconds."""
+    sock = socket.create_connection((host, port), timeout=timeout)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.settimeout(None)  # blocking again: Connection reads the file descriptor itself
+    connection = Connection(sock.detach())
+    try:
+        answer_challenge(connection, authkey)
+        deliver_challenge(connection, authkey)
+    except BaseException:
+        connection.close()
+        raise
+    return connection
 
 
 def _import_ray() -> Any:
