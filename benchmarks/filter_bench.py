@@ -22,6 +22,13 @@ step, as the filter charges it), recorded in the swap and replayed, interleaved,
 baseline: the same value computed by evaluating the exact probability and ``pcc_bound`` for
 every pair whose half-space bound is not negligible (the accounting before it skipped what a
 bound decides): CPU microseconds per call, their ratio and the largest difference.
+
+``--propagation`` adds the covariance propagation of every filter solve of the 4-unicycle and
+6-quadrotor swaps (:func:`pcc_envs.ekf.propagate_covariance`: the Riccati recursion over the
+horizon with the expected measurements, one CasADi function), recorded in the swap and
+replayed, interleaved, beside the baseline: the same recursion in numpy, one predict and one
+Joseph update per horizon step (what the filter ran before): CPU microseconds per call, their
+ratio and the largest difference relative to the largest covariance entry.
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
     parser.add_argument("--plot", metavar="FILE", help="also run the scaling sweep, write a PNG")
     parser.add_argument("--risk", action="store_true",
                         help="also time the risk accounting against its baseline")
+    parser.add_argument("--propagation", action="store_true",
+                        help="also time the covariance propagation against its baseline")
     parser.set_defaults(func=run)
 
 
@@ -177,6 +186,75 @@ def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 6
             "baseline_cpu_us": baseline, "speedup": baseline / ours, "max_abs_diff": diff}
 
 
+def _propagation_inputs(model: str, n_agents: int, seed: int, max_steps: int) -> list[tuple]:
+    """``propagate_covariance`` arguments of every filter solve of one swap (recorded by
+    wrapping the filter's reference to it for the episode)."""
+    import numpy as np
+
+    import pcc_envs
+    import safety_filter.filter
+    from agents.goal_seeking import GoalSeeking
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    recorded, original = [], safety_filter.filter.propagate_covariance
+
+    def record(*args):
+        recorded.append(tuple(np.copy(a) if isinstance(a, np.ndarray) else a for a in args))
+        return original(*args)
+
+    env = SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
+                                                    scenario="swap", max_steps=max_steps))
+    policy = GoalSeeking(keep_right=0.5)
+    observations, _ = env.reset(seed=seed)
+    safety_filter.filter.propagate_covariance = record
+    try:
+        while env.agents:
+            observations, *_ = env.step(policy.act(observations, env))
+    finally:
+        safety_filter.filter.propagate_covariance = original
+    return recorded
+
+
+def _baseline_propagation(cov, jacobians, process_cov, measurement, template=None):
+    """The recursion in numpy, one predict and (from step 1 on) one Joseph update per step."""
+    import numpy as np
+
+    from pcc_envs.ekf import joseph_update
+
+    covs = np.empty((len(jacobians) + 1,) + cov.shape)
+    covs[0] = prior = cov
+    measured = None if measurement is None else np.asarray(measurement[0])
+    for k, a in enumerate(jacobians):
+        if measured is not None and k > 0:
+            prior = joseph_update(prior, measured, measurement[1])[1]
+        following = a @ prior @ a.T + process_cov
+        prior = covs[k + 1] = 0.5 * (following + following.T)
+    return covs
+
+
+def propagation(model: str, n_agents: int, seed: int = 0, max_steps: int = 60,
+                repeats: int = 3) -> dict[str, Any]:
+    """Covariance propagation per filter solve, ours beside the baseline (CPU, interleaved)."""
+    import numpy as np
+
+    from pcc_envs.ekf import propagate_covariance
+
+    inputs = _propagation_inputs(model, n_agents, seed, max_steps)
+    times = {"ours": 0.0, "baseline": 0.0}
+    for _ in range(repeats):
+        for name, function in (("ours", propagate_covariance),
+                               ("baseline", _baseline_propagation)):
+            start = time.process_time()
+            for arguments in inputs:
+                function(*arguments)
+            times[name] += time.process_time() - start
+    diff = max(float(np.abs(propagate_covariance(*a) - _baseline_propagation(*a)).max()
+                     / np.abs(_baseline_propagation(*a)).max()) for a in inputs)
+    ours, baseline = (1e6 * times[k] / (repeats * len(inputs)) for k in ("ours", "baseline"))
+    return {"setup": f"{model}-{n_agents}-swap", "calls": len(inputs), "ours_cpu_us": ours,
+            "baseline_cpu_us": baseline, "speedup": baseline / ours, "max_rel_diff": diff}
+
+
 def scaling(seed: int = 0, max_steps: int = 60) -> list[dict[str, Any]]:
     """Per-robot whole-call median against the neighbour count, both models."""
     import numpy as np
@@ -225,6 +303,9 @@ def run(args: argparse.Namespace) -> int:
     if args.risk:
         result["risk"] = [risk_accounting(model, n, args.seed, min(args.max_steps, 60))
                           for model, n in SETUPS[:2]]
+    if args.propagation:
+        result["propagation"] = [propagation(model, n, args.seed, min(args.max_steps, 60))
+                                 for model, n in SETUPS[:2]]
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
         return 0
@@ -239,4 +320,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"risk accounting {row['setup']}: {row['ours_cpu_us']:.0f} us per robot-step "
               f"against the baseline's {row['baseline_cpu_us']:.0f} us "
               f"({row['speedup']:.1f}x, CPU; largest difference {row['max_abs_diff']:.1g})")
+    for row in result.get("propagation", []):
+        print(f"covariance propagation {row['setup']}: {row['ours_cpu_us']:.0f} us per solve "
+              f"against the numpy baseline's {row['baseline_cpu_us']:.0f} us "
+              f"({row['speedup']:.1f}x, CPU; largest relative difference "
+              f"{row['max_rel_diff']:.1g})")
     return 0

@@ -15,6 +15,8 @@ vector ``v`` is ``R^T v`` in the body frame. Units: m, s, rad.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -28,6 +30,10 @@ _KP_NEAR, _FORCE_NEAR = 8.0, 1.2  # stiffness near the goal and where it saturat
 _KD_NEAR, _DAMPING_RADIUS = 3.5, 0.5  # velocity gain at the goal, ramp radius
 _ACCEL_MAX = 4.0
 _ATTITUDE_GAIN = 10.0
+# quadrotor altitude escape (m, s^-2, s^-1, m/s^2); see RigidBodyKinematics.escape_laws
+_ESCAPE_ALTITUDE = 0.8
+_ESCAPE_KP, _ESCAPE_KD = 16.0, 8.0
+_ESCAPE_ACCEL_MAX = 7.0
 # weight of the quadrotor's come-to-rest continuation relative to the first input's projection
 _CONTINUATION_SCALE = 0.01
 
@@ -143,6 +149,14 @@ class Kinematics:
         """
         zeros = np.zeros(self.state_dim)
         return Continuation(np.asarray(u_nominal, dtype=float), 1.0, zeros, zeros)
+
+    def escape_laws(self, model: Any, mean: np.ndarray) -> dict[str, Callable[[np.ndarray],
+                                                                           np.ndarray]]:
+        """Closed-loop laws ``means (n, nx) -> inputs (n, nu)`` of the model's escape
+        manoeuvres from belief mean ``mean (nx,)``, by name: extra candidates of the safety
+        filter's fallback (:mod:`safety_filter.fallback`), which applies one only where it
+        runs less believed risk than the others. Default: none."""
+        return {}
 
     def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
         """State reference and weights ``(nx,)`` of the MPC's goal-tracking cost: the goal
@@ -278,10 +292,36 @@ class RigidBodyKinematics(Kinematics):
         (plain hover would keep the tilt and velocity it has)."""
         return self._thrust_and_rates(model, means, -_KD * means[:, 7:10])
 
-    def _thrust_and_rates(self, model: Any, means: np.ndarray, accel: np.ndarray) -> np.ndarray:
-        """Thrust ``|a + g e_z|`` and body rates turning body z towards it (``a`` capped)."""
+    def escape_laws(self, model: Any, mean: np.ndarray) -> dict[str, Callable[[np.ndarray],
+                                                                           np.ndarray]]:
+        """``"climb"`` and ``"descend"``: brake horizontally as :meth:`level_out_inputs` does
+        and move to :data:`_ESCAPE_ALTITUDE` above / below the current altitude (a PD loop,
+        acceleration capped at :data:`_ESCAPE_ACCEL_MAX`), staying level. Thrust changes the
+        vertical acceleration at once, while a horizontal one must first tilt the body; so
+        when two quadrotors meet head-on at one altitude too fast to stop, changing altitude
+        is what still separates them. A direction whose target leaves the altitude band of
+        the state limits (``z_min``, ``z_max``) is not offered."""
+        values = {} if model.state_limits is None else model.state_limits.values
+        low, high = values.get("z_min"), values.get("z_max")
+        laws = {}
+        for name, sign in (("climb", 1.0), ("descend", -1.0)):
+            target = float(mean[2]) + sign * _ESCAPE_ALTITUDE
+            if (low is not None and target < low) or (high is not None and target > high):
+                continue
+            laws[name] = functools.partial(self._altitude_inputs, model, target)
+        return laws
+
+    def _altitude_inputs(self, model: Any, target: float, means: np.ndarray) -> np.ndarray:
+        accel = -_KD * means[:, 7:10]
+        accel[:, 2] = _ESCAPE_KP * (target - means[:, 2]) - _ESCAPE_KD * means[:, 9]
+        return self._thrust_and_rates(model, means, accel, _ESCAPE_ACCEL_MAX)
+
+    def _thrust_and_rates(self, model: Any, means: np.ndarray, accel: np.ndarray,
+                          accel_max: float = _ACCEL_MAX) -> np.ndarray:
+        """Thrust ``|a + g e_z|`` and body rates turning body z towards it (``|a|`` capped at
+        ``accel_max``)."""
         norm = np.linalg.norm(accel, axis=1, keepdims=True)
-        accel = accel * np.minimum(1.0, _ACCEL_MAX / np.maximum(norm, 1e-9))
+        accel = accel * np.minimum(1.0, accel_max / np.maximum(norm, 1e-9))
         accel[:, 2] += GRAVITY
         thrust = np.linalg.norm(accel, axis=1)
         rotation = self.body_rotations(means)

@@ -16,11 +16,15 @@ of the plan's rollout from the belief mean, with the covariances of the solve. C
 * ``"turn_away"`` (unicycle, :func:`turn_away`) -- stand still and turn away from the
   neighbours the robot is inside the constraint of; it runs the same risk as braking and
   lets the next plan drive away (a ``v >= 0`` unicycle at rest cannot see that at first order).
+* the model's escape manoeuvres (:func:`escape_plans`; quadrotor ``"climb"`` / ``"descend"``:
+  brake horizontally while moving to another altitude, level). Thrust changes a quadrotor's
+  vertical acceleration at once, while braking horizontally must first tilt the body, so two
+  quadrotors meeting head-on too fast to stop still separate vertically.
 
 Ties (within a relative ``1e-6``) go, in this order, to ``turn_away``, ``recovery``,
-``shifted_plan``, the stop. A ``v >= 0`` unicycle facing a neighbour it is too close to can
-only turn in place (its risk stays what it is until it faces away); a reversing one can back
-off at once.
+``shifted_plan``, the stop, ``climb``, ``descend``. A ``v >= 0`` unicycle facing a neighbour
+it is too close to can only turn in place (its risk stays what it is until it faces away); a
+reversing one can back off at once.
 """
 
 from __future__ import annotations
@@ -31,10 +35,11 @@ import numpy as np
 
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
-from pcc_envs.scripted import level_out_rollout
+from pcc_envs.scripted import closed_loop_rollout, level_out_rollout
 from safety_filter.mpc import CollisionParameters
 
-PRIORITY = ("turn_away", "recovery", "shifted_plan", "brake", "level_out")
+PRIORITY = ("turn_away", "recovery", "shifted_plan", "brake", "level_out", "climb",
+            "descend")
 STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see turn_away)
 ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away"
 _TIE = 1e-6  # relative tolerance of equal risks
@@ -43,6 +48,15 @@ _TIE = 1e-6  # relative tolerance of equal risks
 def stop_plan(model: RobotModel, mean: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """The stop (brake / level out) from ``mean``: states ``(N + 1, nx)``, inputs ``(N, nu)``."""
     return level_out_rollout(model, mean, horizon)
+
+
+def escape_plans(
+    model: RobotModel, mean: np.ndarray, horizon: int
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The model's escape manoeuvres (:meth:`pcc_envs.kinematics.Kinematics.escape_laws`,
+    quadrotor: ``"climb"`` / ``"descend"``) rolled out in closed loop from ``mean``, by name."""
+    return {name: closed_loop_rollout(model, mean, horizon, law)
+            for name, law in model.kinematics.escape_laws(model, mean).items()}
 
 
 def shifted_plan(

@@ -734,6 +734,7 @@ class SafetyFilter:
         escape = recovery.turn_away(model, mean, stop_states, stop_inputs, collision)
         if escape is not None:
             candidates["turn_away"] = escape
+        candidates.update(recovery.escape_plans(model, mean, n))
         limits = model.state_limits
         if limits is not None:  # no recovery that leaves the operating limits (tilt, speed, z)
             allowed = max(float(limits.violation(stop_states[1:]).max()), _LIMIT_TOLERANCE)

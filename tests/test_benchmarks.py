@@ -25,6 +25,17 @@ def test_bench_filter_risk_row_matches_its_baseline():
     assert row["max_abs_diff"] == 0.0 and row["ours_cpu_us"] > 0 and row["baseline_cpu_us"] > 0
 
 
+@pytest.mark.parametrize("model", ["unicycle", "quadrotor"])
+def test_bench_filter_propagation_row_matches_its_numpy_baseline(model):
+    """The compiled covariance recursion and the numpy one agree to rounding on every solve
+    of a short swap (one per robot-step at least)."""
+    from benchmarks.filter_bench import propagation
+
+    row = propagation(model, 2, seed=0, max_steps=5, repeats=1)
+    assert row["setup"] == f"{model}-2-swap" and row["calls"] >= 2 * 5
+    assert row["max_rel_diff"] < 1e-12 and row["ours_cpu_us"] > 0 and row["baseline_cpu_us"] > 0
+
+
 @pytest.mark.parametrize("argv, message", [
     (["bench", "filter", "--max-steps", "0"], "--max-steps must be a positive integer"),
     (["bench", "constraints", "--repeats", "0"], "--repeats must be a positive integer"),

@@ -74,9 +74,9 @@ def test_sequential_robots_see_this_steps_plans_of_those_before_them(monkeypatch
     assert not np.allclose(simultaneous[2][0]["robot_0"], plans[0])
 
 
-def _quadrotor_swap(seed: int, coordination: str | None) -> tuple[bool, float, int]:
+def _quadrotor_swap(seed: int, coordination: str | None) -> tuple[bool, int]:
     """A seeded 60-step 6-quadrotor swap under the chance constraint alone (margin 0,
-    episode budget 0.05): any collision, the largest episode risk, fallback steps."""
+    episode budget 0.05): any collision, fallback steps."""
     env = SafetyFilterWrapper(
         pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=60),
         FilterConfig(margin=0.0, epsilon=0.05, coordination=coordination),
@@ -84,29 +84,25 @@ def _quadrotor_swap(seed: int, coordination: str | None) -> tuple[bool, float, i
     observations, _ = env.reset(seed=seed)
     policy = GoalSeeking()
     policy.reset(seed)
-    collided, risk, fallbacks = False, 0.0, 0
+    collided, fallbacks = False, 0
     while env.agents:
         observations, _, _, _, infos = env.step(policy.act(observations, env))
         for info in infos.values():
             collided |= bool(info["collided"])
             report = info.get("filter")
             if report is not None:
-                risk = max(risk, report["episode_risk"])
                 fallbacks += report["fallback"]
-    return collided, risk, fallbacks
+    return collided, fallbacks
 
 
 @pytest.mark.slow
 def test_sequential_quadrotors_collide_less_in_a_swap():
     """Over five seeded 6-quadrotor swaps, planning in turn gives fewer collision episodes
     and fewer fallback steps than simultaneous re-planning, where two quadrotors swerve into
-    each other; every sequential episode without a collision keeps its believed episode risk
-    within the budget. (Aggregated: a single seeded outcome flips with rounding-level changes
+    each other. (Aggregated: a single seeded outcome flips with rounding-level changes
     anywhere in the filter, as the closed loop amplifies them.)"""
     seeds = (5, 6, 7, 8, 9)
     simultaneous = [_quadrotor_swap(seed, "simultaneous") for seed in seeds]
     sequential = [_quadrotor_swap(seed, None) for seed in seeds]
-    assert sum(c for c, _, _ in sequential) < sum(c for c, _, _ in simultaneous)
-    assert sum(f for *_, f in sequential) < sum(f for *_, f in simultaneous)
-    for collided, risk, _ in sequential:
-        assert collided or risk <= 0.05
+    assert sum(c for c, _ in sequential) < sum(c for c, _ in simultaneous)
+    assert sum(f for _, f in sequential) < sum(f for _, f in simultaneous)

@@ -196,10 +196,14 @@ def test_unknown_risk_allocation_is_rejected():
         SafetyFilter(unicycle(), risk_allocation="episode", episode_steps=0)
 
 
-def test_infeasible_quadrotor_levels_out_and_stops():
+@pytest.mark.parametrize("band, action", [({}, "escape"),
+                                          ({"z_min": 1.0, "z_max": 2.0}, "level_out")])
+def test_infeasible_quadrotor_escapes_or_levels_out_and_stops(band, action):
     # tilted 30 deg about x, flying at 1 m/s along y, a neighbour on top of it: no plan is
-    # safe; the fallback decelerates and levels out (hover would keep tilt and velocity)
-    model = quadrotor()
+    # safe. The fallback changes altitude (climb / descend: less believed risk than levelling
+    # out in place) and comes to rest level; where the altitude band leaves no room for either,
+    # it decelerates and levels out (hover would keep tilt and velocity)
+    model = quadrotor(**band)
     half = np.deg2rad(30.0) / 2
     mean = np.array([0, 0, 1.5, np.cos(half), np.sin(half), 0, 0, 0, 1.0, 0])
     belief = Belief(mean, 1e-3 * np.eye(10))
@@ -207,13 +211,21 @@ def test_infeasible_quadrotor_levels_out_and_stops():
     neighbour = Neighbour("r", "obstacle", 0.2, np.tile([0.05, 0.0, 1.5], (21, 1)),
                           np.tile(0.01 * np.eye(3), (21, 1, 1)))
     u, info = safety_filter.certify_action(belief, model.fallback_input, [neighbour])
-    assert info.fallback and info.fallback_action == "level_out"
     assert np.all(np.isfinite(u)) and np.all(u >= model.u_low) and np.all(u <= model.u_high)
     states = info.plan_states
     speed = np.linalg.norm(states[:, 7:10], axis=1)
     tilt = 2 * np.arcsin(np.clip(np.linalg.norm(states[:, 4:6], axis=1), 0, 1))
-    assert speed[-1] < 0.2 * speed[0] and tilt[-1] < np.deg2rad(3.0)
-    assert abs(states[-1, 2] - 1.5) < 0.2  # it does not drop out of the sky
+    assert info.fallback and tilt[-1] < np.deg2rad(3.0)
+    risks = info.fallback_risks
+    if action == "escape":
+        assert info.fallback_action in ("climb", "descend")
+        assert risks[info.fallback_action] < risks["level_out"]
+        assert abs(abs(states[-1, 2] - 1.5) - 0.8) < 0.1 and speed[-1] < 0.3
+    else:
+        assert info.fallback_action == "level_out" and set(risks) >= {"level_out"}
+        assert not {"climb", "descend"} & set(risks)
+        assert speed[-1] < 0.2 * speed[0]
+        assert abs(states[-1, 2] - 1.5) < 0.2  # it does not drop out of the sky
 
 
 def test_turn_away_stops_at_the_edge_of_the_escape_cone(safety_filter):

@@ -214,6 +214,34 @@ def test_level_out_inputs_level_and_stop_a_tilted_quadrotor():
     np.testing.assert_array_equal(level_out_inputs(unicycle(), np.zeros((2, 3))), np.zeros((2, 2)))
 
 
+@pytest.mark.parametrize("name, sign", [("climb", 1.0), ("descend", -1.0)])
+def test_escape_laws_change_altitude_level_and_come_to_rest(name, sign):
+    """From level flight at 1.5 m/s, climb / descend brakes horizontally and settles
+    0.8 m above / below within the 2 s filter horizon, level and at rest, inside the limits;
+    it is vertically faster than anything horizontal: 0.15 m after 0.3 s."""
+    from pcc_envs.scripted import closed_loop_rollout
+
+    model = quadrotor()
+    x0 = _state(z=1.5, velocity=(1.5, 0.0, 0.0))
+    states, inputs = closed_loop_rollout(model, x0, 20,
+                                         model.kinematics.escape_laws(model, x0)[name])
+    assert sign * (states[3, 2] - 1.5) > 0.15
+    assert abs(states[-1, 2] - (1.5 + sign * 0.8)) < 0.05
+    assert np.linalg.norm(states[-1, 7:10]) < 0.15 and tilt_angle(states[-1]) < math.radians(3)
+    assert model.state_limits.violation(states[1:]).max() == 0.0
+    assert np.all(inputs >= model.u_low) and np.all(inputs <= model.u_high)
+
+
+def test_escape_laws_stay_in_the_altitude_band():
+    model = quadrotor(z_min=1.0, z_max=2.0)
+    laws = model.kinematics.escape_laws
+    assert set(laws(model, _state(z=1.5))) == set()  # 2.3 m and 0.7 m are outside
+    assert set(laws(model, _state(z=1.1))) == {"climb"}
+    assert set(laws(model, _state(z=1.9))) == {"descend"}
+    assert set(laws(quadrotor(z_min=None), _state(z=0.2))) == {"climb", "descend"}
+    assert unicycle().kinematics.escape_laws(unicycle(), np.zeros(3)) == {}
+
+
 def test_goal_seeking_quadrotor_far_field_and_near_goal_gains():
     model = quadrotor()
     level = np.array([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
