@@ -165,6 +165,19 @@ def _baseline_step_risk(robot_mean, robot_cov, means, covs, robot_radius, radii)
     return bound
 
 
+def _interleaved_cpu_us(functions: tuple, inputs: list[tuple], repeats: int) -> list[float]:
+    """CPU microseconds per call of each function over the recorded ``inputs``, the functions
+    taking turns ``repeats`` times (so that machine load affects them alike)."""
+    times = [0.0] * len(functions)
+    for _ in range(repeats):
+        for i, function in enumerate(functions):
+            start = time.process_time()
+            for arguments in inputs:
+                function(*arguments)
+            times[i] += time.process_time() - start
+    return [1e6 * t / (repeats * len(inputs)) for t in times]
+
+
 def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 60,
                     repeats: int = 3) -> dict[str, Any]:
     """Risk accounting per robot-step, ours beside the baseline (CPU time, interleaved)."""
@@ -173,15 +186,8 @@ def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 6
     from safety_filter.risk import step_risk
 
     inputs = _risk_inputs(model, n_agents, seed, max_steps)
-    times = {"ours": 0.0, "baseline": 0.0}
-    for _ in range(repeats):
-        for name, function in (("ours", step_risk), ("baseline", _baseline_step_risk)):
-            start = time.process_time()
-            for arguments in inputs:
-                function(*arguments)
-            times[name] += time.process_time() - start
+    ours, baseline = _interleaved_cpu_us((step_risk, _baseline_step_risk), inputs, repeats)
     diff = max(float(np.abs(step_risk(*a) - _baseline_step_risk(*a)).max()) for a in inputs)
-    ours, baseline = (1e6 * times[k] / (repeats * len(inputs)) for k in ("ours", "baseline"))
     return {"setup": f"{model}-{n_agents}-swap", "calls": len(inputs), "ours_cpu_us": ours,
             "baseline_cpu_us": baseline, "speedup": baseline / ours, "max_abs_diff": diff}
 
@@ -240,17 +246,10 @@ def propagation(model: str, n_agents: int, seed: int = 0, max_steps: int = 60,
     from pcc_envs.ekf import propagate_covariance
 
     inputs = _propagation_inputs(model, n_agents, seed, max_steps)
-    times = {"ours": 0.0, "baseline": 0.0}
-    for _ in range(repeats):
-        for name, function in (("ours", propagate_covariance),
-                               ("baseline", _baseline_propagation)):
-            start = time.process_time()
-            for arguments in inputs:
-                function(*arguments)
-            times[name] += time.process_time() - start
+    ours, baseline = _interleaved_cpu_us((propagate_covariance, _baseline_propagation), inputs,
+                                         repeats)
     diff = max(float(np.abs(propagate_covariance(*a) - _baseline_propagation(*a)).max()
                      / np.abs(_baseline_propagation(*a)).max()) for a in inputs)
-    ours, baseline = (1e6 * times[k] / (repeats * len(inputs)) for k in ("ours", "baseline"))
     return {"setup": f"{model}-{n_agents}-swap", "calls": len(inputs), "ours_cpu_us": ours,
             "baseline_cpu_us": baseline, "speedup": baseline / ours, "max_rel_diff": diff}
 
