@@ -193,13 +193,9 @@ class SlotsHost:
                     index, method, args = pickle.loads(connection.recv_bytes())
                 except (EOFError, OSError):
                     return
+                reply = call_reply("RayVecEnv actor", self, "call", index, method, *args)
                 try:
-                    reply = pickle.dumps(("ok", self.call(index, method, *args)),
-                                         protocol=pickle.HIGHEST_PROTOCOL)
-                except Exception as error:  # re-raised by the caller, as its own type
-                    reply = _pickled_error(error)
-                try:
-                    connection.send_bytes(reply)
+                    connection.send_bytes(_pickled(reply))
                 except OSError:
                     return
 
@@ -211,14 +207,35 @@ class SlotsHost:
         return time.process_time()
 
 
-def _pickled_error(error: Exception) -> bytes:
-    """``("error", error)`` pickled, the worker's traceback in a note; an error that does not
-    pickle is sent as a ``RuntimeError`` with its text."""
-    error.add_note(f"in RayVecEnv actor:\n{traceback.format_exc()}")
+def call_reply(where: str, target: Any, method: str, *args: Any) -> tuple[str, Any]:
+    """The reply to a served request: ``("ok", target.method(*args))``, or ``("error",
+    exception)`` (an unknown method included) with the serving side's traceback in a note
+    naming ``where``; :func:`reply_value` re-raises it on the caller's side as its own type."""
     try:
-        return pickle.dumps(("error", error), protocol=pickle.HIGHEST_PROTOCOL)
-    except Exception:
-        text = "".join(traceback.format_exception(error))
+        return "ok", getattr(target, method)(*args)
+    except Exception as error:
+        error.add_note(f"in {where}:\n{traceback.format_exc()}")
+        return "error", error
+
+
+def reply_value(reply: tuple[str, Any]) -> Any:
+    """The value of a :func:`call_reply` reply, or its error raised."""
+    status, value = reply
+    if status == "error":
+        raise value
+    return value
+
+
+def _pickled(reply: tuple[str, Any]) -> bytes:
+    """``reply`` pickled; a value that does not pickle becomes the pickling error, an error
+    that does not pickle a ``RuntimeError`` with its text."""
+    try:
+        return pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception as error:
+        if reply[0] == "ok":
+            error.add_note(f"in RayVecEnv actor:\n{traceback.format_exc()}")
+            return _pickled(("error", error))
+        text = "".join(traceback.format_exception(reply[1]))
         return pickle.dumps(("error", RuntimeError(text)), protocol=pickle.HIGHEST_PROTOCOL)
 
 

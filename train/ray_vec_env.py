@@ -44,7 +44,7 @@ from collections.abc import Sequence
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from typing import Any
 
-from train.agent_slots import SlotsHost
+from train.agent_slots import SlotsHost, reply_value
 from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv
 
 
@@ -91,13 +91,11 @@ class _SocketCopy:
 
     def result(self) -> Any:
         try:
-            status, value = pickle.loads(self._connection.recv_bytes())
+            reply = pickle.loads(self._connection.recv_bytes())
         except (EOFError, OSError):
             self._actor_error()
             raise
-        if status == "error":
-            raise value
-        return value
+        return reply_value(reply)
 
     def close(self) -> None:
         self.request("close")

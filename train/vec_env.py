@@ -37,7 +37,6 @@ Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
 from __future__ import annotations
 
 import multiprocessing
-import traceback
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
@@ -50,7 +49,7 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
-from train.agent_slots import AgentSlots, CopyStep
+from train.agent_slots import AgentSlots, CopyStep, call_reply, reply_value
 
 EnvFactory = Callable[[], ParallelEnv]
 __all__ = ["AgentSlots", "CopyStep", "EnvCopy", "EnvFactory", "ParallelVecEnv"]
@@ -99,13 +98,8 @@ def _worker(remote: Any, parent_remote: Any, factory: CloudpickleWrapper,
     slots = AgentSlots(factory.var(), success_key)
     while True:
         method, args = remote.recv()
-        try:
-            value = getattr(slots, method)(*args)
-        except Exception as error:  # forwarded to the parent, which re-raises it
-            error.add_note(f"in ParallelVecEnv worker:\n{traceback.format_exc()}")
-            remote.send(("error", error))
-        else:
-            remote.send(("ok", value))
+        # an error is forwarded to the parent, which re-raises it
+        remote.send(call_reply("ParallelVecEnv worker", slots, method, *args))
         if method == "close":
             remote.close()
             return
@@ -127,10 +121,7 @@ class _RemoteCopy:
         self._remote.send((method, args))
 
     def result(self) -> Any:
-        status, value = self._remote.recv()
-        if status == "error":
-            raise value
-        return value
+        return reply_value(self._remote.recv())
 
     def close(self) -> None:
         self.request("close")
