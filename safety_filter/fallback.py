@@ -22,9 +22,9 @@ of the plan's rollout from the belief mean, with the covariances of the solve. C
   quadrotors meeting head-on too fast to stop still separate vertically.
 
 Ties (within a relative ``1e-6``) go, in this order, to ``turn_away``, ``recovery``,
-``shifted_plan``, the stop, ``climb``, ``descend``. A ``v >= 0`` unicycle facing a neighbour
-it is too close to can only turn in place (its risk stays what it is until it faces away); a
-reversing one can back off at once.
+``shifted_plan``, the stop, then the model's escapes in its order (``climb``, ``descend``).
+A ``v >= 0`` unicycle facing a neighbour it is too close to can only turn in place (its risk
+stays what it is until it faces away); a reversing one can back off at once.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from pcc_envs.models import RobotModel
 from pcc_envs.scripted import closed_loop_rollout, level_out_rollout
 from safety_filter.mpc import CollisionParameters
 
-PRIORITY = ("turn_away", "recovery", "shifted_plan", "brake", "level_out", "climb",
-            "descend")
+# tie order; a model's escape manoeuvres come after these, in the order the model lists them
+PRIORITY = ("turn_away", "recovery", "shifted_plan", "brake", "level_out")
 STUCK_SPEED = 0.01  # m/s: a unicycle planned slower than this is at rest (see turn_away)
 ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away"
 _TIE = 1e-6  # relative tolerance of equal risks
@@ -130,13 +130,14 @@ def least_risk(
 
     Returns:
         the chosen name, its states and inputs, and every candidate's total risk (the sum
-        over steps and neighbours), for the report.
+        over steps and neighbours), for the report. Ties go to the first in
+        :data:`PRIORITY`, then to the other candidates in their order in ``candidates``.
     """
     totals = {name: float(risk(states).sum()) for name, (states, _) in candidates.items()}
     best = min(totals.values())
     tolerance = best * _TIE + 1e-15
-    for name in PRIORITY:
-        if name in totals and totals[name] <= best + tolerance:
-            states, inputs = candidates[name]
-            return name, states, inputs, totals
-    raise ValueError(f"no known fallback candidate among {sorted(candidates)}")
+    order = [name for name in PRIORITY if name in totals]
+    order += [name for name in totals if name not in PRIORITY]
+    name = next(name for name in order if totals[name] <= best + tolerance)
+    states, inputs = candidates[name]
+    return name, states, inputs, totals
