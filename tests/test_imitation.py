@@ -82,22 +82,6 @@ def test_dagger_round_executes_the_learner_but_records_expert_labels():
     assert np.mean(data.actions[:, 0]) > 0  # the expert would drive
 
 
-def test_cloning_loss_counts_only_the_inside_shortfall_at_a_saturated_label():
-    target = torch.tensor([[1.0, -1.0, 0.5], [1.0, -1.0, 0.5]])
-    mean = torch.tensor([[1.7, -3.0, 0.5],  # beyond the bounds: executes the label exactly
-                         [0.6, -0.8, 0.2]])  # inside: 0.4 short, 0.2 short, 0.3 off
-    assert imitation.cloning_loss(mean, target).item() == pytest.approx(
-        (0.4**2 + 0.2**2 + 0.3**2) / 6, rel=1e-6)
-    # equals the squared error of the executed (clipped) action wherever the label is saturated
-    executed = torch.clamp(mean, -1.0, 1.0)
-    saturated = target.abs() == 1.0
-    assert imitation.cloning_loss(mean[saturated], target[saturated]).item() == pytest.approx(
-        torch.mean((executed[saturated] - target[saturated]) ** 2).item(), rel=1e-6)
-    # and is the plain squared error elsewhere, in both directions
-    assert imitation.cloning_loss(torch.tensor([0.9, 0.1]), torch.tensor([0.5, 0.5])).item() \
-        == pytest.approx(0.16, rel=1e-6)
-
-
 def test_behaviour_cloning_fits_the_expert_on_its_data():
     env = SHORT.make_env()
     data = imitation.collect(env, GoalSeeking(), episodes=6, seed=2)

@@ -12,10 +12,9 @@ collisions far better, but costs a few ms per robot-step. ``pcc train`` with
    the data covers the states the clone itself reaches (Ross et al., 2011). The expert plans
    every robot and publishes the plans, as in MPC-only, whichever action is executed.
 2. **Cloning.** :func:`behaviour_clone` fits the actor's Gaussian mean to the expert actions
-   (:func:`cloning_loss`: the squared error of the executed, clipped action) on all data
-   collected so far, and the critic to the discounted Monte-Carlo returns of the collected
-   episodes (the training reward, ``gamma`` of the PPO configuration), so PPO's first
-   advantages are not noise.
+   (mean squared error, in ``[-1, 1]`` action units) on all data collected so far, and the
+   critic to the discounted Monte-Carlo returns of the collected episodes (the training
+   reward, ``gamma`` of the PPO configuration), so PPO's first advantages are not noise.
 3. **Fine-tuning.** PPO then trains from the cloned network. With ``bc_coef > 0``
    :class:`train.masked_ppo.MaskedPPO` keeps a behaviour-cloning term on the demonstrations in
    its loss (see there), so the first noisy policy-gradient updates do not erase the clone.
@@ -38,9 +37,6 @@ import torch
 from agents.episode import run_episode
 
 _SEED_BASE = 10_000_000
-
-#: How close to a bound of ``[-1, 1]`` an expert action counts as saturated (:func:`cloning_loss`).
-SATURATION_TOLERANCE = 1e-6
 
 
 def imitation_seed(seed: int, round_index: int, episode: int) -> int:
@@ -165,27 +161,10 @@ def _discounted(rewards: list[float], gamma: float) -> list[float]:
     return backwards[::-1]
 
 
-def cloning_loss(mean: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean squared error, in ``[-1, 1]`` action units, of the action the policy would execute.
-
-    Deterministic actions are the Gaussian mean clipped to ``[-1, 1]``, so where the expert's
-    action is at a bound (``|target| >= 1 - SATURATION_TOLERANCE``; most of the MPC expert's
-    speeds are) any mean at or beyond that bound executes it exactly: only the shortfall on
-    the inside counts. A plain MSE there pulls the mean back onto the bound from both sides
-    and leaves a clone that executes slightly less than full speed about half of the time.
-    Elsewhere it is the plain squared error of the mean.
-    """
-    error = mean - target
-    error = torch.where(target >= 1.0 - SATURATION_TOLERANCE, torch.clamp(error, max=0.0), error)
-    error = torch.where(target <= SATURATION_TOLERANCE - 1.0, torch.clamp(error, min=0.0), error)
-    return torch.mean(error**2)
-
-
 def behaviour_clone(policy: Any, data: Demonstrations, epochs: int, batch_size: int,
                     learning_rate: float, seed: int, value: bool = True) -> list[float]:
     """Fit an SB3 ``ActorCriticPolicy``'s action mean to ``data.actions`` (and its value to
-    ``data.returns`` when ``value``); returns the actor's :func:`cloning_loss` after each
-    epoch.
+    ``data.returns`` when ``value``); returns the actor's mean squared error after each epoch.
 
     Only the actor (``mlp_extractor.policy_net``, ``action_net``) and, with ``value``, the
     critic (``mlp_extractor.value_net``, ``value_net``) are trained, each with its own Adam;
@@ -208,7 +187,7 @@ def behaviour_clone(policy: Any, data: Demonstrations, epochs: int, batch_size: 
             idx = order[start:start + batch_size]
             features = policy.extract_features(x[idx])
             pi_latent, vf_latent = policy.mlp_extractor(features)
-            loss = cloning_loss(policy.action_net(pi_latent), y[idx])
+            loss = torch.mean((policy.action_net(pi_latent) - y[idx]) ** 2)
             actor_opt.zero_grad()
             loss.backward(retain_graph=value)
             actor_opt.step()

@@ -13,8 +13,7 @@ With a VecEnv that has no ``acting_mask`` every transition counts, as in PPO.
 
 Behaviour-cloning regularisation: after :meth:`MaskedPPO.set_demonstrations` every PPO update
 is followed by ``batches`` Adam steps (the policy's optimiser and learning rate) on
-``coef * cloning_loss(mu(o), a_expert)`` (:func:`train.imitation.cloning_loss`) over random
-minibatches of the demonstrations, which keeps
+``coef * mean((mu(o) - a_expert)^2)`` over random minibatches of the demonstrations, which keeps
 a policy cloned from an expert (:mod:`train.imitation`) near it while PPO fine-tunes it. The
 demonstrations are not saved with the model.
 """
@@ -32,7 +31,6 @@ from stable_baselines3.common.type_aliases import RolloutBufferSamples
 from stable_baselines3.common.vec_env import VecEnv
 
 from agents.ppo import RunningObservationNorm
-from train.imitation import cloning_loss
 
 _SAMPLED_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
 
@@ -111,7 +109,7 @@ class MaskedPPO(PPO):
             idx = torch.as_tensor(self._bc_rng.integers(0, len(observations),
                                                         self.bc_batch_size))
             mean = self.policy.get_distribution(observations[idx]).distribution.mean
-            loss = cloning_loss(mean, actions[idx])
+            loss = torch.mean((mean - actions[idx]) ** 2)
             self.policy.optimizer.zero_grad()
             (self.bc_coef * loss).backward()
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
