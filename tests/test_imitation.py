@@ -97,6 +97,21 @@ def test_behaviour_cloning_fits_the_expert_on_its_data():
     assert np.corrcoef(values, data.returns)[0, 1] > 0.8  # the critic learnt the returns
 
 
+def test_each_dagger_round_fits_the_initial_network_afresh_on_the_aggregate():
+    env = SHORT.make_env()
+    model = fresh_model()
+    data, record = imitation.imitate(model.policy, env, GoalSeeking(), rounds=2, episodes=2,
+                                     beta=0.5, epochs=3, batch_size=64, learning_rate=1e-3,
+                                     gamma=0.99, seed=4)
+    assert record["rounds"][-1]["total_samples"] == len(data)
+    refit = fresh_model()  # the same initial weights, fitted once on all the data
+    imitation.behaviour_clone(refit.policy, data, epochs=3, batch_size=64, learning_rate=1e-3,
+                              seed=4 * 1000 + 1)
+    for name, tensor in model.policy.state_dict().items():
+        torch.testing.assert_close(tensor, refit.policy.state_dict()[name], rtol=0, atol=0,
+                                   msg=name)
+
+
 def test_cloning_steps_after_each_ppo_update_pull_the_policy_to_the_demonstrations():
     data = imitation.collect(SHORT.make_env(), GoalSeeking(), episodes=3, seed=3)
     model = fresh_model()

@@ -19,6 +19,11 @@ collisions far better, but costs a few ms per robot-step. ``pcc train`` with
    :class:`train.masked_ppo.MaskedPPO` keeps a behaviour-cloning term on the demonstrations in
    its loss (see there), so the first noisy policy-gradient updates do not erase the clone.
 
+Every round's clone is fitted afresh from the network's initial weights on the aggregate, as
+in DAgger, which trains a new policy on all data of every round: continuing from the previous
+round's clone gives the first round's states many more passes than the last round's and
+fits the aggregate's earliest, expert-driven states best (``docs/training.md`` compares the two).
+
 Everything is seeded: episode ``i`` of round ``r`` is reset with
 ``imitation_seed(seed, r, i)`` (far from evaluation's seeds 1000..), the DAgger coin flips and
 the minibatch order come from ``numpy`` generators seeded with ``seed``.
@@ -26,6 +31,7 @@ the minibatch order come from ``numpy`` generators seeded with ``seed``.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -223,19 +229,22 @@ def deterministic_actor(policy: Any) -> Actor:
 def imitate(policy: Any, env: Any, expert: Any, rounds: int, episodes: int, beta: float,
             epochs: int, batch_size: int, learning_rate: float, gamma: float,
             seed: int) -> tuple[Demonstrations, dict[str, Any]]:
-    """``rounds`` DAgger rounds (collection then cloning, module docstring) into ``policy``.
+    """``rounds`` DAgger rounds (collection then cloning, module docstring) into ``policy``;
+    each round's clone starts from ``policy``'s weights at the call.
 
     Returns all demonstrations and a JSON-ready record: per round the collection figures,
     the cloning loss after the first and last epoch, and the wall time.
     """
     data: Demonstrations | None = None
     record: dict[str, Any] = {"rounds": []}
+    initial = copy.deepcopy(policy.state_dict())
     start = time.perf_counter()
     for r in range(rounds):
         learner = deterministic_actor(policy) if r > 0 else None
         new = collect(env, expert, episodes, seed, r, learner,
                       1.0 - beta ** r if r > 0 else 0.0, gamma)
         data = new if data is None else data.extend(new)
+        policy.load_state_dict(initial)
         losses = behaviour_clone(policy, data, epochs, batch_size, learning_rate,
                                  seed=seed * 1000 + r)
         record["rounds"].append({**new.stats[0], "total_samples": len(data),
