@@ -4,6 +4,14 @@ It knows nothing about other robots (that is the safety filter's job): it applie
 :func:`pcc_envs.scripted.goal_seeking_inputs` (unicycle: turn towards the goal and drive;
 quadrotor: PD position loop to thrust and body rates) to each robot's belief mean.
 
+Ground robots (``Kinematics.drives_around_obstacles``) with ``route_around_obstacles`` (default)
+aim along the shortest route around the static obstacles and the robots that are done (they
+stay where they stopped) wherever the straight way to the goal passes one's keep-out disc, and
+straight at the goal elsewhere (:mod:`agents.routing`, planned on the believed centres once per
+goal and layout; a robot that finishes changes the layout). A filter can only
+stop a robot that heads into an obstacle; without a route, a robot whose goal lies behind one
+turns back into it after every avoidance.
+
 ``keep_right`` (m) optionally aims at a point to the right of the goal, offset perpendicular to
 the horizontal direction of travel by ``keep_right * min(1, distance / 2 m)``, so paths bow to
 the right and vanish into the goal. In symmetric encounters (swaps) every robot then passes the
@@ -17,7 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from agents.routing import Route
+from pcc_envs.scenarios import obstacle_keep_out
 from pcc_envs.scripted import goal_seeking_inputs
+
+_ROUTES_KEPT = 64  # routes cached per policy (one per goal and obstacle layout)
 
 
 class GoalSeeking:
@@ -25,15 +37,23 @@ class GoalSeeking:
 
     Args:
         keep_right: lateral offset of the aim point (m, >= 0), see the module docstring.
+        route_around_obstacles: ground robots aim along routes around static obstacles
+            (module docstring); ``False``: straight at the goal, whatever is in the way.
     """
 
-    def __init__(self, keep_right: float = 0.0):
+    def __init__(self, keep_right: float = 0.0, route_around_obstacles: bool = True):
         if not keep_right >= 0:
             raise ValueError(f"keep_right must be >= 0 m, got {keep_right}")
+        if not isinstance(route_around_obstacles, bool):
+            raise ValueError(f"route_around_obstacles must be true or false, "
+                             f"got {route_around_obstacles!r}")
         self.keep_right = float(keep_right)
+        self.route_around_obstacles = route_around_obstacles
+        self._routes: dict[bytes, Route] = {}
 
     def reset(self, seed: int | None = None) -> None:
-        """Stateless: nothing to forget."""
+        """Forget the routes of the last episode (its goals and obstacles)."""
+        self._routes.clear()
 
     def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """Actions (env action units) for every agent in ``observations``."""
@@ -43,12 +63,40 @@ class GoalSeeking:
         base = env.unwrapped
         means = np.array([base.belief(a).mean for a in agents])
         goals = np.array([base.goal(a) for a in agents])
+        if self.route_around_obstacles and base.model.kinematics.drives_around_obstacles:
+            goals = self.route_points(base, agents[0], means, goals)
         inputs = self.inputs(base.model, means, goals)
         return dict(zip(agents, base.input_to_action(inputs), strict=True))
 
     def inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Physical inputs ``(n, nu)`` for belief means ``(n, nx)`` and goals ``(n, d)``."""
         return goal_seeking_inputs(model, means, self.aim_points(model, means, goals))
+
+    def route_points(self, base: Any, agent: str, means: np.ndarray,
+                     goals: np.ndarray) -> np.ndarray:
+        """Where robots with belief means ``(n, nx)`` head on their routes to ``goals``
+        ``(n, 2)`` around the static obstacles of ``base`` (the unwrapped env; ``agent``: any
+        live robot, whose predictions list them) and the robots that are done, which stay
+        where they stopped."""
+        live = set(base.agents)
+        obstacles = [o for o in base.neighbour_predictions(agent, 0)
+                     if o.kind == "obstacle" or o.name not in live]  # parked robots stay put
+        if not obstacles:
+            return goals
+        centres = np.array([o.means[0, :2] for o in obstacles])
+        keep_out = np.array([obstacle_keep_out(base.robot_radius, o.radius,
+                                               np.linalg.eigvalsh(o.covs[0, :2, :2])[-1])
+                             for o in obstacles])
+        aims = goals.astype(float).copy()
+        for i, (mean, goal) in enumerate(zip(means, goals, strict=True)):
+            key = np.concatenate([goal[:2], centres.ravel(), keep_out]).tobytes()
+            route = self._routes.get(key)
+            if route is None or not route.contains(mean):
+                if len(self._routes) >= _ROUTES_KEPT:
+                    self._routes.clear()
+                route = self._routes[key] = Route(goal, centres, keep_out, means[:, :2])
+            aims[i, :2] = route.aim(mean[:2])
+        return aims
 
     def aim_points(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Goals shifted ``keep_right`` to the right of the horizontal travel direction."""

@@ -43,6 +43,8 @@ class RunSpec:
             (:class:`agents.mpc_only.MPCOnly`, ``FilterConfig()`` when ``filter`` is ``None``)
             or the path of a PPO model (:class:`agents.ppo.PPOPolicy`).
         keep_right: lateral aim offset of the goal-seeking policy (m).
+        route_around_obstacles: the goal-seeking policy routes ground robots around static
+            obstacles (:mod:`agents.routing`); ``False``: straight at the goal.
         risk_samples: Monte Carlo draws per pair-step of the collision probability under the
             beliefs that :func:`agents.episode.run_episode` records (0: not measured).
     """
@@ -54,6 +56,7 @@ class RunSpec:
     filter: FilterConfig | None = None
     policy: str = "goal_seeking"
     keep_right: float = 0.0
+    route_around_obstacles: bool = True
     risk_samples: int = 0
 
     def __post_init__(self) -> None:
@@ -65,6 +68,9 @@ class RunSpec:
             raise ValueError(f"filter: must be a FilterConfig or None, got {self.filter!r}")
         if not (isinstance(self.keep_right, int | float) and self.keep_right >= 0):
             raise ValueError(f"keep_right: must be >= 0 m, got {self.keep_right!r}")
+        if not isinstance(self.route_around_obstacles, bool):
+            raise ValueError(f"route_around_obstacles: must be true or false, "
+                             f"got {self.route_around_obstacles!r}")
         if not isinstance(self.risk_samples, int) or self.risk_samples < 0:
             raise ValueError(f"risk_samples: must be an integer >= 0, got {self.risk_samples!r}")
         self.env_config()  # validates model, n_agents, scenario and env_options
@@ -104,7 +110,8 @@ class RunSpec:
         if self.policy == "goal_seeking":
             from agents.goal_seeking import GoalSeeking
 
-            return GoalSeeking(keep_right=self.keep_right)
+            return GoalSeeking(keep_right=self.keep_right,
+                               route_around_obstacles=self.route_around_obstacles)
         if self.policy == "mpc_only":
             from agents.mpc_only import MPCOnly
 
@@ -138,6 +145,7 @@ class RunSpec:
         values: dict[str, Any] = {
             "model": self.model, "n_agents": self.n_agents, "scenario": self.scenario,
             "policy": self.policy, "mode": self.mode, "keep_right": self.keep_right,
+            "route_around_obstacles": self.route_around_obstacles,
             "max_steps": config.max_steps, "noise_scale": config.measurement_noise_scale,
             "risk_samples": self.risk_samples, "env_options": json_safe(self.env_options),
         }

@@ -28,11 +28,13 @@ from experiments.swap import SWAP
 from experiments.tables import cell, markdown_table, percent, versus
 
 METHODS = ("bounding_volume", "thomas2021", "pcc_bound")
-CROSSING = replace(SWAP, scenario="crossing", n_agents=1, keep_right=1.0)
+CROSSING = replace(SWAP, scenario="crossing", n_agents=1, keep_right=1.0,
+                   route_around_obstacles=False)
 """The default Table 2 spec: the goal-seeking nominal through the filter, aiming 1 m right of
-the goal. The obstacle sits on the straight line; with a smaller offset the nominal heads into
-it and the filter stops the robot in front of it, and the paper's goal-tracking MPC
-(``--mode mpc-only``, one RTI step per control step) stops there too."""
+the goal, without a route around the obstacle (the table measures how the filter and the
+paper's MPC pass it). The obstacle sits on the straight line; with a smaller offset the
+nominal heads into it and the filter stops the robot in front of it, and the paper's
+goal-tracking MPC (``--mode mpc-only``, one RTI step per control step) stops there too."""
 
 
 def run_table2(base: RunSpec, runs: int, seed: int = 0,

@@ -69,6 +69,10 @@ class Kinematics:
         pose_size: length of the observation's ``own_state`` block (:meth:`pose_features`).
         turns_in_place: input 0 is a forward speed and input 1 a yaw rate, so that the robot
             can turn without moving (the safety filter's turn-away recovery).
+        drives_around_obstacles: the robot moves in the plane of the obstacles and passes one
+            only by going around it (a ground robot); the goal-seeking nominal then aims along
+            a route around them (:mod:`agents.routing`). A quadrotor can also pass over or
+            under an obstacle, which its MPC finds itself.
         view_panels: panels of a trajectory picture (x-y; quadrotors add a side view).
         measurement_noise: default variances ``(nz,)`` of the pose sensor, one per measured
             state (``RobotModel.measurement_indices``); :class:`pcc_envs.config.EnvConfig`'s
@@ -81,6 +85,7 @@ class Kinematics:
     state_dim: int
     pose_size: int
     turns_in_place: bool = False
+    drives_around_obstacles: bool = False
     view_panels: int = 1
     measurement_noise: tuple[float, ...]
     process_noise: tuple[float, ...]
@@ -176,6 +181,7 @@ class PlanarKinematics(Kinematics):
 
     position_dim, state_dim, pose_size = 2, 3, 4
     turns_in_place = True
+    drives_around_obstacles = True
     measurement_noise = (0.02, 0.02, 1.2 * _DEG2)
     process_noise = (1e-4, 1e-4, 3e-4)
 

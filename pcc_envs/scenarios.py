@@ -96,6 +96,13 @@ def sample_obstacle_truth(
     return truth
 
 
+def obstacle_keep_out(robot_radius: float, obstacle_radius: float,
+                      obstacle_variance: float | np.ndarray) -> float | np.ndarray:
+    """How far (m) ``random`` keeps starts and goals from an obstacle centre whose position has
+    ``obstacle_variance`` (m^2, per axis): both radii, three standard deviations and 0.1 m."""
+    return robot_radius + obstacle_radius + 3.0 * np.sqrt(obstacle_variance) + 0.1
+
+
 def _line(point: list[float], d: int) -> np.ndarray:
     """One point ``(1, d)`` on the line ``y = 0`` (quadrotors at ``z = 1`` m)."""
     return np.array([point + [1.0] * (d - 2)])
@@ -117,8 +124,8 @@ def _random(
     low = np.array([-config.arena_size] * 2 + [_LAYERS[0]] * (d - 2))
     high = np.array([config.arena_size] * 2 + [_LAYERS[1]] * (d - 2))
     separation = 2 * config.robot_radius + START_CLEARANCE
-    sigma = np.sqrt(config.obstacle_variance)
-    keep_out = config.robot_radius + config.obstacle_radius + 3 * sigma + 0.1
+    keep_out = obstacle_keep_out(config.robot_radius, config.obstacle_radius,
+                                 config.obstacle_variance)
     starts, goals, obstacles = [], [], []
     for _ in range(config.n_agents):
         start = _draw(rng, low, high, [(starts, separation)])

@@ -1,0 +1,136 @@
+"""Routes around static obstacles for the goal-seeking nominal (ground robots).
+
+A safety filter projects one command at a time: it stops a robot that heads into an obstacle,
+but it cannot tell it to go around. A nominal that aims straight at a goal behind an obstacle
+(or behind two obstacles too close together to pass between under the risk budget) then
+turns back towards it after every avoidance and the robot circles in front of the obstacle
+until the episode ends. :class:`Route` gives the nominal an aim point on the shortest path
+around the obstacles instead.
+
+The path is planned on a grid of the plane (cells of :data:`CELL` m) in which every cell closer
+to an obstacle centre than its *keep-out* radius (:func:`pcc_envs.scenarios.obstacle_keep_out`:
+robot and obstacle radii plus three standard deviations of the obstacle's position plus
+0.1 m, the distance the ``random`` scenario keeps starts and goals from obstacles) is
+*blocked*. Steps into blocked cells cost :data:`BLOCKED_COST` times their length instead of
+being forbidden, so that a robot already inside a keep-out disc (the filter lets it come
+closer) is routed out of it by the shortest way. One Dijkstra search from the goal
+(``scipy.sparse.csgraph``) gives every cell's path to it. A robot aims at the goal itself when
+the straight segment to it clears every keep-out disc (the nominal then does exactly what it
+did without routes), else at the farthest point of its cell's path within :data:`LOOKAHEAD` m
+that it sees past the discs, so that heading for it does not cut a corner into one.
+Obstacles and goals are static during an episode, so a route is planned once per goal and
+obstacle layout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+CELL = 0.1  # m, grid spacing
+BLOCKED_COST = 100.0  # cost per metre inside a keep-out disc, relative to free space
+LOOKAHEAD = 0.8  # m along the path: beyond the distance at which the nominal slows down
+BORDER = 1.0  # m of free grid around the obstacles' keep-out discs, the goal and the robot
+_STEPS = np.array([(1, 0), (0, 1), (1, 1), (1, -1)])  # 8-connected grid, each edge once
+
+
+def segment_clear(start: np.ndarray, end: np.ndarray, centres: np.ndarray,
+                  keep_out: np.ndarray) -> bool:
+    """Whether the segment ``start -> end`` (points ``(2,)``) stays out of every disc
+    ``(centres (M, 2), keep_out (M,))``."""
+    if len(centres) == 0:
+        return True
+    direction = end - start
+    length2 = float(direction @ direction)
+    t = np.zeros(len(centres)) if length2 == 0 else np.clip(
+        (centres - start) @ direction / length2, 0.0, 1.0)
+    closest = start + t[:, None] * direction
+    return bool(np.all(np.linalg.norm(centres - closest, axis=1) >= keep_out))
+
+
+class Route:
+    """Shortest paths to one ``goal`` ``(2,)`` around keep-out discs ``(centres (M, 2),
+    keep_out (M,))`` on a grid covering ``points`` ``(K, 2)`` (e.g. robot positions) and the
+    discs, with :data:`BORDER` m to spare (positions outside it are clamped to its edge)."""
+
+    def __init__(self, goal: np.ndarray, centres: np.ndarray, keep_out: np.ndarray,
+                 points: np.ndarray):
+        self.goal = np.asarray(goal, dtype=float)[:2]
+        self.centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+        self.keep_out = np.asarray(keep_out, dtype=float).reshape(-1)
+        corners = np.vstack([self.goal[None], np.asarray(points, dtype=float).reshape(-1, 2),
+                             self.centres - self.keep_out[:, None],
+                             self.centres + self.keep_out[:, None]])
+        self.low = corners.min(axis=0) - BORDER
+        self.shape = tuple(int(n) + 1 for n in
+                           np.ceil((corners.max(axis=0) + BORDER - self.low) / CELL))
+        cells = np.stack(np.meshgrid(*(np.arange(n) for n in self.shape), indexing="ij"), -1)
+        self._positions = self.low + CELL * cells.reshape(-1, 2)  # (cells, 2) m
+        gaps = np.linalg.norm(self._positions[:, None] - self.centres[None], axis=2)
+        blocked = (gaps < self.keep_out).any(axis=1) if len(self.centres) else \
+            np.zeros(len(self._positions), bool)
+        self._distance, self._next = self._search(cells, blocked)
+
+    def contains(self, position: np.ndarray) -> bool:
+        """Whether ``position`` ``(2,)`` lies on the grid (else a new route should cover it)."""
+        cell = (np.asarray(position, dtype=float)[:2] - self.low) / CELL
+        return bool(np.all(cell >= 0) and np.all(cell <= np.array(self.shape) - 1))
+
+    def aim(self, position: np.ndarray) -> np.ndarray:
+        """The point ``(2,)`` a robot at ``position`` ``(2,)`` should head for: the goal when
+        the straight way is clear, else the farthest point of its path within
+        :data:`LOOKAHEAD` m (along the path) that it sees without crossing a keep-out disc
+        (the path's next cell when it is inside one), moved along its direction to
+        :data:`LOOKAHEAD` m from the robot (the goal-seeking speed falls near the aim)."""
+        position = np.asarray(position, dtype=float)[:2]
+        if segment_clear(position, self.goal, self.centres, self.keep_out):
+            return self.goal.copy()
+        node = self._index(position)
+        aim = None
+        travelled = 0.0
+        while travelled < LOOKAHEAD and self._next[node] >= 0:
+            following = int(self._next[node])
+            travelled += float(np.linalg.norm(self._positions[following] -
+                                              self._positions[node]))
+            node = following
+            point = self.goal if self._next[node] < 0 else self._positions[node]
+            if aim is None or segment_clear(position, point, self.centres, self.keep_out):
+                aim = point
+        if aim is None or aim is self.goal:
+            return self.goal.copy()
+        offset = aim - position  # stretched to the look-ahead: the nominal slows near its aim
+        return position + offset * (LOOKAHEAD / max(float(np.linalg.norm(offset)), 1e-9))
+
+    def path_length(self, position: np.ndarray) -> float:
+        """Cost of the grid path from ``position``'s cell to the goal (m, blocked steps
+        weighted by :data:`BLOCKED_COST`)."""
+        return float(self._distance[self._index(position)])
+
+    def _index(self, position: np.ndarray) -> int:
+        cell = np.clip(np.rint((np.asarray(position, dtype=float)[:2] - self.low) / CELL),
+                       0, np.array(self.shape) - 1).astype(int)
+        return int(np.ravel_multi_index(tuple(cell), self.shape))
+
+    def _search(self, cells: np.ndarray, blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Dijkstra from the goal's cell: every cell's path cost and the next cell towards
+        the goal (``-1`` at the goal)."""
+        index = np.arange(cells.shape[0] * cells.shape[1]).reshape(self.shape)
+        rows, cols, weights = [], [], []
+        for step in _STEPS:
+            a = index[max(0, -step[0]):self.shape[0] - max(0, step[0]),
+                      max(0, -step[1]):self.shape[1] - max(0, step[1])]
+            b = index[max(0, step[0]):self.shape[0] + min(0, step[0]),
+                      max(0, step[1]):self.shape[1] + min(0, step[1])]
+            a, b = a.ravel(), b.ravel()
+            length = CELL * float(np.hypot(*step))
+            weights.append(length * np.where(blocked[a] | blocked[b], BLOCKED_COST, 1.0))
+            rows.append(a)
+            cols.append(b)
+        n = blocked.size
+        graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows),
+                                                      np.concatenate(cols))), shape=(n, n))
+        goal = self._index(self.goal)
+        distance, predecessors = dijkstra(graph.tocsr(), directed=False, indices=goal,
+                                          return_predecessors=True)
+        return distance, np.where(predecessors < 0, -1, predecessors)

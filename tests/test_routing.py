@@ -1,0 +1,153 @@
+"""``agents.routing`` and the goal-seeking nominal's routes around static obstacles."""
+
+import numpy as np
+import pytest
+
+import pcc_envs
+from agents import GoalSeeking
+from agents.routing import CELL, LOOKAHEAD, Route, segment_clear
+from pcc_envs.predictions import Neighbour
+from pcc_envs.scenarios import Scenario, obstacle_keep_out
+from safety_filter.wrappers import SafetyFilterWrapper
+
+
+def _follow(route: Route, start: np.ndarray, step: float = 0.05, limit: int = 400) -> np.ndarray:
+    """The positions of a point that moves ``step`` m towards its aim until the goal."""
+    path = [np.asarray(start, dtype=float)]
+    for _ in range(limit):
+        delta = route.aim(path[-1]) - path[-1]
+        distance = np.linalg.norm(delta)
+        if distance < 1e-9:
+            break
+        path.append(path[-1] + delta * min(1.0, step / distance))
+    return np.array(path)
+
+
+def test_keep_out_is_the_random_scenarios_clearance():
+    assert obstacle_keep_out(0.2, 0.2, 0.01) == pytest.approx(0.2 + 0.2 + 0.3 + 0.1)
+
+
+def test_segment_clear_against_closed_form_distances():
+    centres, keep_out = np.array([[1.0, 0.5]]), np.array([0.5])
+    assert segment_clear(np.zeros(2), np.array([2.0, 0.0]), centres, np.array([0.49]))
+    assert not segment_clear(np.zeros(2), np.array([2.0, 0.0]), centres, np.array([0.51]))
+    assert segment_clear(np.zeros(2), np.array([0.4, 0.0]), centres, keep_out)  # ends before
+    assert segment_clear(np.zeros(2), np.array([2.0, 0.0]), np.zeros((0, 2)), np.zeros(0))
+
+
+def test_route_around_one_disc_has_the_length_of_tangent_arc_tangent():
+    start, goal, radius = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), 0.8
+    route = Route(goal, np.zeros((1, 2)), np.array([radius]), start[None])
+    d = 2.0  # centre distance of start and goal
+    exact = 2 * np.sqrt(d**2 - radius**2) + radius * (np.pi - 2 * np.arccos(radius / d))
+    # an 8-connected grid path is at most 1 / cos(22.5 deg) - 1 = 8.2 % longer than the curve
+    assert exact - CELL <= route.path_length(start) <= 1.085 * exact
+    path = _follow(route, start)
+    assert np.linalg.norm(path[-1] - goal) < 1e-9
+    assert np.min(np.linalg.norm(path, axis=1)) > radius - CELL  # around, not through
+    length = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
+    assert exact - CELL <= length <= 1.085 * exact
+
+
+def test_route_aims_at_the_goal_when_the_way_is_clear_and_ahead_when_not():
+    goal = np.array([3.0, 0.0])
+    route = Route(goal, np.array([[1.5, 2.0]]), np.array([0.8]), np.zeros((1, 2)))
+    np.testing.assert_array_equal(route.aim(np.zeros(2)), goal)  # the disc is off the line
+    blocked = Route(goal, np.array([[1.5, 0.0]]), np.array([0.8]), np.zeros((1, 2)))
+    aim = blocked.aim(np.zeros(2))
+    assert abs(aim[1]) > 0.2  # it steps aside
+    assert np.linalg.norm(aim) == pytest.approx(LOOKAHEAD, abs=2 * CELL)
+
+
+def test_a_robot_inside_a_keep_out_disc_is_routed_out_and_on():
+    goal = np.array([3.0, 0.0])
+    route = Route(goal, np.array([[1.5, 0.0], [1.5, 1.1], [1.5, -1.1]]), np.full(3, 0.8),
+                  np.array([[1.0, 0.0]]))
+    path = _follow(route, np.array([1.0, 0.0]), limit=2000)  # a wall of three discs
+    assert np.linalg.norm(path[-1] - goal) < 1e-9
+    assert np.max(np.abs(path[:, 1])) > 1.1 + 0.8 - CELL  # it went around the wall's end
+
+
+def _gap_env(max_steps: int) -> SafetyFilterWrapper:
+    """One unicycle at the origin facing its goal ``(4, 0)``, behind two uncertain obstacles at
+    ``(2, +-0.55)``: the 0.7 m gap between them is too narrow for the budget."""
+    return SafetyFilterWrapper(
+        pcc_envs.parallel_env(model="unicycle", n_agents=1, scenario="random", n_obstacles=2,
+                              max_steps=max_steps), epsilon=0.05, margin=0.0)
+
+
+def _play_gap(route: bool, seed: int, max_steps: int = 250) -> tuple[bool, bool, int]:
+    env = _gap_env(max_steps)
+    env.reset(seed=seed)
+    base = env.unwrapped
+    base._true[:] = [[0.0, 0.0, 0.0]]
+    base._mean[:] = base._true
+    base._goals[:] = [[4.0, 0.0]]
+    obstacles = np.array([[2.0, 0.55], [2.0, -0.55]])
+    base._scenario = Scenario(base._true.copy(), base._goals.copy(), obstacles,
+                              np.array([0.01 * np.eye(2)] * 2), np.array([0.2, 0.2]))
+    base._obstacle_true = obstacles.copy()
+    base._gaps, base._distance = base._true_gaps()
+    policy = GoalSeeking(route_around_obstacles=route)
+    policy.reset(seed)
+    steps = 0
+    while env.agents:
+        env.step(policy.act({a: None for a in env.agents}, env))
+        steps += 1
+    history = base.history()
+    return bool(history.reached.all()), bool(history.collided.any()), steps
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_routes_end_the_deadlock_in_front_of_a_gap_too_narrow_for_the_budget(seed):
+    # straight at the goal, the filter stops the robot in front of the gap and the nominal
+    # turns it back into it after every avoidance: no goal in 25 s
+    assert _play_gap(route=False, seed=seed) == (False, False, 250)
+    reached, collided, steps = _play_gap(route=True, seed=seed)
+    assert reached and not collided and steps < 150  # around the pair: about 11 s
+
+
+def test_without_obstacles_in_the_way_routes_change_nothing():
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=4, scenario="swap")
+    observations, _ = env.reset(seed=0)
+    routed = GoalSeeking().act(observations, env)
+    straight = GoalSeeking(route_around_obstacles=False).act(observations, env)
+    for agent in routed:
+        np.testing.assert_array_equal(routed[agent], straight[agent])
+
+
+def test_quadrotors_fly_straight_their_mpc_passes_over_and_under():
+    env = pcc_envs.parallel_env(model="quadrotor", n_agents=4, scenario="random", n_obstacles=6)
+    observations, _ = env.reset(seed=0)
+    routed = GoalSeeking().act(observations, env)
+    straight = GoalSeeking(route_around_obstacles=False).act(observations, env)
+    for agent in routed:
+        np.testing.assert_array_equal(routed[agent], straight[agent])
+
+
+class _Layout:
+    """The part of the env that routes read: live robots, predictions, the robot radius."""
+
+    robot_radius = 0.2
+
+    def __init__(self, live: list[str]):
+        self.agents = live
+
+    def neighbour_predictions(self, agent: str, horizon: int) -> list[Neighbour]:
+        def at(name: str, kind: str, centre: list[float], variance: float) -> Neighbour:
+            return Neighbour(name, kind, 0.2, np.array([centre]), variance * np.eye(2)[None])
+        return [at("robot_1", "robot", [1.5, -0.5], 0.0025),
+                at("obstacle_0", "obstacle", [1.5, 1.2], 0.01)]
+
+
+def test_robots_that_are_done_are_routed_around_like_obstacles():
+    means, goals = np.zeros((1, 3)), np.array([[3.0, 0.0]])
+    live = GoalSeeking().route_points(_Layout(["robot_0", "robot_1"]), "robot_0", means, goals)
+    np.testing.assert_array_equal(live, goals)  # a moving robot is the filter's business
+    parked = GoalSeeking().route_points(_Layout(["robot_0"]), "robot_0", means, goals)
+    assert parked[0, 1] > 0.1  # robot_1 stopped 0.5 m right of the way: pass it on the left
+
+
+def test_route_option_is_checked():
+    with pytest.raises(ValueError, match="route_around_obstacles"):
+        GoalSeeking(route_around_obstacles="yes")
