@@ -40,6 +40,10 @@ from agents.episode import filter_readout, run_episode
 from agents.run import RunSpec
 from safety_filter.config import FilterConfig
 
+START_STEPS = 5
+"""Control steps (0.5 s) counted as the episode's start for ``mean_start_excess``: robots start
+at rest, as close as ``2 robot_radius + 0.2`` m with their initial beliefs, and risk beyond the
+budget there comes from where the episode put them, not from what the filter did."""
 ROW_KEYS = (
     "method",
     "budget",
@@ -81,6 +85,8 @@ class EpisodeRecord:
         step_collided: whether that robot-step ended in a ground-truth collision ``(S,)``.
         max_episode_risk: the largest per-robot risk account at the end of the episode.
         max_excess: the largest per-robot risk beyond budget (``SolveInfo.risk_excess``).
+        max_start_excess: the same, spent in the first :data:`START_STEPS` steps (from the
+            initial beliefs, before any plan could move a robot away).
     """
 
     collided: bool
@@ -96,6 +102,7 @@ class EpisodeRecord:
     step_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     max_episode_risk: float = 0.0
     max_excess: float = 0.0
+    max_start_excess: float = 0.0
 
 
 def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -127,7 +134,8 @@ def summarise(method: str, budget: float | None,
     ``excess_episode_rate``: episodes in which some robot spent beyond its budget,
     ``mean_excess``: the mean over episodes of the largest per-robot excess, so that
     ``budget + mean_excess`` bounds what the budget formally promises each robot,
-    ``P(collision) <= epsilon + E[excess]``; ``docs/safety_filter.md``).
+    ``P(collision) <= epsilon + E[excess]``; ``docs/safety_filter.md``), and
+    ``mean_start_excess``: the same for the excess spent in the first :data:`START_STEPS`.
 
     Rates are fractions in [0, 1]; ``mean_time_to_goal`` in seconds (``None`` when no robot
     reached its goal); intervention, fallback and overspent rates per filtered robot-step.
@@ -163,6 +171,8 @@ def summarise(method: str, budget: float | None,
             sum(r.max_excess > 0 for r in records) / n if n else None
         ),
         "mean_excess": float(np.mean([r.max_excess for r in records])) if n else None,
+        "mean_start_excess": (
+            float(np.mean([r.max_start_excess for r in records])) if n else None),
     }
 
 
@@ -359,7 +369,10 @@ class _Recorder:
                 record.interventions += readout.intervened
                 record.fallbacks += readout.fallback
                 record.overspent_steps += bool(report.get("overspent", False))
-                record.max_excess = max(record.max_excess, float(report.get("risk_excess", 0.0)))
+                excess = float(report.get("risk_excess", 0.0))
+                record.max_excess = max(record.max_excess, excess)
+                if self._step <= START_STEPS:
+                    record.max_start_excess = max(record.max_start_excess, excess)
                 self._risks.append(float(report.get("step_risk", 0.0)))
                 self._hits.append(bool(info.get("collided")))
                 self._episode_risk[agent] = float(report.get("episode_risk", 0.0))
@@ -406,17 +419,18 @@ def command_of(result: dict[str, Any]) -> str:
 def markdown_table(result: dict[str, Any]) -> str:
     """``result``'s rows as a markdown table: budget, episodes, collision episodes with their
     95 % interval, whether the rate is within the budget, robot collision rate, goal rate,
-    mean time to goal (s), fallback rate, the largest per-robot risk account and the mean
-    excess (rows written before it existed show ``-``)."""
+    mean time to goal (s), fallback rate, the largest per-robot risk account, the mean
+    excess and the part of it spent at the start (rows written before these existed show
+    ``-``)."""
     lines = ["| method | budget | episodes | collision episodes (95 % CI) | rate <= budget | "
              "robot collision rate | goal rate | mean time to goal (s) | fallback rate | "
-             "max episode risk | mean excess |", "|" + " --- |" * 11]
+             "max episode risk | mean excess | of which at the start |", "|" + " --- |" * 12]
     for row in result["rows"]:
         budget = row["budget"]
         rate = row["collision_episode_rate"]
         within = "-" if budget is None or rate is None else ("yes" if rate <= budget else "**no**")
         time_to_goal = row["mean_time_to_goal"]
-        excess = row.get("mean_excess")
+        excess, start = row.get("mean_excess"), row.get("mean_start_excess")
         lines.append(
             f"| {row['method']} | {'-' if budget is None else f'{budget:g}'} | "
             f"{row['episodes']} | {row['collision_episodes']} / {row['episodes']} "
@@ -424,5 +438,6 @@ def markdown_table(result: dict[str, Any]) -> str:
             f"{row['agent_collision_rate']:.4f} | {row['goal_rate']:.3f} | "
             f"{'-' if time_to_goal is None else f'{time_to_goal:.1f}'} | "
             f"{row['fallback_rate']:.3f} | {row['max_episode_risk']:.3g} | "
-            f"{'-' if excess is None else f'{excess:.3g}'} |")
+            f"{'-' if excess is None else f'{excess:.3g}'} | "
+            f"{'-' if start is None else f'{start:.3g}'} |")
     return "\n".join(lines)

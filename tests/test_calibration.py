@@ -65,6 +65,25 @@ def test_summarise_row_keys_and_rates():
     assert row["excess_episode_rate"] == 0.5 and row["mean_excess"] == pytest.approx(0.01)
 
 
+def test_recorder_splits_the_excess_spent_at_the_start():
+    from types import SimpleNamespace
+
+    from experiments.calibration import START_STEPS, _Recorder
+
+    env = SimpleNamespace(possible_agents=["robot_0"], unwrapped=SimpleNamespace(dt=0.1))
+    recorder = _Recorder()
+    excess = [0.01, 0.02, 0.02, 0.03, 0.03, 0.05, 0.06]  # cumulative, as SolveInfo reports it
+    for value in excess:
+        report = {"risk_excess": value, "step_risk": 0.0, "episode_risk": 0.0,
+                  "fallback": False, "correction_norm": 0.0}
+        recorder(env, None, None, None, {"robot_0": {"filter": report, "collided": False}})
+    assert START_STEPS == 5
+    assert recorder.record.max_start_excess == 0.03 and recorder.record.max_excess == 0.06
+    row = summarise("pcc_bound", 0.05, [recorder.record, _record(False, 1)])
+    assert row["mean_start_excess"] == pytest.approx(0.015)
+    assert row["mean_excess"] == pytest.approx(0.03)
+
+
 def test_calibrate_uses_the_same_seeds_for_every_budget():
     seen = []
 
