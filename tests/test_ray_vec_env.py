@@ -190,6 +190,51 @@ def test_same_seed_same_masked_ppo_learning_curve_with_the_filter(ray_instance):
     assert any(report["correction_norm"] > 0 for report in reports[1])
 
 
+_TWO_NODES = """
+import numpy as np, ray
+from ray.cluster_utils import Cluster
+from agents.run import RunSpec
+from train.ray_vec_env import RayVecEnv
+from train.vec_env import ParallelVecEnv
+
+def rollout(venv, seed, n):
+    rng = np.random.default_rng(seed); venv.seed(seed); trace = [venv.reset()]
+    for _ in range(n):
+        obs, rewards, dones, _ = venv.step(rng.uniform(-1, 1, (venv.num_envs, 2)))
+        trace += [obs, rewards, dones]
+    return trace
+
+# a head node without CPUs (the driver's) and a worker node: the actors must run on the other
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+cluster.add_node(num_cpus=2)
+ray.init(address=cluster.address, logging_level="ERROR")
+spec = RunSpec(model="unicycle", n_agents=2, scenario="random", env_options={"max_steps": 12})
+venv = RayVecEnv([spec.make_env] * 2, workers=2, transport="socket")
+node = lambda actor: __import__("ray").get_runtime_context().get_node_id()
+nodes = set(ray.get([a.__ray_call__.remote(node) for a in venv._actors]))
+driver = ray.get_runtime_context().get_node_id()
+remote = rollout(venv, 3, 20)
+venv.close()
+local = rollout(ParallelVecEnv([spec.make_env] * 2), 3, 20)
+print("transports", venv.transports, "other node", driver not in nodes and len(nodes) == 1,
+      "same", all(np.array_equal(a, b) for a, b in zip(remote, local, strict=True)))
+ray.shutdown()
+cluster.shutdown()
+"""
+
+
+def test_actors_on_another_node_step_over_the_socket_as_in_process(tmp_path):
+    # two Ray nodes (raylets) on this machine, in a fresh process so the shared instance of
+    # the other tests stays as it is; across machines only the addresses differ
+    script = tmp_path / "two_nodes.py"
+    script.write_text(_TWO_NODES)
+    env = {**os.environ, "RAY_worker_niceness": "0"}
+    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                            timeout=600, env=env, cwd=os.getcwd())
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "transports ['socket', 'socket'] other node True same True" in result.stdout
+
+
 def test_importing_train_does_not_import_ray():
     code = ("import sys, train, train.vec_env, train.ray_vec_env, train.training, "
             "train.masked_ppo; assert 'ray' not in sys.modules, 'ray imported'")
