@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.routing import Route
+from agents.routing import Route, segments_clear
 from pcc_envs.scenarios import obstacle_keep_out
 from pcc_envs.scripted import goal_seeking_inputs
 
@@ -64,7 +64,7 @@ class GoalSeeking:
         means = np.array([base.belief(a).mean for a in agents])
         goals = np.array([base.goal(a) for a in agents])
         if self.route_around_obstacles and base.model.kinematics.drives_around_obstacles:
-            goals = self.route_points(base, agents[0], means, goals)
+            goals = self.route_points(base, means, goals)
         inputs = self.inputs(base.model, means, goals)
         return dict(zip(agents, base.input_to_action(inputs), strict=True))
 
@@ -72,30 +72,35 @@ class GoalSeeking:
         """Physical inputs ``(n, nu)`` for belief means ``(n, nx)`` and goals ``(n, d)``."""
         return goal_seeking_inputs(model, means, self.aim_points(model, means, goals))
 
-    def route_points(self, base: Any, agent: str, means: np.ndarray,
-                     goals: np.ndarray) -> np.ndarray:
+    def route_points(self, base: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Where robots with belief means ``(n, nx)`` head on their routes to ``goals``
-        ``(n, 2)`` around the static obstacles of ``base`` (the unwrapped env; ``agent``: any
-        live robot, whose predictions list them) and the robots that are done, which stay
-        where they stopped."""
+        ``(n, 2)`` around the static obstacles of ``base`` (the unwrapped env) and the robots
+        that are done, which stay where they stopped."""
+        centres, covs, radii = base.static_obstacles()
         live = set(base.agents)
-        obstacles = [o for o in base.neighbour_predictions(agent, 0)
-                     if o.kind == "obstacle" or o.name not in live]  # parked robots stay put
-        if not obstacles:
+        parked = [base.belief(a) for a in base.possible_agents if a not in live]
+        if parked:
+            centres = np.vstack([centres, [b.mean[:2] for b in parked]])
+            covs = np.vstack([covs[:, :2, :2], [b.cov[:2, :2] for b in parked]])
+            radii = np.concatenate([radii, np.full(len(parked), base.robot_radius)])
+        if len(centres) == 0:
             return goals
-        centres = np.array([o.means[0, :2] for o in obstacles])
-        keep_out = np.array([obstacle_keep_out(base.robot_radius, o.radius,
-                                               np.linalg.eigvalsh(o.covs[0, :2, :2])[-1])
-                             for o in obstacles])
+        centres = centres[:, :2]
+        keep_out = obstacle_keep_out(base.robot_radius, radii,
+                                     np.linalg.eigvalsh(covs[:, :2, :2])[:, -1])
         aims = goals.astype(float).copy()
-        for i, (mean, goal) in enumerate(zip(means, goals, strict=True)):
-            key = np.concatenate([goal[:2], centres.ravel(), keep_out]).tobytes()
+        blocked = ~segments_clear(means[:, :2], goals[:, :2], centres, keep_out)
+        for i in range(len(means)):
+            # planned when the layout first appears (its grid covers every robot then), so
+            # that a robot's route does not depend on when its way first became blocked
+            key = np.concatenate([goals[i, :2], centres.ravel(), keep_out]).tobytes()
             route = self._routes.get(key)
-            if route is None or not route.contains(mean):
+            if route is None or not route.contains(means[i, :2]):
                 if len(self._routes) >= _ROUTES_KEPT:
                     self._routes.clear()
-                route = self._routes[key] = Route(goal, centres, keep_out, means[:, :2])
-            aims[i, :2] = route.aim(mean[:2])
+                route = self._routes[key] = Route(goals[i], centres, keep_out, means[:, :2])
+            if blocked[i]:
+                aims[i, :2] = route.aim(means[i, :2])
         return aims
 
     def aim_points(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:

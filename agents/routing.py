@@ -35,18 +35,20 @@ BORDER = 1.0  # m of free grid around the obstacles' keep-out discs, the goal an
 _STEPS = np.array([(1, 0), (0, 1), (1, 1), (1, -1)])  # 8-connected grid, each edge once
 
 
-def segment_clear(start: np.ndarray, end: np.ndarray, centres: np.ndarray,
-                  keep_out: np.ndarray) -> bool:
-    """Whether the segment ``start -> end`` (points ``(2,)``) stays out of every disc
-    ``(centres (M, 2), keep_out (M,))``."""
+def segments_clear(starts: np.ndarray, ends: np.ndarray, centres: np.ndarray,
+                   keep_out: np.ndarray) -> np.ndarray:
+    """Whether each segment ``starts[k] -> ends[k]`` (points ``(K, 2)``) stays out of every
+    disc ``(centres (M, 2), keep_out (M,))``: ``(K,)`` bool."""
+    starts, ends = np.atleast_2d(starts), np.atleast_2d(ends)
     if len(centres) == 0:
-        return True
-    direction = end - start
-    length2 = float(direction @ direction)
-    t = np.zeros(len(centres)) if length2 == 0 else np.clip(
-        (centres - start) @ direction / length2, 0.0, 1.0)
-    closest = start + t[:, None] * direction
-    return bool(np.all(np.linalg.norm(centres - closest, axis=1) >= keep_out))
+        return np.ones(len(starts), dtype=bool)
+    sx, sy = starts[:, 0:1], starts[:, 1:2]  # (K, 1): x and y apart, small arrays are cheaper
+    dx, dy = ends[:, 0:1] - sx, ends[:, 1:2] - sy
+    rx, ry = centres[:, 0] - sx, centres[:, 1] - sy  # (K, M)
+    length2 = dx * dx + dy * dy
+    t = np.clip((rx * dx + ry * dy) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    gx, gy = rx - t * dx, ry - t * dy
+    return np.all(gx * gx + gy * gy >= keep_out * keep_out, axis=1)
 
 
 class Route:
@@ -71,11 +73,12 @@ class Route:
         blocked = (gaps < self.keep_out).any(axis=1) if len(self.centres) else \
             np.zeros(len(self._positions), bool)
         self._distance, self._next = self._search(cells, blocked)
+        self._next_list = self._next.tolist()  # walked one cell at a time
 
     def contains(self, position: np.ndarray) -> bool:
         """Whether ``position`` ``(2,)`` lies on the grid (else a new route should cover it)."""
-        cell = (np.asarray(position, dtype=float)[:2] - self.low) / CELL
-        return bool(np.all(cell >= 0) and np.all(cell <= np.array(self.shape) - 1))
+        x, y = (float(position[0]) - self.low[0]) / CELL, (float(position[1]) - self.low[1]) / CELL
+        return 0.0 <= x <= self.shape[0] - 1 and 0.0 <= y <= self.shape[1] - 1
 
     def aim(self, position: np.ndarray) -> np.ndarray:
         """The point ``(2,)`` a robot at ``position`` ``(2,)`` should head for: the goal when
@@ -84,21 +87,25 @@ class Route:
         (the path's next cell when it is inside one), moved along its direction to
         :data:`LOOKAHEAD` m from the robot (the goal-seeking speed falls near the aim)."""
         position = np.asarray(position, dtype=float)[:2]
-        if segment_clear(position, self.goal, self.centres, self.keep_out):
-            return self.goal.copy()
-        node = self._index(position)
-        aim = None
+        nodes = [self._index(position)]
         travelled = 0.0
-        while travelled < LOOKAHEAD and self._next[node] >= 0:
-            following = int(self._next[node])
+        while travelled < LOOKAHEAD and self._next_list[nodes[-1]] >= 0:
+            following = self._next_list[nodes[-1]]
             travelled += float(np.linalg.norm(self._positions[following] -
-                                              self._positions[node]))
-            node = following
-            point = self.goal if self._next[node] < 0 else self._positions[node]
-            if aim is None or segment_clear(position, point, self.centres, self.keep_out):
-                aim = point
-        if aim is None or aim is self.goal:
+                                              self._positions[nodes[-1]]))
+            nodes.append(following)
+        points = self._positions[nodes[1:]].copy()
+        ends_at_goal = len(points) > 0 and self._next_list[nodes[-1]] < 0
+        if ends_at_goal:
+            points[-1] = self.goal  # the path ends at the goal's cell: the goal itself
+        points = np.vstack([self.goal[None], points])  # the goal first: straight if clear
+        clear = segments_clear(np.tile(position, (len(points), 1)), points, self.centres,
+                               self.keep_out)
+        seen = np.flatnonzero(clear[1:])
+        chosen = 1 + (seen[-1] if len(seen) else 0)
+        if clear[0] or len(points) == 1 or (ends_at_goal and chosen == len(points) - 1):
             return self.goal.copy()
+        aim = points[chosen]
         offset = aim - position  # stretched to the look-ahead: the nominal slows near its aim
         return position + offset * (LOOKAHEAD / max(float(np.linalg.norm(offset)), 1e-9))
 
@@ -108,9 +115,9 @@ class Route:
         return float(self._distance[self._index(position)])
 
     def _index(self, position: np.ndarray) -> int:
-        cell = np.clip(np.rint((np.asarray(position, dtype=float)[:2] - self.low) / CELL),
-                       0, np.array(self.shape) - 1).astype(int)
-        return int(np.ravel_multi_index(tuple(cell), self.shape))
+        i = min(max(round((float(position[0]) - self.low[0]) / CELL), 0), self.shape[0] - 1)
+        j = min(max(round((float(position[1]) - self.low[1]) / CELL), 0), self.shape[1] - 1)
+        return int(i) * self.shape[1] + int(j)
 
     def _search(self, cells: np.ndarray, blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Dijkstra from the goal's cell: every cell's path cost and the next cell towards

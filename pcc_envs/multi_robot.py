@@ -258,6 +258,14 @@ class MultiRobotEnv(ParallelEnv):
         """Goal position ``(d,)`` of ``agent`` (world frame, m)."""
         return self._goals[self._agent_index(agent)].copy()
 
+    def static_obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The believed static obstacles (copies): centre means ``(m, d)`` (m), their
+        covariances ``(m, d, d)`` (m^2) and radii ``(m,)`` (m)."""
+        s = self._scenario
+        if s is None:
+            raise RuntimeError("call reset() before static_obstacles()")
+        return s.obstacle_means.copy(), s.obstacle_covs.copy(), s.obstacle_radii.copy()
+
     def publish_plan(self, agent: str, means: np.ndarray, covs: np.ndarray) -> None:
         """Publish ``agent``'s predicted positions ``(N + 1, d)`` and covariances ``(N + 1, d, d)``.
 

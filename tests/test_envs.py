@@ -284,3 +284,20 @@ def test_action_mapping_round_trips_within_bounds(action):
     u = env.action_to_input(action)
     assert np.all(u >= env.model.u_low - 1e-12) and np.all(u <= env.model.u_high + 1e-12)
     np.testing.assert_allclose(env.input_to_action(u), action, atol=1e-12)
+
+
+def test_static_obstacles_are_the_believed_obstacles_of_the_predictions():
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=2, scenario="random", n_obstacles=3)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.unwrapped.static_obstacles()
+    env.reset(seed=4)
+    means, covs, radii = env.unwrapped.static_obstacles()
+    obstacles = [n for n in env.unwrapped.neighbour_predictions("robot_0", 2)
+                 if n.kind == "obstacle"]
+    assert means.shape == (3, 2) and covs.shape == (3, 2, 2) and radii.shape == (3,)
+    for k, obstacle in enumerate(obstacles):
+        np.testing.assert_array_equal(obstacle.means[0], means[k])
+        np.testing.assert_array_equal(obstacle.covs[0], covs[k])
+        assert obstacle.radius == radii[k]
+    means[0] += 1.0  # a copy: the env is unchanged
+    assert not np.array_equal(env.unwrapped.static_obstacles()[0][0], means[0])

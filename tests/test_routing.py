@@ -5,8 +5,8 @@ import pytest
 
 import pcc_envs
 from agents import GoalSeeking
-from agents.routing import CELL, LOOKAHEAD, Route, segment_clear
-from pcc_envs.predictions import Neighbour
+from agents.routing import CELL, LOOKAHEAD, Route, segments_clear
+from pcc_envs.predictions import Belief
 from pcc_envs.scenarios import Scenario, obstacle_keep_out
 from safety_filter.wrappers import SafetyFilterWrapper
 
@@ -27,12 +27,15 @@ def test_keep_out_is_the_random_scenarios_clearance():
     assert obstacle_keep_out(0.2, 0.2, 0.01) == pytest.approx(0.2 + 0.2 + 0.3 + 0.1)
 
 
-def test_segment_clear_against_closed_form_distances():
-    centres, keep_out = np.array([[1.0, 0.5]]), np.array([0.5])
-    assert segment_clear(np.zeros(2), np.array([2.0, 0.0]), centres, np.array([0.49]))
-    assert not segment_clear(np.zeros(2), np.array([2.0, 0.0]), centres, np.array([0.51]))
-    assert segment_clear(np.zeros(2), np.array([0.4, 0.0]), centres, keep_out)  # ends before
-    assert segment_clear(np.zeros(2), np.array([2.0, 0.0]), np.zeros((0, 2)), np.zeros(0))
+def test_segments_clear_against_closed_form_distances():
+    centres, keep_out = np.array([[1.0, 0.5]]), np.array([0.51])
+    ends = np.array([[2.0, 0.0], [0.4, 0.0], [0.0, 0.0]])  # through, ending before, a point
+    np.testing.assert_array_equal(segments_clear(np.zeros((3, 2)), ends, centres, keep_out),
+                                  [False, True, True])  # closest distances 0.5, 0.78, 1.12
+    np.testing.assert_array_equal(
+        segments_clear(np.zeros((1, 2)), ends[:1], centres, np.array([0.49])), [True])
+    np.testing.assert_array_equal(
+        segments_clear(np.zeros((1, 2)), ends[:1], np.zeros((0, 2)), np.zeros(0)), [True])
 
 
 def test_route_around_one_disc_has_the_length_of_tangent_arc_tangent():
@@ -126,25 +129,27 @@ def test_quadrotors_fly_straight_their_mpc_passes_over_and_under():
 
 
 class _Layout:
-    """The part of the env that routes read: live robots, predictions, the robot radius."""
+    """The part of the env that routes read: robots, beliefs, static obstacles, radius."""
 
     robot_radius = 0.2
+    possible_agents = ["robot_0", "robot_1"]
 
     def __init__(self, live: list[str]):
         self.agents = live
 
-    def neighbour_predictions(self, agent: str, horizon: int) -> list[Neighbour]:
-        def at(name: str, kind: str, centre: list[float], variance: float) -> Neighbour:
-            return Neighbour(name, kind, 0.2, np.array([centre]), variance * np.eye(2)[None])
-        return [at("robot_1", "robot", [1.5, -0.5], 0.0025),
-                at("obstacle_0", "obstacle", [1.5, 1.2], 0.01)]
+    def belief(self, agent: str) -> Belief:
+        centre = {"robot_0": [0.0, 0.0, 0.0], "robot_1": [1.5, -0.5, 0.0]}[agent]
+        return Belief(np.array(centre), 0.0025 * np.eye(3))
+
+    def static_obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([[1.5, 1.2]]), 0.01 * np.eye(2)[None], np.array([0.2])
 
 
 def test_robots_that_are_done_are_routed_around_like_obstacles():
     means, goals = np.zeros((1, 3)), np.array([[3.0, 0.0]])
-    live = GoalSeeking().route_points(_Layout(["robot_0", "robot_1"]), "robot_0", means, goals)
+    live = GoalSeeking().route_points(_Layout(["robot_0", "robot_1"]), means, goals)
     np.testing.assert_array_equal(live, goals)  # a moving robot is the filter's business
-    parked = GoalSeeking().route_points(_Layout(["robot_0"]), "robot_0", means, goals)
+    parked = GoalSeeking().route_points(_Layout(["robot_0"]), means, goals)
     assert parked[0, 1] > 0.1  # robot_1 stopped 0.5 m right of the way: pass it on the left
 
 
