@@ -8,7 +8,10 @@ Ground robots (``Kinematics.drives_around_obstacles``) with ``route_around_obsta
 aim along the shortest route around the static obstacles and the robots that are done (they
 stay where they stopped) wherever the straight way to the goal passes one's keep-out disc, and
 straight at the goal elsewhere (:mod:`agents.routing`, planned on the believed centres once per
-goal and layout; a robot that finishes changes the layout). A filter can only
+goal and layout; a robot that finishes changes the layout). The policy keeps its routes, so
+use one instance per episode (``reset`` between episodes): a route is planned on a grid that
+covers the robots when its layout first appears, and a policy created later in the episode may
+pick another of several equally short paths. A filter can only
 stop a robot that heads into an obstacle; without a route, a robot whose goal lies behind one
 turns back into it after every avoidance.
 

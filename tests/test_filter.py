@@ -107,7 +107,7 @@ def test_goal_seeking_through_the_crossing_obstacle_never_collides(seed):
     front of it rather than go round (see docs/safety_filter.md); it must not collide."""
     env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", max_steps=150)
     safety_filter = SafetyFilter.for_env(env)
-    policy = GoalSeeking()
+    policy = GoalSeeking(route_around_obstacles=False)  # dead at the obstacle, no route
     observations, _ = env.reset(seed=seed)
     base, agent = env.unwrapped, env.possible_agents[0]
     corrected = False

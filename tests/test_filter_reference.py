@@ -57,7 +57,8 @@ def run(name: str) -> dict[str, np.ndarray]:
         pcc_envs.parallel_env(model=model, n_agents=robots, scenario=scenario, max_steps=steps),
         FilterConfig(**options),
     )
-    policy = GoalSeeking(keep_right=keep_right)
+    # the nominal of the recording: straight at the (offset) goal, no route around obstacles
+    policy = GoalSeeking(keep_right=keep_right, route_around_obstacles=False)
     observations, _ = env.reset(seed=SEED)
     policy.reset(SEED)
     agents = list(env.agents)

@@ -56,11 +56,12 @@ def test_returns_are_discounted_sums_of_the_rewards():
     env = SHORT.make_env()
     gamma = 0.9
     data = imitation.collect(env, GoalSeeking(), episodes=1, seed=0, gamma=gamma)
-    # replay: the same episode, one robot's rewards
+    # replay: the same episode, one robot's rewards (one policy: its routes are planned once)
     obs, _ = env.reset(seed=imitation.imitation_seed(0, 0, 0))
-    rewards = []
+    policy, rewards = GoalSeeking(), []
+    policy.reset(imitation.imitation_seed(0, 0, 0))
     while env.agents:
-        obs, r, *_ = env.step(GoalSeeking().act({a: obs[a] for a in env.agents}, env))
+        obs, r, *_ = env.step(policy.act({a: obs[a] for a in env.agents}, env))
         if "robot_0" in r:
             rewards.append(r["robot_0"])
     expected = sum(gamma**k * reward for k, reward in enumerate(rewards))
