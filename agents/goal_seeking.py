@@ -11,9 +11,9 @@ straight at the goal elsewhere (:mod:`agents.routing`, planned on the believed c
 goal and layout; a robot that finishes changes the layout). The policy keeps its routes, so
 use one instance per episode (``reset`` between episodes): a route is planned on a grid that
 covers the robots when its layout first appears, and a policy created later in the episode may
-pick another of several equally short paths. A filter can only
-stop a robot that heads into an obstacle; without a route, a robot whose goal lies behind one
-turns back into it after every avoidance.
+pick another of several equally short paths. Why routes: a filter can only stop a robot that
+heads into an obstacle; without a route, a robot whose goal lies behind one turns back into it
+after every avoidance.
 
 ``keep_right`` (m) optionally aims at a point to the right of the goal, offset perpendicular to
 the horizontal direction of travel by ``keep_right * min(1, distance / 2 m)``, so paths bow to
