@@ -73,7 +73,6 @@ class Route:
         blocked = (gaps < self.keep_out).any(axis=1) if len(self.centres) else \
             np.zeros(len(self._positions), bool)
         self._distance, self._next = self._search(cells, blocked)
-        self._next_list = self._next.tolist()  # walked one cell at a time
 
     def contains(self, position: np.ndarray) -> bool:
         """Whether ``position`` ``(2,)`` lies on the grid (else a new route should cover it)."""
@@ -89,13 +88,13 @@ class Route:
         position = np.asarray(position, dtype=float)[:2]
         nodes = [self._index(position)]
         travelled = 0.0
-        while travelled < LOOKAHEAD and self._next_list[nodes[-1]] >= 0:
-            following = self._next_list[nodes[-1]]
+        while travelled < LOOKAHEAD and self._next[nodes[-1]] >= 0:
+            following = self._next[nodes[-1]]
             travelled += float(np.linalg.norm(self._positions[following] -
                                               self._positions[nodes[-1]]))
             nodes.append(following)
         points = self._positions[nodes[1:]].copy()
-        ends_at_goal = len(points) > 0 and self._next_list[nodes[-1]] < 0
+        ends_at_goal = len(points) > 0 and self._next[nodes[-1]] < 0
         if ends_at_goal:
             points[-1] = self.goal  # the path ends at the goal's cell: the goal itself
         points = np.vstack([self.goal[None], points])  # the goal first: straight if clear
@@ -119,9 +118,9 @@ class Route:
         j = min(max(round((float(position[1]) - self.low[1]) / CELL), 0), self.shape[1] - 1)
         return int(i) * self.shape[1] + int(j)
 
-    def _search(self, cells: np.ndarray, blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _search(self, cells: np.ndarray, blocked: np.ndarray) -> tuple[np.ndarray, list[int]]:
         """Dijkstra from the goal's cell: every cell's path cost and the next cell towards
-        the goal (``-1`` at the goal)."""
+        the goal (``-1`` at the goal; a list, walked one cell at a time)."""
         index = np.arange(cells.shape[0] * cells.shape[1]).reshape(self.shape)
         rows, cols, weights = [], [], []
         for step in _STEPS:
@@ -140,4 +139,4 @@ class Route:
         goal = self._index(self.goal)
         distance, predecessors = dijkstra(graph.tocsr(), directed=False, indices=goal,
                                           return_predecessors=True)
-        return distance, np.where(predecessors < 0, -1, predecessors)
+        return distance, np.where(predecessors < 0, -1, predecessors).tolist()
