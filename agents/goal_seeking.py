@@ -7,13 +7,11 @@ quadrotor: PD position loop to thrust and body rates) to each robot's belief mea
 Ground robots (``Kinematics.drives_around_obstacles``) with ``route_around_obstacles`` (default)
 aim along the shortest route around the static obstacles and the robots that are done (they
 stay where they stopped) wherever the straight way to the goal passes one's keep-out disc, and
-straight at the goal elsewhere (:mod:`agents.routing`, planned on the believed centres once per
-goal and layout; a robot that finishes changes the layout). The policy keeps its routes, so
-use one instance per episode (``reset`` between episodes): a route is planned on a grid that
-covers the robots when its layout first appears, and a policy created later in the episode may
-pick another of several equally short paths. Why routes: a filter can only stop a robot that
-heads into an obstacle; without a route, a robot whose goal lies behind one turns back into it
-after every avoidance.
+straight at the goal elsewhere (:class:`agents.routing.Router`, planned on the believed centres
+once per goal and layout; a robot that finishes changes the layout). The policy keeps its
+routes, so use one instance per episode (``reset`` between episodes). Why routes: a filter can
+only stop a robot that heads into an obstacle; without a route, a robot whose goal lies behind
+one turns back into it after every avoidance.
 
 ``keep_right`` (m) optionally aims at a point to the right of the goal, offset perpendicular to
 the horizontal direction of travel by ``keep_right * min(1, distance / 2 m)``, so paths bow to
@@ -28,11 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.routing import Route, segments_clear
-from pcc_envs.scenarios import obstacle_keep_out
+from agents.routing import Router
 from pcc_envs.scripted import goal_seeking_inputs
-
-_ROUTES_KEPT = 64  # routes cached per policy (one per goal and obstacle layout)
 
 
 class GoalSeeking:
@@ -52,11 +47,11 @@ class GoalSeeking:
                              f"got {route_around_obstacles!r}")
         self.keep_right = float(keep_right)
         self.route_around_obstacles = route_around_obstacles
-        self._routes: dict[bytes, Route] = {}
+        self.router = Router()
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the routes of the last episode (its goals and obstacles)."""
-        self._routes.clear()
+        self.router.reset()
 
     def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """Actions (env action units) for every agent in ``observations``."""
@@ -67,44 +62,13 @@ class GoalSeeking:
         means = np.array([base.belief(a).mean for a in agents])
         goals = np.array([base.goal(a) for a in agents])
         if self.route_around_obstacles and base.model.kinematics.drives_around_obstacles:
-            goals = self.route_points(base, means, goals)
+            goals = self.router.aims(base, means, goals)
         inputs = self.inputs(base.model, means, goals)
         return dict(zip(agents, base.input_to_action(inputs), strict=True))
 
     def inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Physical inputs ``(n, nu)`` for belief means ``(n, nx)`` and goals ``(n, d)``."""
         return goal_seeking_inputs(model, means, self.aim_points(model, means, goals))
-
-    def route_points(self, base: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """Where robots with belief means ``(n, nx)`` head on their routes to ``goals``
-        ``(n, 2)`` around the static obstacles of ``base`` (the unwrapped env) and the robots
-        that are done, which stay where they stopped."""
-        centres, covs, radii = base.static_obstacles()
-        live = set(base.agents)
-        parked = [base.belief(a) for a in base.possible_agents if a not in live]
-        if parked:
-            centres = np.vstack([centres, [b.mean[:2] for b in parked]])
-            covs = np.vstack([covs[:, :2, :2], [b.cov[:2, :2] for b in parked]])
-            radii = np.concatenate([radii, np.full(len(parked), base.robot_radius)])
-        if len(centres) == 0:
-            return goals
-        centres = centres[:, :2]
-        keep_out = obstacle_keep_out(base.robot_radius, radii,
-                                     np.linalg.eigvalsh(covs[:, :2, :2])[:, -1])
-        aims = goals.astype(float).copy()
-        blocked = ~segments_clear(means[:, :2], goals[:, :2], centres, keep_out)
-        for i in range(len(means)):
-            # planned when the layout first appears (its grid covers every robot then), so
-            # that a robot's route does not depend on when its way first became blocked
-            key = np.concatenate([goals[i, :2], centres.ravel(), keep_out]).tobytes()
-            route = self._routes.get(key)
-            if route is None or not route.contains(means[i, :2]):
-                if len(self._routes) >= _ROUTES_KEPT:
-                    self._routes.clear()
-                route = self._routes[key] = Route(goals[i], centres, keep_out, means[:, :2])
-            if blocked[i]:
-                aims[i, :2] = route.aim(means[i, :2])
-        return aims
 
     def aim_points(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Goals shifted ``keep_right`` to the right of the horizontal travel direction."""

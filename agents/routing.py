@@ -19,19 +19,25 @@ the straight segment to it clears every keep-out disc (the nominal then does exa
 did without routes), else at the farthest point of its cell's path within :data:`LOOKAHEAD` m
 that it sees past the discs, so that heading for it does not cut a corner into one.
 Obstacles and goals are static during an episode, so a route is planned once per goal and
-obstacle layout.
+obstacle layout. :class:`Router` keeps them for a policy: the goal-seeking nominal and the
+MPC-only baseline both aim along its routes.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from pcc_envs.scenarios import obstacle_keep_out
+
 CELL = 0.1  # m, grid spacing
 BLOCKED_COST = 100.0  # cost per metre inside a keep-out disc, relative to free space
 LOOKAHEAD = 0.8  # m along the path: beyond the distance at which the nominal slows down
 BORDER = 1.0  # m of free grid around the obstacles' keep-out discs, the goal and the robot
+ROUTES_KEPT = 64  # routes a Router keeps (one per goal and obstacle layout)
 _STEPS = np.array([(1, 0), (0, 1), (1, 1), (1, -1)])  # 8-connected grid, each edge once
 
 
@@ -140,3 +146,50 @@ class Route:
         distance, predecessors = dijkstra(graph.tocsr(), directed=False, indices=goal,
                                           return_predecessors=True)
         return distance, np.where(predecessors < 0, -1, predecessors).tolist()
+
+
+class Router:
+    """The routes of one policy, planned on first use per goal and layout and kept until
+    :meth:`reset` (one per episode). A route is planned on a grid that covers the robots when
+    its layout first appears, so a router created later in the episode may pick another of
+    several equally short paths."""
+
+    def __init__(self) -> None:
+        self._routes: dict[bytes, Route] = {}
+
+    def reset(self) -> None:
+        """Forget the routes of the last episode (its goals and obstacles)."""
+        self._routes.clear()
+
+    def aims(self, base: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Where robots with belief means ``(n, nx)`` head on their routes to ``goals``
+        ``(n, d)`` (m) around the static obstacles of ``base`` (the unwrapped env) and the
+        robots that are done, which stay where they stopped: the goal where the straight way
+        to it clears every keep-out disc, else :meth:`Route.aim` (horizontal coordinates
+        replaced, any others kept)."""
+        centres, covs, radii = base.static_obstacles()
+        live = set(base.agents)
+        parked = [base.belief(a) for a in base.possible_agents if a not in live]
+        if parked:
+            centres = np.vstack([centres, [b.mean[:2] for b in parked]])
+            covs = np.vstack([covs[:, :2, :2], [b.cov[:2, :2] for b in parked]])
+            radii = np.concatenate([radii, np.full(len(parked), base.robot_radius)])
+        if len(centres) == 0:
+            return goals
+        centres = centres[:, :2]
+        keep_out = obstacle_keep_out(base.robot_radius, radii,
+                                     np.linalg.eigvalsh(covs[:, :2, :2])[:, -1])
+        aims = goals.astype(float).copy()
+        blocked = ~segments_clear(means[:, :2], goals[:, :2], centres, keep_out)
+        for i in range(len(means)):
+            # planned when the layout first appears (its grid covers every robot then), so
+            # that a robot's route does not depend on when its way first became blocked
+            key = np.concatenate([goals[i, :2], centres.ravel(), keep_out]).tobytes()
+            route = self._routes.get(key)
+            if route is None or not route.contains(means[i, :2]):
+                if len(self._routes) >= ROUTES_KEPT:
+                    self._routes.clear()
+                route = self._routes[key] = Route(goals[i], centres, keep_out, means[:, :2])
+            if blocked[i]:
+                aims[i, :2] = route.aim(means[i, :2])
+        return aims

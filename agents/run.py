@@ -43,8 +43,8 @@ class RunSpec:
             (:class:`agents.mpc_only.MPCOnly`, ``FilterConfig()`` when ``filter`` is ``None``)
             or the path of a PPO model (:class:`agents.ppo.PPOPolicy`).
         keep_right: lateral aim offset of the goal-seeking policy (m).
-        route_around_obstacles: the goal-seeking policy routes ground robots around static
-            obstacles (:mod:`agents.routing`); ``False``: straight at the goal.
+        route_around_obstacles: the goal-seeking and MPC-only policies route ground robots
+            around static obstacles (:mod:`agents.routing`); ``False``: straight at the goal.
         risk_samples: Monte Carlo draws per pair-step of the collision probability under the
             beliefs that :func:`agents.episode.run_episode` records (0: not measured).
     """
@@ -115,7 +115,8 @@ class RunSpec:
         if self.policy == "mpc_only":
             from agents.mpc_only import MPCOnly
 
-            return MPCOnly(self.filter or FilterConfig())
+            return MPCOnly(self.filter or FilterConfig(),
+                           route_around_obstacles=self.route_around_obstacles)
         from agents.ppo import PPOPolicy
 
         return PPOPolicy(self.policy)

@@ -1,11 +1,13 @@
 """``agents.routing`` and the goal-seeking nominal's routes around static obstacles."""
 
+from typing import Any
+
 import numpy as np
 import pytest
 
 import pcc_envs
-from agents import GoalSeeking
-from agents.routing import CELL, LOOKAHEAD, Route, segments_clear
+from agents import GoalSeeking, MPCOnly
+from agents.routing import CELL, LOOKAHEAD, Route, Router, segments_clear
 from pcc_envs.predictions import Belief
 from pcc_envs.scenarios import Scenario, obstacle_keep_out
 from safety_filter.wrappers import SafetyFilterWrapper
@@ -71,16 +73,18 @@ def test_a_robot_inside_a_keep_out_disc_is_routed_out_and_on():
     assert np.max(np.abs(path[:, 1])) > 1.1 + 0.8 - CELL  # it went around the wall's end
 
 
-def _gap_env(max_steps: int) -> SafetyFilterWrapper:
+def _gap_env(max_steps: int, filtered: bool) -> Any:
     """One unicycle at the origin facing its goal ``(4, 0)``, behind two uncertain obstacles at
     ``(2, +-0.55)``: the 0.7 m gap between them is too narrow for the budget."""
-    return SafetyFilterWrapper(
-        pcc_envs.parallel_env(model="unicycle", n_agents=1, scenario="random", n_obstacles=2,
-                              max_steps=max_steps), epsilon=0.05, margin=0.0)
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=1, scenario="random", n_obstacles=2,
+                                max_steps=max_steps)
+    return SafetyFilterWrapper(env, epsilon=0.05, margin=0.0) if filtered else env
 
 
-def _play_gap(route: bool, seed: int, max_steps: int = 250) -> tuple[bool, bool, int]:
-    env = _gap_env(max_steps)
+def _play_gap(policy: Any, seed: int, max_steps: int = 250) -> tuple[bool, bool, int]:
+    """The goal-seeking nominal through the filter, or MPC-only (its own chance constraints)
+    on the bare env: (reached, collided, steps)."""
+    env = _gap_env(max_steps, filtered=isinstance(policy, GoalSeeking))
     env.reset(seed=seed)
     base = env.unwrapped
     base._true[:] = [[0.0, 0.0, 0.0]]
@@ -91,7 +95,6 @@ def _play_gap(route: bool, seed: int, max_steps: int = 250) -> tuple[bool, bool,
                               np.array([0.01 * np.eye(2)] * 2), np.array([0.2, 0.2]))
     base._obstacle_true = obstacles.copy()
     base._gaps, base._distance = base._true_gaps()
-    policy = GoalSeeking(route_around_obstacles=route)
     policy.reset(seed)
     steps = 0
     while env.agents:
@@ -102,11 +105,12 @@ def _play_gap(route: bool, seed: int, max_steps: int = 250) -> tuple[bool, bool,
 
 
 @pytest.mark.parametrize("seed", [0, 3])
-def test_routes_end_the_deadlock_in_front_of_a_gap_too_narrow_for_the_budget(seed):
-    # straight at the goal, the filter stops the robot in front of the gap and the nominal
-    # turns it back into it after every avoidance: no goal in 25 s
-    assert _play_gap(route=False, seed=seed) == (False, False, 250)
-    reached, collided, steps = _play_gap(route=True, seed=seed)
+@pytest.mark.parametrize("policy", [GoalSeeking, MPCOnly])
+def test_routes_end_the_deadlock_in_front_of_a_gap_too_narrow_for_the_budget(policy, seed):
+    # straight at the goal, the filter (or MPC-only's own constraints) stops the robot in
+    # front of the gap and the goal pulls it back into it after every avoidance: no goal in 25 s
+    assert _play_gap(policy(route_around_obstacles=False), seed=seed) == (False, False, 250)
+    reached, collided, steps = _play_gap(policy(route_around_obstacles=True), seed=seed)
     assert reached and not collided and steps < 150  # around the pair: about 11 s
 
 
@@ -147,12 +151,13 @@ class _Layout:
 
 def test_robots_that_are_done_are_routed_around_like_obstacles():
     means, goals = np.zeros((1, 3)), np.array([[3.0, 0.0]])
-    live = GoalSeeking().route_points(_Layout(["robot_0", "robot_1"]), means, goals)
+    live = Router().aims(_Layout(["robot_0", "robot_1"]), means, goals)
     np.testing.assert_array_equal(live, goals)  # a moving robot is the filter's business
-    parked = GoalSeeking().route_points(_Layout(["robot_0"]), means, goals)
+    parked = Router().aims(_Layout(["robot_0"]), means, goals)
     assert parked[0, 1] > 0.1  # robot_1 stopped 0.5 m right of the way: pass it on the left
 
 
-def test_route_option_is_checked():
+@pytest.mark.parametrize("policy", [GoalSeeking, MPCOnly])
+def test_route_option_is_checked(policy):
     with pytest.raises(ValueError, match="route_around_obstacles"):
-        GoalSeeking(route_around_obstacles="yes")
+        policy(route_around_obstacles="yes")

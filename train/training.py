@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 from agents.run import RunSpec, dumps
-from safety_filter.config import FilterConfig
 from train.config import TrainConfig
 
 _CHECKPOINT = re.compile(r"ppo_(\d+)_steps\.zip$")
@@ -220,14 +219,13 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int,
         return None
     import numpy as np
 
-    from agents.mpc_only import MPCOnly
     from train import imitation
 
     env = training_env(spec.replace(filter=None), config.proximity_weight,
                        config.proximity_distance)
     try:
         data, record = imitation.imitate(
-            model.policy, env, MPCOnly(spec.filter or FilterConfig()),
+            model.policy, env, spec.replace(policy="mpc_only").make_policy(),
             config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
             config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma,
             seed)
