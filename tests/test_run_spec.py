@@ -62,6 +62,14 @@ def test_modes_and_what_is_filtered():
     assert replace(SHORT, filter=None).describe()["epsilon"] is None
 
 
+@pytest.mark.parametrize("policy", ["goal_seeking", "mpc_only"])
+@pytest.mark.parametrize("route", [True, False])
+def test_the_route_option_reaches_both_scripted_policies(policy, route):
+    spec = replace(SHORT, policy=policy, route_around_obstacles=route)
+    assert spec.make_policy().route_around_obstacles is route
+    assert spec.describe()["route_around_obstacles"] is route
+
+
 def test_run_episode_is_a_function_of_spec_and_seed():
     first = run_episode(SHORT, 4)
     env, policy = SHORT.make_env(), SHORT.make_policy()
