@@ -82,16 +82,27 @@ class PPOPolicy:
         path: a model zip or a ``pcc train`` run directory (its ``model.zip``).
         deterministic: act with the Gaussian's mean (default) instead of sampling.
         device: torch device for inference.
+        torch_threads: torch intra-op threads during :meth:`act` (the process's setting is
+            restored afterwards); ``None`` keeps the process's setting. One thread (default)
+            suits these small networks: a batch of a few observations is too small to share,
+            and on a busy machine more threads wait for each other at every layer.
 
     Only the observations are used (``env`` is ignored); all present agents are evaluated in
     one batch. The observation and action spaces must match the ones the model was trained on.
     """
 
-    def __init__(self, path: str | Path, deterministic: bool = True, device: str = "cpu") -> None:
+    def __init__(self, path: str | Path, deterministic: bool = True, device: str = "cpu",
+                 torch_threads: int | None = 1) -> None:
         from stable_baselines3 import PPO
 
+        if torch_threads is not None and (isinstance(torch_threads, bool) or
+                                          not isinstance(torch_threads, int) or
+                                          torch_threads < 1):
+            raise ValueError(f"torch_threads must be a positive integer or None, "
+                             f"got {torch_threads!r}")
         self.path = resolve_model_path(path)
         self.deterministic = deterministic
+        self.torch_threads = torch_threads
         self.model = PPO.load(self.path, device=device)
 
     def reset(self, seed: int | None = None) -> None:
@@ -104,5 +115,11 @@ class PPOPolicy:
             return {}
         agents = list(observations)
         batch = np.stack([np.asarray(observations[agent]) for agent in agents])
-        actions, _ = self.model.predict(batch, deterministic=self.deterministic)  # clipped to Box
+        threads = torch.get_num_threads()
+        if self.torch_threads is not None:
+            torch.set_num_threads(self.torch_threads)
+        try:
+            actions, _ = self.model.predict(batch, deterministic=self.deterministic)  # clipped
+        finally:
+            torch.set_num_threads(threads)
         return dict(zip(agents, actions.astype(np.float32), strict=True))

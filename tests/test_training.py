@@ -77,6 +77,40 @@ def test_ppo_policy_acts_like_the_saved_model(run_dir):
         PPOPolicy(run_dir / "checkpoints")
 
 
+@pytest.mark.parametrize("threads", [None, 1, 2])
+def test_ppo_policy_acts_on_its_own_threads_and_restores_the_process_setting(run_dir, threads):
+    import torch
+
+    from agents.ppo import PPOPolicy
+
+    env = RunSpec().make_env()
+    observations, _ = env.reset(seed=0)
+    before = torch.get_num_threads()
+    seen = []
+    policy = PPOPolicy(run_dir, torch_threads=threads)
+    predict = policy.model.predict
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return predict(*args, **kwargs)
+
+    policy.model.predict = spy
+    actions = policy.act(observations, env)
+    assert seen == [before if threads is None else threads]
+    assert torch.get_num_threads() == before
+    expected = PPOPolicy(run_dir, torch_threads=None).act(observations, env)
+    for agent in expected:
+        np.testing.assert_array_equal(actions[agent], expected[agent])
+
+
+@pytest.mark.parametrize("threads", [0, 1.5, True, "1"])
+def test_ppo_policy_refuses_bad_thread_counts(run_dir, threads):
+    from agents.ppo import PPOPolicy
+
+    with pytest.raises(ValueError, match="torch_threads"):
+        PPOPolicy(run_dir, torch_threads=threads)
+
+
 def test_resume_continues_from_the_latest_checkpoint(run_dir, tmp_path):
     out = tmp_path / "resumed"
     out.mkdir()
