@@ -8,7 +8,11 @@ Layout (``d`` = 2 unicycle / 3 quadrotor, ``nx`` = 3 / 10, ``K`` = ``k_nearest``
 3. ``own_corr`` -- correlation coefficients of the position components, pairs
    ``(x, y)`` (2D) or ``(x, y), (x, z), (y, z)`` (3D).
 4. ``goal`` -- goal minus belief position, in the robot's body frame (m).
-5. ``neighbours`` -- ``K`` slots, nearest first by belief-mean surface distance
+5. ``goal_direction`` -- the same vector divided by its length (zero at the goal): the bearing
+   of the goal at full scale however near it is. A policy reads the heading error from it
+   where the ``goal`` block is nearly zero; without it, cloned unicycle policies circled their
+   goals just outside the goal tolerance.
+6. ``neighbours`` -- ``K`` slots, nearest first by belief-mean surface distance
    ``|p_j - p_i| - r_i - r_j``, over other robots and static obstacles; each slot is
    ``(relative position (d), relative velocity (d), position std (1), combined radius (1),
    is_robot (1), mask (1))``: relative quantities are ``neighbour - self`` in the body frame,
@@ -34,6 +38,7 @@ def observation_layout(model: str, k_nearest: int) -> dict[str, slice]:
         "own_std": nx,
         "own_corr": d * (d - 1) // 2,
         "goal": d,
+        "goal_direction": d,
         "neighbours": k_nearest * (2 * d + SLOT_EXTRA),
     }
     layout, start = {}, 0
@@ -105,7 +110,11 @@ class ObservationBuilder:
             nearest, world = self._nearest(positions, velocities)
             vectors.append(world)
         body = self._kinematics.world_to_body(means, np.concatenate(vectors, axis=1))
-        out[:, layout["goal"]] = body[:, 0]
+        goal = body[:, 0]
+        out[:, layout["goal"]] = goal
+        length = np.linalg.norm(goal, axis=1, keepdims=True)
+        out[:, layout["goal_direction"]] = np.divide(goal, length, out=np.zeros_like(goal),
+                                                     where=length > 0)
         if self._count:
             robot_std = np.sqrt(np.trace(covs[:, :d, :d], axis1=1, axis2=2) / d)
             entity_std = np.concatenate([robot_std, self._obstacle_std])

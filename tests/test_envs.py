@@ -129,13 +129,37 @@ def test_observation_layout_goal_and_mask():
     np.testing.assert_allclose(o[layout["own_state"]][:2], mean[:2], rtol=1e-6)
     c, s = np.cos(mean[2]), np.sin(mean[2])
     rel = env.goal("robot_0") - mean[:2]
-    np.testing.assert_allclose(
-        o[layout["goal"]], [c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]], rtol=1e-5
-    )
+    body = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+    np.testing.assert_allclose(o[layout["goal"]], body, rtol=1e-5)
+    np.testing.assert_allclose(o[layout["goal_direction"]], body / np.linalg.norm(body),
+                               rtol=1e-5)
     slots = o[layout["neighbours"]].reshape(3, 8)
     np.testing.assert_array_equal(slots[:, -1], [1, 0, 0])  # one obstacle, two empty slots
     assert np.all(slots[1:] == 0)
     assert slots[0, -2] == 0 and slots[0, -3] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("model", ["unicycle", "quadrotor"])
+def test_goal_direction_is_the_unit_goal_vector_and_zero_at_the_goal(model):
+    from pcc_envs.observations import ObservationBuilder
+
+    env = pcc_envs.parallel_env(model=model, n_agents=3, scenario="random", k_nearest=2)
+    env.reset(seed=1)
+    base = env.unwrapped
+    layout = observation_layout(model, 2)
+    means = np.array([base.belief(a).mean for a in base.agents])
+    covs = np.array([base.belief(a).cov for a in base.agents])
+    goals = means[:, : base.model.position_dim].copy()
+    goals[1:] += [[0.03] + [0.0] * (goals.shape[1] - 1), [-2.0] + [0.0] * (goals.shape[1] - 1)]
+    centres, obstacle_covs, radii = base.static_obstacles()
+    build = ObservationBuilder(model, base.robot_radius, goals, centres, obstacle_covs, radii, 2)
+    o = build(means, covs, np.zeros((3, goals.shape[1])))
+    np.testing.assert_array_equal(o[0, layout["goal_direction"]], 0.0)  # at its goal
+    for i in (1, 2):  # 3 cm and 2 m away: unit length, along the goal block
+        direction = o[i, layout["goal_direction"]]
+        assert np.linalg.norm(direction) == pytest.approx(1.0, abs=1e-6)
+        np.testing.assert_allclose(direction * np.linalg.norm(o[i, layout["goal"]]),
+                                   o[i, layout["goal"]], atol=1e-6)
 
 
 def test_collision_terminates_and_freezes():
