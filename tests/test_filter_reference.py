@@ -1,6 +1,6 @@
 """The filter decides what it decided at commit 36c0bda on seeded closed-loop episodes.
 
-The test replays them and compares with the stored numbers (to 1e-6), so that a change meant
+The test replays them and compares with the stored numbers, so that a change meant
 to make the filter faster cannot change what it decides. The stored file was written by
 ``python tests/test_filter_reference.py`` at commit 36c0bda (before the performance
 work of issue 14); rerun it only for a change that is *meant* to change decisions. The
@@ -10,6 +10,13 @@ All four were re-recorded when the covariance recursion became one CasADi functi
 (:func:`pcc_envs.ekf.propagate_covariance`): its rounding differs from numpy's, the closed
 loop amplifies that beyond the tolerance, and every discrete decision of the old recording
 (active rows, fallbacks and their actions, the flags) was unchanged.
+
+What must match: every discrete decision exactly (active rows, fallback actions, flags), and
+the numbers to :data:`TOLERANCES`. Those cover the floating-point rounding of another machine
+(CPU, BLAS, numpy build), which the closed loop amplifies step by step, most in the weakly
+determined inputs at the end of a quadrotor plan; the recording machine itself reproduces
+the numbers far more closely. A change that alters a decision, or the filter's arithmetic
+beyond rounding, moves them by more.
 """
 
 from __future__ import annotations
@@ -84,20 +91,25 @@ def run(name: str) -> dict[str, np.ndarray]:
     return {key: np.array(value) for key, value in out.items()}
 
 
-TOLERANCE = 1e-6
+# absolute tolerances per recorded key (module docstring); keys not listed must match exactly
+TOLERANCES = {"actions": 1e-4, "plan_states": 1e-3, "plan_inputs": 1e-2, "plan_covs": 1e-5,
+              **{key: 1e-4 for key in SCALARS}}
+DECISIONS = ("n_active", "fallback_action", *FLAGS)
 
 
 @pytest.mark.parametrize("name", list(EPISODES))
 def test_filter_reproduces_the_reference_episode(name):
     reference = np.load(DATA)
     result = run(name)
+    assert set(result) == set(TOLERANCES) | set(DECISIONS)
     for key, value in result.items():
         expected = reference[f"{name}/{key}"]
         assert value.shape == expected.shape, key
-        if value.dtype.kind in "US":
+        if key in DECISIONS:
             np.testing.assert_array_equal(value, expected, err_msg=key)
         else:
-            np.testing.assert_allclose(value, expected, rtol=0, atol=TOLERANCE, err_msg=key)
+            np.testing.assert_allclose(value, expected, rtol=0, atol=TOLERANCES[key],
+                                       err_msg=key)
 
 
 def main() -> int:
