@@ -25,12 +25,14 @@ MPC-only baseline both aim along its routes.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from pcc_envs.predictions import Belief
 from pcc_envs.scenarios import obstacle_keep_out
 
 CELL = 0.1  # m, grid spacing
@@ -148,6 +150,23 @@ class Route:
         return distance, np.where(predecessors < 0, -1, predecessors).tolist()
 
 
+class Layout(Protocol):
+    """What routes read of an env (``env.unwrapped`` of a ``pcc_envs`` env): the robots, their
+    beliefs, the static obstacles and the robot radius."""
+
+    robot_radius: float  # m
+    agents: Sequence[str]  # robots still moving
+    possible_agents: Sequence[str]  # every robot, those that are done included
+
+    def belief(self, agent: str) -> Belief:
+        """The robot's belief (mean ``(nx,)``, covariance ``(nx, nx)``)."""
+        ...
+
+    def static_obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Believed centres ``(m, d)``, covariances ``(m, d, d)`` and radii ``(m,)``."""
+        ...
+
+
 class Router:
     """The routes of one policy, planned on first use per goal and layout and kept until
     :meth:`reset` (one per episode). A route is planned on a grid that covers the robots when
@@ -161,7 +180,7 @@ class Router:
         """Forget the routes of the last episode (its goals and obstacles)."""
         self._routes.clear()
 
-    def aims(self, base: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    def aims(self, base: Layout, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Where robots with belief means ``(n, nx)`` head on their routes to ``goals``
         ``(n, d)`` (m) around the static obstacles of ``base`` (the unwrapped env) and the
         robots that are done, which stay where they stopped: the goal where the straight way
