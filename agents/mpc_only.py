@@ -61,18 +61,19 @@ class MPCOnly:
         """Plan every agent in ``observations`` to its goal; publish the plans."""
         base = env.unwrapped
         agents = list(observations)
-        goals = np.array([base.goal(a) for a in agents]).reshape(len(agents), -1)
+        destinations = np.array([base.goal(a) for a in agents]).reshape(len(agents), -1)
+        goals = destinations
         if agents and self.route_around_obstacles and \
                 base.model.kinematics.drives_around_obstacles:
             means = np.array([base.belief(a).mean for a in agents])
             goals = self.router.aims(base, means, goals)
         actions, infos = {}, {}
         plans = StepPlans()
-        for agent, goal in zip(agents, goals, strict=True):
+        for agent, goal, destination in zip(agents, goals, destinations, strict=True):
             safety_filter = self._filter(agent, base)
             u, infos[agent] = safety_filter.plan_to_goal(
                 base.belief(agent), goal,
-                plans.neighbours(base, agent, safety_filter.horizon))
+                plans.neighbours(base, agent, safety_filter.horizon), destination)
             actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
             plans.add(agent, safety_filter.coordination, infos[agent])
         for agent, info in infos.items():

@@ -26,9 +26,10 @@ _DEG2 = (np.pi / 180) ** 2  # rad^2 per deg^2
 
 # quadrotor PD loop (s^-2, s^-1, m, m/s^2, s^-1); see RigidBodyKinematics.goal_seeking_inputs
 _KP, _KD = 1.0, 1.8  # far from the goal
-_KP_NEAR, _FORCE_NEAR = 8.0, 1.2  # stiffness near the goal and where it saturates
-_KD_NEAR, _DAMPING_RADIUS = 3.5, 0.5  # velocity gain at the goal, ramp radius
+_KP_NEAR, _FORCE_NEAR = 16.0, 2.0  # stiffness near the goal and where it saturates
+_KD_NEAR, _DAMPING_RADIUS = 5.0, 0.5  # velocity gain at the goal, ramp radius
 _ACCEL_MAX = 4.0
+_TRAVEL_SPEED = 1.0  # m/s, a low typical speed of the goal-seeker (travel_speed)
 _ATTITUDE_GAIN = 10.0
 # quadrotor altitude escape (m, s^-2, s^-1, m/s^2); see RigidBodyKinematics.escape_laws
 _ESCAPE_ALTITUDE = 0.8
@@ -140,6 +141,12 @@ class Kinematics:
         robots with belief means ``(n, nx)`` to goals ``(n, d)``; no collision avoidance."""
         raise NotImplementedError
 
+    def travel_speed(self, model: Any) -> float:
+        """A typical speed (m/s) of a robot driving to its goal, on the low side: the safety
+        filter's episode budget estimates from it how many steps a robot has left before it is
+        done (:func:`safety_filter.risk.arrival_steps`)."""
+        raise NotImplementedError
+
     def level_out_inputs(self, model: Any, means: np.ndarray) -> np.ndarray:
         """Recovery inputs ``(n, nu)``: come to rest (and level) from belief means."""
         return np.tile(model.fallback_input, (len(means), 1))
@@ -217,6 +224,10 @@ class PlanarKinematics(Kinematics):
     def pose_features(self, means: np.ndarray) -> np.ndarray:
         return np.column_stack([means[:, :2], np.cos(means[:, 2]), np.sin(means[:, 2])])
 
+    def travel_speed(self, model: Any) -> float:
+        """The forward speed limit ``v_max``."""
+        return float(model.u_high[0])
+
     def goal_seeking_inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Turn towards the goal, ``omega = 2 alpha`` (``alpha`` the heading error), and drive at
         ``v = min(0.8 |goal - p|, v_max) max(cos alpha, 0)``. Level out: brake."""
@@ -272,18 +283,26 @@ class RigidBodyKinematics(Kinematics):
     def pose_features(self, means: np.ndarray) -> np.ndarray:
         return means
 
+    def travel_speed(self, model: Any) -> float:
+        """:data:`_TRAVEL_SPEED`: the far-field PD loop of :meth:`goal_seeking_inputs` settles
+        at ``|e| / k_d``, above it for goals farther than 1.8 m."""
+        return _TRAVEL_SPEED
+
     def goal_seeking_inputs(self, model: Any, means: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """A PD position loop ``a = F(|e|) e / |e| - k_d(|e|) v`` on the position error
         ``e = goal - p`` (norm capped at 4 m/s^2) plus gravity gives the thrust ``|a + g e_z|``
         and the desired body z axis; body rates ``w = 10 R^T (z_body x z_desired)`` tilt the
         body towards it (no yaw rate). Far from the goal it is the plain PD loop
         ``F = 1.0 |e|``, ``k_d = 1.8``; near the goal it is stiffer so that it holds the goal
-        despite the estimation noise: ``F = max(1.0 |e|, min(8 |e|, 1.2 m/s^2))`` and ``k_d``
-        rises linearly from 1.8 at 0.5 m to 3.5 s^-1 at the goal. Why: the loop acts on the EKF
+        despite the estimation noise: ``F = max(1.0 |e|, min(16 |e|, 2.0 m/s^2))`` and ``k_d``
+        rises linearly from 1.8 at 0.5 m to 5.0 s^-1 at the goal. Why: the loop acts on the EKF
         mean, whose velocity is not measured, so the plain loop's ``1.8 v`` term injects slowly
         varying acceleration noise larger than its restoring force at the 0.1 m goal
         tolerance, and the robot hovers beside its goal (``docs/results.md``, quadrotor swaps).
-        Higher position gains were unstable with the attitude loop."""
+        Under wide beliefs the robot holds its believed position only roughly, and its true
+        position enters the goal tolerance only now and then, so the stiffer the hold the
+        sooner it is done (``docs/safety_filter.md``, *Goal rate under wide beliefs*); much
+        higher position gains were unstable with the attitude loop."""
         delta = goals - means[:, :3]
         distance = np.linalg.norm(delta, axis=1, keepdims=True)
         force = np.maximum(_KP * distance, np.minimum(_KP_NEAR * distance, _FORCE_NEAR))

@@ -72,7 +72,14 @@ from safety_filter.mpc import (
     goal_cost,
 )
 from safety_filter.replanning import PlanDeviation
-from safety_filter.risk import RiskBudget, plan_risk, reach_relevance, split_budget, step_risk
+from safety_filter.risk import (
+    RiskBudget,
+    arrival_steps,
+    plan_risk,
+    reach_relevance,
+    split_budget,
+    step_risk,
+)
 
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
@@ -333,7 +340,8 @@ class SafetyFilter:
         self.deviation.reset()
 
     def certify_action(
-        self, belief: Any, u_nominal: np.ndarray, neighbours: Sequence[Any]
+        self, belief: Any, u_nominal: np.ndarray, neighbours: Sequence[Any],
+        destination: np.ndarray | None = None,
     ) -> tuple[np.ndarray, SolveInfo]:
         """The safe input closest to ``u_nominal`` and what the filter did.
 
@@ -343,6 +351,11 @@ class SafetyFilter:
             neighbours: ``pcc_envs`` ``Neighbour`` predictions (``name``, ``radius``,
                 ``means (>= N+1, d)``, ``covs (>= N+1, d, d)``), e.g. from
                 ``env.neighbour_predictions(agent, horizon)``.
+            destination: the position ``(d,)`` (m) where the robot's episode ends, its goal
+                in ``pcc_envs`` (the wrappers pass it). It only shapes the ``"episode"`` budget:
+                the remaining budget is spread over the steps the robot is expected to need
+                (:func:`safety_filter.risk.arrival_steps`) instead of all steps left.
+                ``None``: spread over all steps left.
 
         Returns:
             ``u_safe`` ``(nu,)`` within the input bounds, and a :class:`SolveInfo`.
@@ -357,25 +370,43 @@ class SafetyFilter:
                 f"got {u_nominal!r}"
             )
         cost = filter_cost(self.model, self.horizon, u_nominal)
-        return self._step(belief, neighbours, cost, u_nominal, u_nominal)
+        if destination is not None:
+            destination = self._checked_position("destination", destination)
+        return self._step(belief, neighbours, cost, u_nominal, u_nominal, destination)
 
     def plan_to_goal(
-        self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any]
+        self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any],
+        destination: np.ndarray | None = None,
     ) -> tuple[np.ndarray, SolveInfo]:
         """MPC-only mode (the paper's set-up): the same MPC tracking ``goal (d,)`` (m) itself.
 
         Same arguments, constraints, fallback and report as :meth:`certify_action`
-        (``correction_norm`` is 0: there is no nominal command).
+        (``correction_norm`` is 0: there is no nominal command). ``destination`` as
+        ``certify_action``'s; default ``goal`` (pass the real goal when ``goal`` is a point on
+        the way, such as a route's aim point).
         """
-        goal = np.asarray(goal, dtype=float)
-        if goal.shape != (self.model.position_dim,) or not np.all(np.isfinite(goal)):
-            raise ValueError(
-                f"goal must be a finite array of shape ({self.model.position_dim},), got {goal!r}"
-            )
+        goal = self._checked_position("goal", goal)
+        destination = goal if destination is None else self._checked_position(
+            "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        return self._step(belief, neighbours, cost, self.model.fallback_input, None)
+        return self._step(belief, neighbours, cost, self.model.fallback_input, None, destination)
 
     # ------------------------------------------------------------------ internals
+    def _checked_position(self, name: str, position: Any) -> np.ndarray:
+        position = np.asarray(position, dtype=float)
+        if position.shape != (self.model.position_dim,) or not np.all(np.isfinite(position)):
+            raise ValueError(f"{name} must be a finite array of shape "
+                             f"({self.model.position_dim},), got {position!r}")
+        return position
+
+    def _arrival(self, mean: np.ndarray, destination: np.ndarray | None) -> int | None:
+        """:func:`safety_filter.risk.arrival_steps` from the belief mean to ``destination``."""
+        if destination is None:
+            return None
+        distance = float(np.linalg.norm(destination - mean[: self.model.position_dim]))
+        return arrival_steps(distance, self.model.kinematics.travel_speed(self.model),
+                             self.model.dt)
+
     def _step(
         self,
         belief: Any,
@@ -383,6 +414,7 @@ class SafetyFilter:
         cost: CostParameters,
         cold_input: np.ndarray,
         u_nominal: np.ndarray | None,
+        destination: np.ndarray | None = None,
     ) -> tuple[np.ndarray, SolveInfo]:
         """The pipeline: validate, warm start, covariances along it, per-pair probabilities,
         constraint coefficients, solve, check, plan choice (fallback), risk accounting,
@@ -393,7 +425,8 @@ class SafetyFilter:
         mpc = self._mpc_for(len(names))
         guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
         robot_covs = self._propagate(cov, jacobians)
-        pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs)
+        pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs,
+                                          self._arrival(mean, destination))
         collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc, pair_epsilon)
         problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
         self.last_problem = problem
@@ -569,18 +602,20 @@ class SafetyFilter:
         radii: np.ndarray,
         means: np.ndarray,
         covs: np.ndarray,
+        arrival: int | None,
     ) -> np.ndarray:
         """The probability every (planned step, neighbour) row is planned with ``(N, k)``.
 
         ``"step"``: ``epsilon``; ``"horizon"``: ``epsilon / N``; ``"episode"``: this step's
-        budget :meth:`safety_filter.risk.RiskBudget.allocation`, split over the neighbours by
+        budget :meth:`safety_filter.risk.RiskBudget.allocation` (given the expected
+        ``arrival`` steps), split over the neighbours by
         their reach (:func:`safety_filter.risk.split_budget`), the same split at every planned
         step (later steps will get at least this budget, see :mod:`safety_filter.risk`).
         """
         n, k, d = self.horizon, len(radii), self.model.position_dim
         if self.risk_allocation != "episode":
             return np.full((n, k), self.step_epsilon)
-        budget = self.budget.allocation()
+        budget = self.budget.allocation(arrival)
         self.step_epsilon = budget
         if k == 0:
             return np.zeros((n, 0))

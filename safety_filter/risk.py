@@ -12,16 +12,29 @@ neighbours' predictions), ``P(C_tj) = E[P(C_tj | F_t)]``. The filter keeps a pat
 ``c_t = sum_j p_tj`` of the believed risk of every executed step (``p_tj`` an upper bound of
 ``P(C_tj | F_t)``, :func:`step_risk`) and plans step ``t`` with the budget
 
-    b_t = R_t / (T - t),        R_t = epsilon - sum_{s < t} min(c_s, b_s)   (remaining budget),
+    b_t = R_t / L_t,        R_t = epsilon - sum_{s < t} min(c_s, b_s)   (remaining budget),
 
 split over the neighbours (:func:`split_budget`) so that every row that holds gives
-``c_t <= b_t <= R_t``. Then ``sum_t c_t <= epsilon + sum_t max(c_t - b_t, 0)`` on every path
+``c_t <= b_t <= R_t``. ``L_t >= 1`` is the number of steps the robot still expects to plan:
+``T - t`` without more knowledge, and ``min(T - t, A_t)`` when the filter knows the robot's
+goal, with ``A_t`` (:func:`arrival_steps`) a generous estimate of the steps until the robot is
+done (a robot's episode ends at its goal, ``pcc_envs``). Spreading the budget evenly over
+``T`` steps would give a robot that finishes early a small fraction of it, exactly where it
+needs it: a goal close to an uncertain obstacle or a parked robot can carry more believed risk
+per step than ``epsilon / T``, and the robot is then held off its goal for the rest of the
+episode. The choice of ``L_t`` does not enter the bound below (any ``b_t <= R_t`` keeps it);
+it only decides how the budget is spent: too small an ``A_t`` (a robot that does not arrive
+when expected) spends the remainder geometrically, ``R_{t+1} >= (1 - 1 / L_t) R_t``, never
+below zero. Then ``sum_t c_t <= epsilon + sum_t max(c_t - b_t, 0)`` on every path
 (the second sum, the *excess*, is zero unless a fallback could not keep a step within its
 budget; it is reported, :attr:`RiskBudget.excess`), and taking expectations,
 ``P(collision in the episode) <= epsilon + E[excess]``. The allocation never decreases
-while the robot spends less than it is given (``c_t <= b_t`` implies ``b_{t+1} >= b_t``), so
-a plan that is feasible now (e.g. standing still at a constant risk) stays feasible at the
-next budget for the same beliefs.
+while the robot spends less than it is given and ``L_{t+1} <= L_t - 1`` (``c_t <= b_t``
+implies ``b_{t+1} >= b_t``), so a plan that is feasible now (e.g. standing still at a constant
+risk) stays feasible at the next budget for the same beliefs. That holds for ``T - t`` and
+while the robot approaches its goal; a robot that stops approaching it gets a budget that
+shrinks by at most the factor ``(1 - c_t / R_t) L_t / L_{t+1}``, and where that leaves no
+feasible plan the fallback (:mod:`safety_filter.fallback`) lowers the risk.
 
 Assumptions (the promise is only as good as these): the beliefs are Gaussian and consistent
 (the true relative position at ``t + 1`` is distributed as believed given ``F_t``; checked
@@ -48,13 +61,19 @@ accounted risk stays an upper bound of the believed probability."""
 _NEGLIGIBLE = 1e-9  # pcc_bound below this is charged as it is (no exact evaluation)
 MIN_BUDGET = 1e-9
 """Smallest per-pair probability a chance-constraint row is planned with (an exhausted budget
-still gives a valid, very conservative row)."""
+still gives a valid, very conservative row; such a step may spend up to this much beyond
+``epsilon``)."""
 OPEN_ENDED_STEPS = 400
 """``T_0`` of an open-ended episode (``episode_steps=None``: the length is not known): every step
 is given ``b_t = R_t / T_0``. The remaining budget then shrinks at most geometrically,
 ``R_{t+1} >= (1 - 1 / T_0) R_t``, so the spent risk stays below ``epsilon`` for episodes of any
 length; ``T_0`` is the envs' default ``max_steps``, so an episode of that length gets at least
 ``1 - 1/e`` of the budget it would get with ``episode_steps`` known."""
+ARRIVAL_SLACK = 2.0
+"""Factor on the straight-line travel time in :func:`arrival_steps` (detours, waits)."""
+SETTLE_TIME = 2.0
+"""Seconds added in :func:`arrival_steps` for settling at the goal (under wide beliefs a robot
+can hover beside its goal for a while before its true position is within tolerance)."""
 GRID_PER_DECADE = 8
 """Per-pair probabilities are rounded *down* to ``10^(i / GRID_PER_DECADE)``: a smaller
 probability is still within budget, and the constraint's ``kappa`` tables
@@ -97,13 +116,19 @@ class RiskBudget:
         """``R_t = epsilon - (consumed - excess)``: the budget left for the coming steps."""
         return self.epsilon - (self.consumed - self.excess)
 
-    def allocation(self) -> float:
-        """The budget ``b_t = R_t / (T - t)`` of the coming step (``R_t / T_0`` in an open-ended
-        episode; at least :data:`MIN_BUDGET`)."""
-        if self.episode_steps is None:
-            steps_left = OPEN_ENDED_STEPS
-        else:
-            steps_left = max(self.episode_steps - self.step, 1)
+    def allocation(self, arrival: int | None = None) -> float:
+        """The budget ``b_t = R_t / L_t`` of the coming step (at least :data:`MIN_BUDGET`).
+
+        ``L_t = T - t`` (``T_0`` in an open-ended episode), or ``min(T - t, arrival)`` given
+        ``arrival`` (>= 1), the steps the robot expects to need until it is done
+        (:func:`arrival_steps`; module docstring).
+        """
+        steps_left = (OPEN_ENDED_STEPS if self.episode_steps is None
+                      else max(self.episode_steps - self.step, 1))
+        if arrival is not None:
+            if isinstance(arrival, bool) or int(arrival) != arrival or arrival < 1:
+                raise ValueError(f"arrival must be an integer >= 1 steps, got {arrival!r}")
+            steps_left = min(steps_left, int(arrival))
         self._last_allocation = max(self.remaining / steps_left, MIN_BUDGET)
         return self._last_allocation
 
@@ -124,6 +149,17 @@ class RiskBudget:
         self.excess += excess
         self.step += 1
         return excess
+
+
+def arrival_steps(distance: float, speed: float, dt: float) -> int:
+    """``A = ceil(ARRIVAL_SLACK * distance / (speed dt) + SETTLE_TIME / dt)``: a generous
+    estimate of the control steps a robot ``distance`` (m) from its goal needs until it is
+    done, at the typical ``speed`` (m/s, ``Kinematics.travel_speed``) and control period
+    ``dt`` (s); the ``L_t`` of :class:`RiskBudget` (module docstring)."""
+    if not (np.isfinite(distance) and distance >= 0 and speed > 0 and dt > 0):
+        raise ValueError(f"need a finite distance >= 0 and speed, dt > 0; got {distance!r}, "
+                         f"{speed!r}, {dt!r}")
+    return max(int(np.ceil(ARRIVAL_SLACK * distance / (speed * dt) + SETTLE_TIME / dt)), 1)
 
 
 def split_budget(budget: float, relevance: np.ndarray, floor_fraction: float = 0.05) -> np.ndarray:

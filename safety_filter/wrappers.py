@@ -163,10 +163,13 @@ def _filter_infos(
 
 
 def _certify(
-    safety_filter: SafetyFilter, base: Any, nominal: np.ndarray, belief: Any, neighbours: Any
+    safety_filter: SafetyFilter, base: Any, nominal: np.ndarray, belief: Any, neighbours: Any,
+    destination: np.ndarray,
 ) -> tuple[np.ndarray, SolveInfo]:
-    """The safe action (action units, in the box) for an in-box ``nominal`` action."""
-    u_safe, info = safety_filter.certify_action(belief, base.action_to_input(nominal), neighbours)
+    """The safe action (action units, in the box) for an in-box ``nominal`` action of a robot
+    whose episode ends at ``destination`` (its goal)."""
+    u_safe, info = safety_filter.certify_action(belief, base.action_to_input(nominal), neighbours,
+                                                destination)
     return np.clip(base.input_to_action(u_safe), -1.0, 1.0), info
 
 
@@ -265,7 +268,7 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
             for i, (agent, safety_filter) in enumerate(zip(live, filters, strict=True)):
                 safe[i], report = _certify(
                     safety_filter, base, nominal[i], base.belief(agent),
-                    plans.neighbours(base, agent, safety_filter.horizon),
+                    plans.neighbours(base, agent, safety_filter.horizon), base.goal(agent),
                 )
                 reports.append(report)
                 plans.add(agent, safety_filter.coordination, report)
@@ -341,6 +344,7 @@ class SafetyFilterGymWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 nominal,
                 base.belief(),
                 base.neighbour_predictions(self.filter.horizon),
+                base.goal(),
             )
             base.publish_plan(report.plan_means, report.publish_covs)
             observation, reward, terminated, truncated, info = self.env.step(safe)

@@ -42,8 +42,8 @@ def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
     for method in ("certify_action", "plan_to_goal"):
         original = getattr(SafetyFilter, method)
 
-        def record(self, belief, target, neighbours, _original=original):
-            u, info = _original(self, belief, target, neighbours)
+        def record(self, belief, target, neighbours, destination=None, _original=original):
+            u, info = _original(self, belief, target, neighbours, destination)
             seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
             return u, info
 

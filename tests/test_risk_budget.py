@@ -11,9 +11,12 @@ from pcc_envs.scenarios import Scenario
 from safety_filter.filter import SafetyFilter
 from safety_filter.probability import collision_probability
 from safety_filter.risk import (
+    ARRIVAL_SLACK,
     EXACT_TOLERANCE,
     OPEN_ENDED_STEPS,
+    SETTLE_TIME,
     RiskBudget,
+    arrival_steps,
     grid_floor,
     split_budget,
     step_risk,
@@ -66,6 +69,57 @@ def test_open_ended_budget_stays_within_epsilon_for_any_length():
     # and a bare filter without an episode length uses it
     assert SafetyFilter(unicycle(), risk_allocation="episode").step_epsilon == pytest.approx(
         0.05 / OPEN_ENDED_STEPS)
+
+
+def test_arrival_steps_is_the_slack_travel_time_plus_settling():
+    # 1.5 m at 0.5 m/s, dt 0.1 s: 2 * 1.5 / 0.05 = 60 steps of travel + 20 of settling
+    assert arrival_steps(1.5, 0.5, 0.1) == int(np.ceil(ARRIVAL_SLACK * 30 + SETTLE_TIME / 0.1))
+    assert arrival_steps(1.5, 0.5, 0.1) == 80
+    assert arrival_steps(0.0, 0.5, 0.1) == 20  # at the goal: the settling time alone
+    assert arrival_steps(0.0, 1.0, 100.0) == 1  # at least one step
+    for bad in [(-1.0, 0.5, 0.1), (np.nan, 0.5, 0.1), (1.0, 0.0, 0.1), (1.0, 0.5, 0.0)]:
+        with pytest.raises(ValueError):
+            arrival_steps(*bad)
+
+
+def test_arrival_spreads_the_remaining_budget_over_the_expected_steps():
+    budget = RiskBudget(0.01, episode_steps=400)
+    assert budget.allocation(arrival=25) == pytest.approx(0.01 / 25)  # min(T - t, A)
+    assert budget.allocation(arrival=1000) == pytest.approx(0.01 / 400)  # never beyond T - t
+    assert budget.allocation() == pytest.approx(0.01 / 400)
+    assert RiskBudget(0.01, None).allocation(arrival=10) == pytest.approx(0.01 / 10)
+    for bad in [0, -3, 2.5, True]:
+        with pytest.raises(ValueError, match="arrival"):
+            budget.allocation(arrival=bad)
+    # a robot that never arrives and spends every allocation in full: the remainder shrinks
+    # geometrically, R_t = eps (1 - 1/A)^t, and the sum stays below eps
+    spent = 0.0
+    for _ in range(150):  # T - t stays above A = 20, R_t / A above MIN_BUDGET
+        allowed = budget.allocation(arrival=20)
+        budget.charge(allowed, allowed)
+        spent += allowed
+    assert spent < 0.01
+    assert budget.remaining == pytest.approx(0.01 * (1 - 1 / 20) ** 150)
+
+
+def test_a_robot_near_its_destination_gets_the_budget_of_its_expected_steps():
+    """The filter spreads the remaining budget over the steps until the robot is done
+    (``destination`` given) instead of over all steps left: a unicycle 0.5 m from its goal
+    (A = 2 * 0.5 / 0.05 + 20 = 40 steps) gets ten times the budget of the 400-step spread,
+    and without a destination the budget is the plain R / (T - t)."""
+    model = unicycle()
+    belief = Belief(np.zeros(3), 0.004 * np.eye(3))
+    obstacle = _obstacle([1.0, 0.5])
+    budgets = {}
+    for destination in (None, np.array([0.5, 0.0])):
+        sf = SafetyFilter(model, epsilon=0.01, margin=0.0, risk_allocation="episode",
+                          episode_steps=400)
+        _, info = sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle], destination)
+        budgets[destination is None] = sf.budget._last_allocation
+    assert budgets[True] == pytest.approx(0.01 / 400)
+    assert budgets[False] == pytest.approx(0.01 / 40)
+    with pytest.raises(ValueError, match="destination"):
+        sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle], np.array([np.nan, 0.0]))
 
 
 def test_split_budget_sums_to_at_most_the_budget_and_favours_the_near_neighbours():

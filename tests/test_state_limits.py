@@ -248,20 +248,25 @@ def test_goal_seeking_quadrotor_far_field_and_near_goal_gains():
     # far (2 m): the plain PD loop, 1.0 m/s^2 per m; thrust |a + g e_z|
     u = goal_seeking_inputs(model, level, np.array([[2.0, 0.0, 1.0]]))
     assert u[0, 0] == pytest.approx(math.hypot(2.0, model.fallback_input[0]))
-    # near (5 cm): 8 s^-2, i.e. 0.4 m/s^2
+    # near (5 cm): 16 s^-2, i.e. 0.8 m/s^2
     u = goal_seeking_inputs(model, level, np.array([[0.05, 0.0, 1.0]]))
-    assert u[0, 0] == pytest.approx(math.hypot(0.4, model.fallback_input[0]))
-    # between (0.5 m): saturated near-goal force 1.2 m/s^2
+    assert u[0, 0] == pytest.approx(math.hypot(0.8, model.fallback_input[0]))
+    # between (0.5 m): saturated near-goal force 2.0 m/s^2
     u = goal_seeking_inputs(model, level, np.array([[0.5, 0.0, 1.0]]))
-    assert u[0, 0] == pytest.approx(math.hypot(1.2, model.fallback_input[0]))
+    assert u[0, 0] == pytest.approx(math.hypot(2.0, model.fallback_input[0]))
 
 
 def test_lone_quadrotor_reaches_its_goal_quickly():
-    """Seeded: with the near-goal gains every one of 4 lone swaps reaches within 8 s."""
-    for seed in range(4):
-        env = pcc_envs.parallel_env(model="quadrotor", n_agents=1, scenario="swap", max_steps=80)
+    """Seeded: with the near-goal gains every one of 8 lone swaps reaches its goal within
+    12 s, half of them within 6 s. (When the true position first enters the 0.1 m goal
+    tolerance is random under the estimation noise, so one seed alone says little.)"""
+    steps = []
+    for seed in range(8):
+        env = pcc_envs.parallel_env(model="quadrotor", n_agents=1, scenario="swap", max_steps=120)
         observations, _ = env.reset(seed=seed)
         policy = GoalSeeking(keep_right=0.8)
         while env.agents:
             observations, *_ = env.step(policy.act(observations, env))
         assert env.unwrapped.history().reached.all(), seed
+        steps.append(env.unwrapped.history().steps)
+    assert np.median(steps) <= 60
