@@ -122,6 +122,49 @@ def test_a_robot_near_its_destination_gets_the_budget_of_its_expected_steps():
         sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle], np.array([np.nan, 0.0]))
 
 
+def _drive_to_goal_beside_an_obstacle(destination):
+    """A unicycle driving (goal-seeking nominal, no noise) to a goal 0.35 m (surface to
+    surface) from an uncertain obstacle, filter budget 0.01 over a 400-step episode, until it
+    is within 0.1 m of the goal (where the env would end its episode) or 150 steps have
+    passed: the steps it took (None: never there), the accounted and the exact risk."""
+    from pcc_envs.scripted import goal_seeking_inputs
+
+    model, goal = unicycle(), np.array([1.0, 0.0])
+    sf = SafetyFilter(model, epsilon=0.01, margin=0.0, process_cov=Q,
+                      risk_allocation="episode", episode_steps=400)
+    obstacle = _obstacle([1.0, 0.75])
+    cov = np.diag([0.004, 0.004, 1e-4])
+    belief = Belief(np.zeros(3), cov)
+    accounted, exact_total = 0.0, 0.0
+    for step in range(1, 151):
+        nominal = goal_seeking_inputs(model, belief.mean[None], goal[None])[0]
+        u, info = sf.certify_action(belief, nominal, [obstacle], destination)
+        next_mean, jac = model.step_with_jacobian_batch(belief.mean[None], u[None])
+        next_cov = jac[0] @ cov @ jac[0].T + Q
+        exact = collision_probability(next_mean[0, :2], next_cov[:2, :2], obstacle.means[1],
+                                      obstacle.covs[1], 0.2, 0.2, method="exact")
+        assert info.step_risk >= exact - 1e-12
+        accounted, exact_total = accounted + info.step_risk, exact_total + exact
+        belief = Belief(next_mean[0], cov)
+        if np.linalg.norm(belief.mean[:2] - goal) < 0.1:
+            return step, accounted, exact_total, info
+    return None, accounted, exact_total, info
+
+
+def test_the_arrival_budget_lets_a_robot_reach_a_goal_beside_an_uncertain_obstacle():
+    """At its goal the robot runs more believed risk per step than epsilon / T: spread over
+    all 400 steps the budget keeps it short of the goal; spread over the steps it expects to
+    need (destination given) it gets there, and what it spent is still within epsilon,
+    without excess, and an upper bound of the exact probability."""
+    steps, *_ = _drive_to_goal_beside_an_obstacle(None)
+    assert steps is None
+    steps, accounted, exact_total, info = _drive_to_goal_beside_an_obstacle(np.array([1.0, 0.0]))
+    assert steps is not None and steps <= 40
+    assert info.risk_excess == 0.0
+    assert exact_total <= accounted <= 0.01
+    assert accounted > 0.01 / 400 * steps  # more than the even spread would have allowed
+
+
 def test_split_budget_sums_to_at_most_the_budget_and_favours_the_near_neighbours():
     shares = split_budget(1e-4, np.array([0.3, 1e-20, 1e-3, 1e-30]))
     assert shares.sum() <= 1e-4
