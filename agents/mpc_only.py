@@ -61,8 +61,7 @@ class MPCOnly:
         """Plan every agent in ``observations`` to its goal; publish the plans."""
         base = env.unwrapped
         agents = list(observations)
-        destinations = np.array([base.goal(a) for a in agents]).reshape(len(agents), -1)
-        goals = destinations
+        goals = destinations = np.array([base.goal(a) for a in agents]).reshape(len(agents), -1)
         if agents and self.route_around_obstacles and \
                 base.model.kinematics.drives_around_obstacles:
             means = np.array([base.belief(a).mean for a in agents])

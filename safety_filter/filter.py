@@ -426,7 +426,7 @@ class SafetyFilter:
         guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
         robot_covs = self._propagate(cov, jacobians)
         pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs,
-                                          self._arrival(mean, destination))
+                                          destination)
         collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc, pair_epsilon)
         problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
         self.last_problem = problem
@@ -602,20 +602,21 @@ class SafetyFilter:
         radii: np.ndarray,
         means: np.ndarray,
         covs: np.ndarray,
-        arrival: int | None,
+        destination: np.ndarray | None,
     ) -> np.ndarray:
         """The probability every (planned step, neighbour) row is planned with ``(N, k)``.
 
         ``"step"``: ``epsilon``; ``"horizon"``: ``epsilon / N``; ``"episode"``: this step's
-        budget :meth:`safety_filter.risk.RiskBudget.allocation` (given the expected
-        ``arrival`` steps), split over the neighbours by
+        budget :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected
+        until ``destination``, from the warm start's first state, the belief mean), split over
+        the neighbours by
         their reach (:func:`safety_filter.risk.split_budget`), the same split at every planned
         step (later steps will get at least this budget, see :mod:`safety_filter.risk`).
         """
         n, k, d = self.horizon, len(radii), self.model.position_dim
         if self.risk_allocation != "episode":
             return np.full((n, k), self.step_epsilon)
-        budget = self.budget.allocation(arrival)
+        budget = self.budget.allocation(self._arrival(guess_states[0], destination))
         self.step_epsilon = budget
         if k == 0:
             return np.zeros((n, 0))
