@@ -7,8 +7,12 @@ Noise defaults (per control period ``dt``) belong to the model: ``measurement_no
 ``process_noise`` of its :class:`pcc_envs.kinematics.Kinematics`.
 
 ``measurement_noise_scale`` multiplies the measurement covariance (the paper's Table 2 uses 1, 4
-and 16). The initial belief covariance is the (scaled) measurement covariance on the measured
-states and ``initial_velocity_variance`` on the velocity (quadrotor).
+and 16). The initial belief is that of a robot that has stood at its start for
+``initial_measurements`` control periods: the (scaled) measurement covariance on the measured
+states and ``initial_velocity_variance`` on the velocity (quadrotor), fused by the EKF with
+``initial_measurements - 1`` further measurements at rest. Robots start only
+``2 robot_radius + START_CLEARANCE`` apart, so a one-measurement belief (``1``) would already
+put a neighbour within reach: that risk comes from the start, and no filter can avoid it.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ class EnvConfig:
         process_noise: process-noise covariance per step, ``(nx,)`` variances or ``(nx, nx)``;
             ``None`` = the model's default; zeros are allowed.
         initial_velocity_variance: initial belief variance of unmeasured velocity ((m/s)^2).
+        initial_measurements: measurements at rest the initial belief has fused (>= 1; 1 = a
+            single measurement, the covariance above): the robot localised at its start for
+            this many control periods before the episode (see the module docstring).
         obstacle_radius: radius of the static spheres (m).
         obstacle_variance: isotropic variance of each obstacle centre per axis (m^2); the true
             centre is drawn from ``N(mean, obstacle_variance I)`` at every reset.
@@ -79,6 +86,7 @@ class EnvConfig:
     measurement_noise_scale: float = 1.0
     process_noise: NoiseSpec = None
     initial_velocity_variance: float = 0.01
+    initial_measurements: int = 20
     obstacle_radius: float = 0.2
     obstacle_variance: float = 0.01
     n_obstacles: int = 3
@@ -104,6 +112,7 @@ class EnvConfig:
         _integer("max_steps", self.max_steps, minimum=1)
         _integer("n_obstacles", self.n_obstacles, minimum=0)
         _integer("k_nearest", self.k_nearest, minimum=0)
+        _integer("initial_measurements", self.initial_measurements, minimum=1)
         for name in (
             "dt",
             "robot_radius",

@@ -55,9 +55,9 @@ INFO_KEYS = (
 
 
 def _psd_sqrt(cov: np.ndarray) -> np.ndarray:
-    """A matrix ``S`` with ``S S^T = cov`` for a positive semi-definite ``cov``."""
+    """Matrices ``S`` with ``S S^T = cov`` for positive semi-definite ``cov`` ``(..., n, n)``."""
     values, vectors = np.linalg.eigh(cov)
-    return vectors * np.sqrt(np.maximum(values, 0.0))
+    return vectors * np.sqrt(np.maximum(values, 0.0))[..., None, :]
 
 
 class MultiRobotEnv(ParallelEnv):
@@ -91,7 +91,6 @@ class MultiRobotEnv(ParallelEnv):
         self._process_sqrt = _psd_sqrt(self._process_cov)
         self._measurement_sqrt = _psd_sqrt(self._ekf.measurement_cov)
         self._initial_cov = self._initial_belief_cov()
-        self._initial_sqrt = _psd_sqrt(self._initial_cov)
         self._diagonal = (np.arange(n), np.arange(n))
         self._measured = np.array(self.model.measurement_indices)
         size = observation_size(config.model, config.k_nearest)
@@ -129,9 +128,9 @@ class MultiRobotEnv(ParallelEnv):
             [np.full(n, self.robot_radius), scenario.obstacle_radii]
         )
         self._true = scenario.starts.copy()
-        mean = self._true + rng.standard_normal(self._true.shape) @ self._initial_sqrt.T
-        self._mean = self._ekf.normalise(mean)
-        self._cov = np.broadcast_to(self._initial_cov, (n,) + self._initial_cov.shape).copy()
+        self._cov = self._localised_cov(self._true)
+        error = np.einsum("nij,nj->ni", _psd_sqrt(self._cov), rng.standard_normal(self._true.shape))
+        self._mean = self._ekf.normalise(self._true + error)
         self._goals = scenario.goals.copy()
         self._active = np.ones(n, dtype=bool)
         self._reached = np.zeros(n, dtype=bool)
@@ -354,6 +353,20 @@ class MultiRobotEnv(ParallelEnv):
             raise ValueError(
                 f"unknown agent {agent!r}; agents are {self.possible_agents}"
             ) from None
+
+    def _localised_cov(self, starts: np.ndarray) -> np.ndarray:
+        """Initial belief covariances ``(n, nx, nx)``: ``P0`` fused with
+        ``initial_measurements - 1`` further measurements at rest at ``starts`` (EKF predict with
+        the model's come-to-rest input, then update). The initial mean error is drawn from it,
+        so the belief is consistent."""
+        cov = np.broadcast_to(self._initial_cov, (len(starts),) + self._initial_cov.shape).copy()
+        if self.config.initial_measurements > 1:
+            rest = self.model.kinematics.level_out_inputs(self.model, starts)
+            at_rest = starts[:, self._measured]
+            for _ in range(self.config.initial_measurements - 1):
+                _, cov = self._ekf.predict(starts, cov, rest)
+                _, cov = self._ekf.update(starts, cov, at_rest)
+        return cov
 
     def _initial_belief_cov(self) -> np.ndarray:
         """``P0``: the measurement covariance on measured states, else the velocity variance."""

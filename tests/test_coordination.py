@@ -76,9 +76,11 @@ def test_sequential_robots_see_this_steps_plans_of_those_before_them(monkeypatch
 
 def _quadrotor_swap(seed: int, coordination: str | None) -> tuple[bool, int]:
     """A seeded 60-step 6-quadrotor swap under the chance constraint alone (margin 0,
-    episode budget 0.05): any collision, fallback steps."""
+    episode budget 0.05), from one-measurement start beliefs (wide, so that the robots' first
+    plans disagree most): any collision, fallback steps."""
     env = SafetyFilterWrapper(
-        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=60),
+        pcc_envs.parallel_env(model="quadrotor", n_agents=6, scenario="swap", max_steps=60,
+                              initial_measurements=1),
         FilterConfig(margin=0.0, epsilon=0.05, coordination=coordination),
     )
     observations, _ = env.reset(seed=seed)

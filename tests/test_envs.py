@@ -201,6 +201,8 @@ def test_truncation_at_max_steps():
         ({"robot_radius": 0.0}, "robot_radius"),
         ({"max_steps": 0}, "max_steps"),
         ({"k_nearest": -1}, "k_nearest"),
+        ({"initial_measurements": 0}, "initial_measurements"),
+        ({"initial_measurements": 2.0}, "initial_measurements"),
         ({"render_mode": "ascii"}, "render_mode"),
         ({"swap_radius": 0.1, "n_agents": 4}, "swap_radius"),
         ({"model_options": {"dt": 0.2}}, "model_options"),
@@ -234,6 +236,58 @@ def test_bad_actions_raise_and_out_of_range_is_clipped_and_counted():
     assert infos["robot_0"]["action_clipped"] == 2 and infos["robot_1"]["action_clipped"] == 0
     _, _, _, _, infos = env.step({"robot_0": np.array([3.0, 0.0]), "robot_1": np.zeros(2)})
     assert infos["robot_0"]["action_clipped_total"] == 3
+
+
+@pytest.mark.parametrize("measurements", [1, 5, 20])
+def test_initial_belief_is_the_ekf_posterior_after_measurements_at_rest(measurements):
+    """A unicycle at rest has ``F = I``, so each axis follows the scalar Kalman recursion
+    ``p <- p + q, p <- p r / (p + r)`` from ``p = r`` (one measurement), ``measurements - 1``
+    times."""
+    env = pcc_envs.parallel_env(model="unicycle", scenario="random",
+                                initial_measurements=measurements)
+    env.reset(seed=4)
+    r = np.diag(env.unwrapped.config.measurement_cov())
+    q = np.diag(env.unwrapped.config.process_cov())
+    p = r.copy()
+    for _ in range(measurements - 1):
+        p = (p + q) * r / (p + q + r)
+    for agent in env.possible_agents:
+        np.testing.assert_allclose(env.belief(agent).cov, np.diag(p), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("model", ["unicycle", "quadrotor"])
+def test_initial_belief_is_consistent(model):
+    """The initial mean error is drawn from the initial covariance: over 400 seeded resets of
+    4 robots the position NEES averages ``d`` (chi-square: 1600 draws, mean ``d``, standard
+    error ``sqrt(2 d / 1600)``; tolerance 4 standard errors)."""
+    env = pcc_envs.parallel_env(model=model, scenario="random")
+    d = env.unwrapped.model.position_dim
+    nees = []
+    for seed in range(400):
+        _, infos = env.reset(seed=seed)
+        for info in infos.values():
+            error = info["belief_mean"][:d] - info["state"][:d]
+            nees.append(error @ np.linalg.solve(info["belief_cov"][:d, :d], error))
+    assert abs(np.mean(nees) - d) <= 4 * np.sqrt(2 * d / len(nees))
+
+
+def test_localised_start_beliefs_leave_no_risk_at_the_closest_start():
+    """Two unicycles at the closest start (surface gap 2 robot_radius + ~0.2 m apart): with a
+    one-measurement belief the believed collision probability of the pair is already a few
+    percent, which no filter can avoid; after the default 20 measurements at rest it is
+    below 1e-4 (exact 2-D probability at the true positions)."""
+    from safety_filter.probability import collision_probability
+
+    def start_probability(measurements: int) -> float:
+        env = pcc_envs.parallel_env(n_agents=2, swap_radius=0.31,
+                                    initial_measurements=measurements)
+        _, infos = env.reset(seed=0)
+        a, b = infos["robot_0"], infos["robot_1"]
+        return collision_probability(a["state"][:2], a["belief_cov"][:2, :2], b["state"][:2],
+                                     b["belief_cov"][:2, :2], 0.2, 0.2)
+
+    assert start_probability(1) > 0.02
+    assert start_probability(pcc_envs.EnvConfig().initial_measurements) < 1e-4
 
 
 def test_infos_report_truth_and_belief():

@@ -9,7 +9,10 @@ model's continuation (``Kinematics.filter_continuation``: a quadrotor plan comes
 All four were re-recorded when the covariance recursion became one CasADi function
 (:func:`pcc_envs.ekf.propagate_covariance`): its rounding differs from numpy's, the closed
 loop amplifies that beyond the tolerance, and every discrete decision of the old recording
-(active rows, fallbacks and their actions, the flags) was unchanged.
+(active rows, fallbacks and their actions, the flags) was unchanged. The quadrotor episode
+was re-recorded again when the initial mean error came from per-robot covariances
+(``EnvConfig.initial_measurements``; the recordings keep the one-measurement start belief):
+the same draw, rounded differently, and every decision unchanged.
 
 What must match: every discrete decision exactly (active rows, fallback actions, flags), and
 the numbers to :data:`TOLERANCES`. Those cover the floating-point rounding of another machine
@@ -61,7 +64,9 @@ def run(name: str) -> dict[str, np.ndarray]:
 
     model, robots, scenario, steps, options, keep_right = EPISODES[name]
     env = SafetyFilterWrapper(
-        pcc_envs.parallel_env(model=model, n_agents=robots, scenario=scenario, max_steps=steps),
+        # the recording's start belief: one measurement (initial_measurements=1)
+        pcc_envs.parallel_env(model=model, n_agents=robots, scenario=scenario, max_steps=steps,
+                              initial_measurements=1),
         FilterConfig(**options),
     )
     # the nominal of the recording: straight at the (offset) goal, no route around obstacles

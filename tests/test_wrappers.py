@@ -96,7 +96,7 @@ def test_vectorised_readout_matches_one_call_per_pair():
 
 
 def test_risk_readout_matches_the_probability_module():
-    env = CollisionRiskWrapper(_swap(n_agents=2, swap_radius=0.5))
+    env = CollisionRiskWrapper(_swap(n_agents=2, swap_radius=0.31))  # near the closest start
     _, infos = env.reset(seed=1)
     base = env.unwrapped
     belief = base.belief("robot_0")
