@@ -129,6 +129,9 @@ class SolveInfo:
             EKF prediction of the next state under ``u_safe``); this is what the step consumed.
         step_budget: the sum over neighbours of the probabilities the first planned step's rows
             were planned with (``"episode"``: the budget ``b_t`` of this step).
+        budget_steps: ``L_t``, the steps the ``"episode"`` budget left was spread over at this
+            step, ``b_t = R_t / L_t`` (``min(T - t, A_t)`` with a destination,
+            :meth:`safety_filter.risk.RiskBudget.allocation`); 0 for the other allocations.
         episode_risk: the risk consumed since :meth:`SafetyFilter.reset`, this step included.
         risk_remaining: the budget left for the coming steps, ``epsilon - (episode_risk -
             risk_excess)`` (meaningful for ``"episode"``; see :class:`safety_filter.risk.
@@ -163,6 +166,7 @@ class SolveInfo:
     applied_slack: float = 0.0
     step_risk: float = 0.0
     step_budget: float = 0.0
+    budget_steps: int = 0
     episode_risk: float = 0.0
     risk_remaining: float = 0.0
     risk_excess: float = 0.0
@@ -579,6 +583,7 @@ class SafetyFilter:
             fallback_reason=reason,
             fallback_action=plan.action,
             turned_away=plan.turned_away,
+            budget_steps=self.budget.steps_left if self.risk_allocation == "episode" else 0,
             episode_risk=self.budget.consumed,
             risk_remaining=self.budget.remaining,
             risk_excess=self.budget.excess,

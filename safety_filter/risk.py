@@ -109,6 +109,7 @@ class RiskBudget:
         self.step = 0
         self.consumed = 0.0
         self.excess = 0.0
+        self.steps_left = 0  # L_t of the last allocation
         self._last_allocation = 0.0
 
     @property
@@ -129,6 +130,7 @@ class RiskBudget:
             if isinstance(arrival, bool) or int(arrival) != arrival or arrival < 1:
                 raise ValueError(f"arrival must be an integer >= 1 steps, got {arrival!r}")
             steps_left = min(steps_left, int(arrival))
+        self.steps_left = steps_left
         self._last_allocation = max(self.remaining / steps_left, MIN_BUDGET)
         return self._last_allocation
 

@@ -110,14 +110,17 @@ def test_a_robot_near_its_destination_gets_the_budget_of_its_expected_steps():
     model = unicycle()
     belief = Belief(np.zeros(3), 0.004 * np.eye(3))
     obstacle = _obstacle([1.0, 0.5])
-    budgets = {}
+    budgets, steps = {}, {}
     for destination in (None, np.array([0.5, 0.0])):
         sf = SafetyFilter(model, epsilon=0.01, margin=0.0, risk_allocation="episode",
                           episode_steps=400)
         _, info = sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle], destination)
         budgets[destination is None] = sf.budget._last_allocation
-    assert budgets[True] == pytest.approx(0.01 / 400)
-    assert budgets[False] == pytest.approx(0.01 / 40)
+        steps[destination is None] = info.budget_steps
+    assert budgets[True] == pytest.approx(0.01 / 400) and steps[True] == 400
+    assert budgets[False] == pytest.approx(0.01 / 40) and steps[False] == 40
+    sf = SafetyFilter(model, epsilon=0.01, margin=0.0, risk_allocation="step")
+    assert sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle])[1].budget_steps == 0
     with pytest.raises(ValueError, match="destination"):
         sf.certify_action(belief, np.array([0.3, 0.0]), [obstacle], np.array([np.nan, 0.0]))
 
