@@ -412,4 +412,6 @@ def _name(summary: dict[str, Any]) -> str:
     else:
         how = f"{spec['mode']}, " + ("filter's own margin" if spec["margin"] is None
                                      else f"margin {spec['margin']:g} m")
+        if spec.get("risk_allocation") == "step":
+            how += ", the paper's per-step eps"
     return f"{spec['model']} x{spec['n_agents']} swap ({how})"

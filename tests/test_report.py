@@ -40,3 +40,14 @@ def test_calibration_results_are_rendered_with_their_command():
     assert "| **no** |" in text  # 1 / 2 is above the budget
     assert "![u4](calibration/u4/reliability.png)" in text
     assert "No calibration results" in calibration_text({})
+
+
+def test_the_per_step_ablation_is_named_apart_from_the_paper_swap():
+    from experiments.report import _name
+
+    spec = {"model": "unicycle", "n_agents": 4, "mode": "filter", "margin": 0.0,
+            "risk_allocation": "episode"}
+    assert _name({"spec": spec}) == "unicycle x4 swap (filter, margin 0 m)"
+    ablation = {**spec, "risk_allocation": "step"}
+    assert _name({"spec": ablation}) == (
+        "unicycle x4 swap (filter, margin 0 m, the paper's per-step eps)")
