@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import shlex
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -392,7 +393,8 @@ class _Recorder:
 
 def command_of(result: dict[str, Any]) -> str:
     """The ``pcc calibrate`` command line that reproduces ``result`` (its ``calibration.json``:
-    spec, seed and rows), without ``--out``/``--json``/``--workers`` (which do not change it)."""
+    spec, seed and rows), without ``--out``/``--json``/``--workers`` (which do not change it);
+    arguments a shell would split are quoted."""
     spec = result["spec"]
     config = spec["filter"]
     rows = [row for row in result["rows"] if row["budget"] is not None]
@@ -401,12 +403,13 @@ def command_of(result: dict[str, Any]) -> str:
     parts = ["pcc calibrate", f"--model {spec['model']}", f"--agents {spec['n_agents']}",
              f"--scenario {spec['scenario']}"]
     if spec.get("policy", "goal_seeking") != "goal_seeking":
-        parts.append(f"--policy {spec['policy']}")
+        parts.append(f"--policy {shlex.quote(spec['policy'])}")
     parts += [f"--methods {' '.join(methods)}",
               f"--budgets {' '.join(f'{b:g}' for b in budgets)}",
               f"--episodes {rows[0]['episodes'] + rows[0].get('lost_episodes', 0)}",
               f"--seed {result['seed']}"]
-    parts += [f"--env {key}={json.dumps(value)}" for key, value in spec["env_options"].items()]
+    parts += [f"--env {shlex.quote(f'{key}={json.dumps(value)}')}"
+              for key, value in spec["env_options"].items()]
     defaults = BASE_CONFIG
     for name, value in config.items():
         if name not in ("epsilon", "method") and value != getattr(defaults, name):

@@ -1,6 +1,7 @@
 """experiments.calibration: intervals, rows, step bins, strict JSON, the diagram, a short run."""
 
 import json
+import shlex
 
 import numpy as np
 import pytest
@@ -168,7 +169,12 @@ def test_pcc_calibrate_writes_rows_and_the_diagram(tmp_path, capsys):
     # the command recorded for the docs reproduces the result, and its table has every row
     command = command_of(result)
     assert "--margin" not in command and "--env max_steps=15" in command  # margin: default
-    assert main(command.split()[1:] + ["--json", "--no-progress"]) == 0
+    assert main(shlex.split(command)[1:] + ["--json", "--no-progress"]) == 0
+    # an option whose JSON value has spaces and braces stays one shell word
+    nested = {**result, "spec": {**result["spec"],
+                                 "env_options": {"model_options": {"v_min": -0.25}}}}
+    words = shlex.split(command_of(nested))
+    assert words[words.index("--env") + 1] == 'model_options={"v_min": -0.25}'
     assert json.loads(capsys.readouterr().out)["rows"] == result["rows"]
     table = markdown_table(result).splitlines()
     assert len(table) == 2 + 3 and table[2].startswith("| unfiltered | - | 2 |")
