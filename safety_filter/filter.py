@@ -583,7 +583,7 @@ class SafetyFilter:
             fallback_reason=reason,
             fallback_action=plan.action,
             turned_away=plan.turned_away,
-            budget_steps=self.budget.steps_left if self.risk_allocation == "episode" else 0,
+            budget_steps=self.budget.steps_left,  # 0 unless "episode" allocates
             episode_risk=self.budget.consumed,
             risk_remaining=self.budget.remaining,
             risk_excess=self.budget.excess,
