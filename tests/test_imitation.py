@@ -38,8 +38,8 @@ def assert_labels(data: imitation.Demonstrations, observations: dict, expected: 
 
 def test_collect_labels_every_live_robot_step_and_is_seeded():
     env = SHORT.make_env()
-    first = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
-    again = imitation.collect(env, GoalSeeking(), episodes=2, seed=5)
+    first = imitation.collect([(env, GoalSeeking())], episodes=2, seed=5)
+    again = imitation.collect([(env, GoalSeeking())], episodes=2, seed=5)
     assert 2 * 4 <= len(first) <= 2 * 4 * 25  # every robot, at most max_steps each
     assert first.observations.shape == (len(first), env.observation_space("robot_0").shape[0])
     assert first.actions.shape == (len(first), 2) and np.all(np.abs(first.actions) <= 1)
@@ -55,7 +55,7 @@ def test_collect_labels_every_live_robot_step_and_is_seeded():
 def test_returns_are_discounted_sums_of_the_rewards():
     env = SHORT.make_env()
     gamma = 0.9
-    data = imitation.collect(env, GoalSeeking(), episodes=1, seed=0, gamma=gamma)
+    data = imitation.collect([(env, GoalSeeking())], episodes=1, seed=0, gamma=gamma)
     # replay: the same episode, one robot's rewards (one policy: its routes are planned once)
     obs, _ = env.reset(seed=imitation.imitation_seed(0, 0, 0))
     policy, rewards = GoalSeeking(), []
@@ -74,7 +74,7 @@ def test_dagger_round_executes_the_learner_but_records_expert_labels():
     def stand_still(observations: np.ndarray) -> np.ndarray:
         return np.tile([-1.0, 0.0], (len(observations), 1))  # v = v_min = 0
 
-    data = imitation.collect(env, GoalSeeking(), episodes=1, seed=1, round_index=1,
+    data = imitation.collect([(env, GoalSeeking())], episodes=1, seed=1, round_index=1,
                              learner=stand_still, learner_probability=1.0)
     assert len(data) == 4 * 25  # nobody moves: every robot times out
     assert data.stats[0]["goal_rate"] == 0.0
@@ -85,7 +85,7 @@ def test_dagger_round_executes_the_learner_but_records_expert_labels():
 
 def test_behaviour_cloning_fits_the_expert_on_its_data():
     env = SHORT.make_env()
-    data = imitation.collect(env, GoalSeeking(), episodes=6, seed=2)
+    data = imitation.collect([(env, GoalSeeking())], episodes=6, seed=2)
     model = fresh_model()
     before = imitation.action_error(model.policy, data)
     losses = imitation.behaviour_clone(model.policy, data, epochs=60, batch_size=128,
@@ -101,7 +101,7 @@ def test_behaviour_cloning_fits_the_expert_on_its_data():
 def test_each_dagger_round_fits_the_initial_network_afresh_on_the_aggregate():
     env = SHORT.make_env()
     model = fresh_model()
-    data, record = imitation.imitate(model.policy, env, GoalSeeking(), rounds=2, episodes=2,
+    data, record = imitation.imitate(model.policy, [(env, GoalSeeking())], rounds=2, episodes=2,
                                      beta=0.5, epochs=3, batch_size=64, learning_rate=1e-3,
                                      gamma=0.99, seed=4)
     assert record["rounds"][-1]["total_samples"] == len(data)
@@ -114,7 +114,7 @@ def test_each_dagger_round_fits_the_initial_network_afresh_on_the_aggregate():
 
 
 def test_cloning_steps_after_each_ppo_update_pull_the_policy_to_the_demonstrations():
-    data = imitation.collect(SHORT.make_env(), GoalSeeking(), episodes=3, seed=3)
+    data = imitation.collect([(SHORT.make_env(), GoalSeeking())], episodes=3, seed=3)
     model = fresh_model()
     model.set_logger(configure(None, []))
     before = imitation.action_error(model.policy, data)

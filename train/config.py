@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 ACTIVATIONS = ("tanh", "relu")
+RUN_FIELDS = ("model", "n_agents", "scenario", "k_nearest")
+"""EnvConfig fields with one value per training run: the spaces, and the CLI's own options."""
 _DEFAULTS = "configs/ppo_default.json"
 
 
@@ -64,6 +66,13 @@ class TrainConfig:
         bc_aux_batches: minibatches of those steps per PPO update.
         env: extra :class:`pcc_envs.config.EnvConfig` fields for the training env (e.g.
             ``{"max_steps": 300}``); ``model``, ``n_agents``, ``scenario`` come from the CLI.
+        env_variants: domain randomisation over env copies: a list of further
+            :class:`~pcc_envs.config.EnvConfig` fields, applied on top of ``env`` (e.g.
+            ``[{"n_obstacles": 3}, {"n_obstacles": 6}]``). Env copy ``k`` uses variant
+            ``k % len(env_variants)`` and demonstration episode ``i`` variant
+            ``i % len(env_variants)``, so a policy sees every variant in every rollout. They
+            must not set ``model``, ``n_agents``, ``scenario`` or ``k_nearest`` (the spaces
+            and the CLI's options have one value per run); empty: every copy is the same env.
     """
 
     n_copies: int
@@ -96,6 +105,7 @@ class TrainConfig:
     bc_coef: float = 0.0
     bc_aux_batches: int = 0
     env: dict[str, Any] = field(default_factory=dict)
+    env_variants: tuple[dict[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("n_copies", "n_steps", "batch_size", "n_epochs", "torch_threads",
@@ -127,6 +137,16 @@ class TrainConfig:
             raise ValueError(f"activation: unknown {self.activation!r}; valid: {ACTIVATIONS}")
         if not isinstance(self.env, dict):
             raise ValueError(f"env: must be a mapping of EnvConfig fields, got {self.env!r}")
+        if not isinstance(self.env_variants, (list, tuple)) or not all(
+                isinstance(variant, dict) for variant in self.env_variants):
+            raise ValueError("env_variants: must be a list of mappings of EnvConfig fields, "
+                             f"got {self.env_variants!r}")
+        for variant in self.env_variants:
+            fixed = sorted(set(variant) & set(RUN_FIELDS))
+            if fixed:
+                raise ValueError(f"env_variants: {fixed} have one value per training run; set them "
+                                 f"with the CLI or in env, not per variant")
+        object.__setattr__(self, "env_variants", tuple(dict(v) for v in self.env_variants))
 
     def ppo_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``stable_baselines3.PPO`` (without env, seed and logging)."""
@@ -160,6 +180,7 @@ class TrainConfig:
         """JSON-ready values (``load_config`` of a file holding them gives this config)."""
         values = asdict(self)
         values["net_arch"] = list(self.net_arch)
+        values["env_variants"] = [dict(v) for v in self.env_variants]
         return values
 
 

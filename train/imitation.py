@@ -5,7 +5,8 @@ chance-constrained MPC tracking the goal itself (:class:`agents.mpc_only.MPCOnly
 collisions far better, but costs a few ms per robot-step. ``pcc train`` with
 ``imitation_episodes > 0`` therefore starts PPO from a clone of it:
 
-1. **Collection.** :func:`collect` runs seeded episodes of the training env (shaping included)
+1. **Collection.** :func:`collect` runs seeded episodes of the training env (shaping included;
+   its variants in turn, :attr:`train.config.TrainConfig.env_variants`)
    in which the expert labels every live robot at every step with the action it would take.
    Round 0 executes the expert's actions; DAgger round ``r >= 1`` executes the current
    clone's deterministic action instead with probability ``1 - beta ** r`` per robot-step, so
@@ -33,7 +34,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -111,37 +112,47 @@ class _DAggerDriver:
         return executed
 
 
-def collect(env: Any, expert: Any, episodes: int, seed: int, round_index: int = 0,
+Source = tuple[Any, Any]
+"""``(env, expert)``: a ``pcc_envs`` ParallelEnv (or wrapper) and the
+:class:`agents.policy.Policy` that labels its robot-steps (it gets the env for ``act``)."""
+
+
+def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: int = 0,
             learner: Actor | None = None, learner_probability: float = 0.0,
             gamma: float = 0.99) -> Demonstrations:
-    """Expert labels of every live robot-step of ``episodes`` seeded episodes of ``env``.
+    """Expert labels of every live robot-step of ``episodes`` seeded episodes.
 
     Args:
-        env: a ``pcc_envs`` ParallelEnv (or wrapper); the expert gets it for ``act``.
-        expert: a :class:`agents.policy.Policy` (e.g. :class:`agents.mpc_only.MPCOnly`).
+        sources: episode ``i`` runs on ``sources[i % len(sources)]`` (one source per env
+            variant, :attr:`train.config.TrainConfig.env_variants`).
         episodes, seed, round_index: episode ``i`` is reset with
             ``imitation_seed(seed, round_index, i)``.
         learner: the current clone, or ``None`` (execute the expert).
         learner_probability: chance per robot-step that the learner's action is executed.
         gamma: discount of the recorded returns.
     """
-    driver = _DAggerDriver(expert, learner, learner_probability,
-                           np.random.default_rng([seed, round_index]))
+    if not sources:
+        raise ValueError("sources: need at least one (env, expert) pair")
+    rng = np.random.default_rng([seed, round_index])  # one coin-flip stream for all sources
+    drivers = [_DAggerDriver(expert, learner, learner_probability, rng) for _, expert in sources]
     observations, actions, returns = [], [], []
     counts = {"goals": 0, "agent_episodes": 0}
     start = time.perf_counter()
     trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
 
-    def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
-        for agent, obs in driver.observations.items():
-            trajectories.setdefault(agent, []).append(
-                (np.asarray(obs, dtype=np.float32), driver.labels[agent],
-                 float(rewards[agent])))
-            if agent not in env.agents:
-                counts["agent_episodes"] += 1
-                counts["goals"] += bool(infos[agent].get("goal_reached"))
-
     for episode in range(episodes):
+        env, driver = sources[episode % len(sources)][0], drivers[episode % len(sources)]
+
+        def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any,
+                   driver: _DAggerDriver = driver) -> None:
+            for agent, obs in driver.observations.items():
+                trajectories.setdefault(agent, []).append(
+                    (np.asarray(obs, dtype=np.float32), driver.labels[agent],
+                     float(rewards[agent])))
+                if agent not in env.agents:
+                    counts["agent_episodes"] += 1
+                    counts["goals"] += bool(infos[agent].get("goal_reached"))
+
         trajectories.clear()
         run_episode(None, imitation_seed(seed, round_index, episode), env=env, policy=driver,
                     observer=record)
@@ -226,11 +237,12 @@ def deterministic_actor(policy: Any) -> Actor:
     return act
 
 
-def imitate(policy: Any, env: Any, expert: Any, rounds: int, episodes: int, beta: float,
+def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, beta: float,
             epochs: int, batch_size: int, learning_rate: float, gamma: float,
             seed: int) -> tuple[Demonstrations, dict[str, Any]]:
-    """``rounds`` DAgger rounds (collection then cloning, module docstring) into ``policy``;
-    each round's clone starts from ``policy``'s weights at the call.
+    """``rounds`` DAgger rounds (collection from ``sources``, :func:`collect`, then cloning;
+    module docstring) into ``policy``; each round's clone starts from ``policy``'s weights at
+    the call.
 
     Returns all demonstrations and a JSON-ready record: per round the collection figures,
     the cloning loss after the first and last epoch, and the wall time.
@@ -241,7 +253,7 @@ def imitate(policy: Any, env: Any, expert: Any, rounds: int, episodes: int, beta
     start = time.perf_counter()
     for r in range(rounds):
         learner = deterministic_actor(policy) if r > 0 else None
-        new = collect(env, expert, episodes, seed, r, learner,
+        new = collect(sources, episodes, seed, r, learner,
                       1.0 - beta ** r if r > 0 else 0.0, gamma)
         data = new if data is None else data.extend(new)
         policy.load_state_dict(initial)

@@ -77,6 +77,12 @@ class TrainOptions:
             raise ValueError(f"workers: must be an integer >= 1, got {self.workers!r}")
         if self.env.policy == "mpc_only":
             raise ValueError("env: the training spec's policy must not be mpc_only")
+        varied = {key for variant in self.config.env_variants for key in variant}
+        clash = sorted(varied & set(self.env.env_options))
+        if clash:
+            raise ValueError(f"env: {clash} set here are also set by the configuration's "
+                             "env_variants, which would override them; set them in one place")
+        variant_specs(self.env, self.config)  # validates every variant's EnvConfig
         model = Path(self.out) / "model.zip"
         if model.exists() and not self.force and self.resume is None:
             raise ValueError(f"out: {model} exists; pass --force to overwrite it or choose a "
@@ -110,20 +116,29 @@ def train(options: TrainOptions) -> dict[str, Any]:
     return summary
 
 
+def variant_specs(spec: RunSpec, config: TrainConfig) -> list[RunSpec]:
+    """``spec`` with each of ``config.env_variants`` on top of its env options (validated), or
+    ``[spec]`` without variants: env copy ``k`` runs ``variant_specs(...)[k % len]``."""
+    return [spec.replace(env_options={**spec.env_options, **variant})
+            for variant in config.env_variants] or [spec]
+
+
 def _vec_env(options: TrainOptions, spec: RunSpec) -> Any:
-    """The ``config.n_copies`` env copies: in Ray actors (``workers > 1`` or a Ray address),
-    else a :class:`train.vec_env.ParallelVecEnv`."""
+    """The ``config.n_copies`` env copies (copy ``k`` with variant ``k``, cyclically): in Ray
+    actors (``workers > 1`` or a Ray address), else a :class:`train.vec_env.ParallelVecEnv`."""
     config = options.config
-    factory = functools.partial(training_env, spec, config.proximity_weight,
-                                config.proximity_distance)
+    variants = variant_specs(spec, config)
+    factories = [functools.partial(training_env, variants[k % len(variants)],
+                                   config.proximity_weight, config.proximity_distance)
+                 for k in range(config.n_copies)]
     if options.workers > 1 or options.ray_address is not None:
         from train.ray_vec_env import RayVecEnv
 
-        return RayVecEnv([factory] * config.n_copies, workers=options.workers,
+        return RayVecEnv(factories, workers=options.workers,
                          ray_address=options.ray_address, success_key="goal_reached")
     from train.vec_env import ParallelVecEnv
 
-    return ParallelVecEnv([factory] * config.n_copies, subprocess=config.subprocess,
+    return ParallelVecEnv(factories, subprocess=config.subprocess,
                           success_key="goal_reached")
 
 
@@ -221,16 +236,19 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int,
 
     from train import imitation
 
-    env = training_env(spec.replace(filter=None), config.proximity_weight,
-                       config.proximity_distance)
+    sources = []  # one env and expert per variant: an expert's MPCs are built for its env
     try:
+        for variant in variant_specs(spec, config):
+            sources.append((training_env(variant.replace(filter=None), config.proximity_weight,
+                                         config.proximity_distance),
+                            variant.replace(policy="mpc_only").make_policy()))
         data, record = imitation.imitate(
-            model.policy, env, spec.replace(policy="mpc_only").make_policy(),
-            config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
-            config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma,
-            seed)
+            model.policy, sources, config.imitation_rounds, config.imitation_episodes,
+            config.imitation_beta, config.bc_epochs, config.bc_batch_size,
+            config.bc_learning_rate, config.gamma, seed)
     finally:
-        env.close()
+        for env, _ in sources:
+            env.close()
     model.save(out / "imitation.zip")
     np.savez_compressed(out / "demonstrations.npz", observations=data.observations,
                         actions=data.actions, returns=data.returns)
