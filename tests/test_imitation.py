@@ -191,3 +191,16 @@ def test_same_seed_same_clone(tmp_path):
         weights.append(torch.cat([p.detach().flatten() for p in model.policy.parameters()]))
     assert torch.equal(weights[0], weights[1])
     assert json.loads((tmp_path / "a" / "training.json").read_text())["imitation"]["samples"] > 0
+
+
+def test_collect_runs_episode_i_on_source_i_mod_len():
+    sparse = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 0}).make_env()
+    dense = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 6}).make_env()
+    data = imitation.collect([(sparse, GoalSeeking()), (dense, GoalSeeking())], episodes=3,
+                             seed=6)
+    for episode, env in ((0, sparse), (1, dense), (2, sparse)):
+        obs, _ = env.reset(seed=imitation.imitation_seed(6, 0, episode))
+        assert_labels(data, obs, GoalSeeking().act(obs, env))
+    assert data.stats[0]["episodes"] == 3
+    with pytest.raises(ValueError, match="^sources:"):
+        imitation.collect([], episodes=1, seed=0)

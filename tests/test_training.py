@@ -194,3 +194,33 @@ def test_train_refuses_a_bad_worker_count(workers, tmp_path):
     if workers == 0:
         assert main(["train", "--workers", "0", "--timesteps", "8", "--out",
                      str(tmp_path / "run")]) == 2
+
+
+def test_env_variants_give_each_copy_its_variant():
+    from train.training import _vec_env
+
+    config = load_config(**{**TINY, "n_copies": 3,
+                            "env_variants": [{"n_obstacles": 1}, {"n_obstacles": 5}]})
+    options = TrainOptions(env=RunSpec(), timesteps=64, seed=0, out=Path("unused"),
+                           config=config, progress=False)
+    venv = _vec_env(options, RunSpec(env_options={"max_steps": 40}))
+    try:
+        configs = venv.get_attr("config", indices=[0, 4, 8])  # the first slot of each copy
+    finally:
+        venv.close()
+    assert [c.n_obstacles for c in configs] == [1, 5, 1]  # copy k: variant k % 2
+    assert all(c.max_steps == 40 for c in configs)  # on top of the run's env options
+
+
+def test_env_variants_are_validated_at_the_boundary():
+    with pytest.raises(ValueError, match="^env_variants: must be a list"):
+        load_config(env_variants={"n_obstacles": 2})
+    with pytest.raises(ValueError, match=r"^env_variants: \['n_agents'\]"):
+        load_config(env_variants=[{"n_agents": 3}])
+    config = load_config(env_variants=[{"n_obstacles": -1}])
+    with pytest.raises(ValueError, match="n_obstacles"):
+        TrainOptions(env=RunSpec(), timesteps=64, seed=0, out=Path("unused"), config=config)
+    clash = load_config(env_variants=[{"n_obstacles": 2}])
+    with pytest.raises(ValueError, match=r"^env: \['n_obstacles'\]"):
+        TrainOptions(env=RunSpec(env_options={"n_obstacles": 4}), timesteps=64, seed=0,
+                     out=Path("unused"), config=clash)

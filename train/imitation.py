@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from agents.episode import run_episode
 
@@ -119,7 +120,7 @@ Source = tuple[Any, Any]
 
 def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: int = 0,
             learner: Actor | None = None, learner_probability: float = 0.0,
-            gamma: float = 0.99) -> Demonstrations:
+            gamma: float = 0.99, on_episode: Callable[[], None] | None = None) -> Demonstrations:
     """Expert labels of every live robot-step of ``episodes`` seeded episodes.
 
     Args:
@@ -130,6 +131,7 @@ def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: in
         learner: the current clone, or ``None`` (execute the expert).
         learner_probability: chance per robot-step that the learner's action is executed.
         gamma: discount of the recorded returns.
+        on_episode: called after every episode (a progress bar's update).
     """
     if not sources:
         raise ValueError("sources: need at least one (env, expert) pair")
@@ -160,6 +162,8 @@ def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: in
             observations.extend(step[0] for step in steps)
             actions.extend(step[1] for step in steps)
             returns.extend(_discounted([step[2] for step in steps], gamma))
+        if on_episode is not None:
+            on_episode()
     stats = {"round": round_index, "episodes": episodes, "samples": len(observations),
              "learner_probability": learner_probability,
              "goal_rate": counts["goals"] / max(counts["agent_episodes"], 1),
@@ -239,10 +243,10 @@ def deterministic_actor(policy: Any) -> Actor:
 
 def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, beta: float,
             epochs: int, batch_size: int, learning_rate: float, gamma: float,
-            seed: int) -> tuple[Demonstrations, dict[str, Any]]:
+            seed: int, progress: bool = False) -> tuple[Demonstrations, dict[str, Any]]:
     """``rounds`` DAgger rounds (collection from ``sources``, :func:`collect`, then cloning;
     module docstring) into ``policy``; each round's clone starts from ``policy``'s weights at
-    the call.
+    the call. ``progress`` shows a tqdm bar over the episodes on stderr.
 
     Returns all demonstrations and a JSON-ready record: per round the collection figures,
     the cloning loss after the first and last epoch, and the wall time.
@@ -251,10 +255,12 @@ def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, 
     record: dict[str, Any] = {"rounds": []}
     initial = copy.deepcopy(policy.state_dict())
     start = time.perf_counter()
+    bar = tqdm(total=rounds * episodes, unit="episode", desc="pcc train: imitation",
+               disable=not progress, dynamic_ncols=True)
     for r in range(rounds):
         learner = deterministic_actor(policy) if r > 0 else None
         new = collect(sources, episodes, seed, r, learner,
-                      1.0 - beta ** r if r > 0 else 0.0, gamma)
+                      1.0 - beta ** r if r > 0 else 0.0, gamma, on_episode=bar.update)
         data = new if data is None else data.extend(new)
         policy.load_state_dict(initial)
         losses = behaviour_clone(policy, data, epochs, batch_size, learning_rate,
@@ -262,6 +268,7 @@ def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, 
         record["rounds"].append({**new.stats[0], "total_samples": len(data),
                                  "bc_loss_first_epoch": losses[0],
                                  "bc_loss_last_epoch": losses[-1]})
+    bar.close()
     assert data is not None
     record["samples"] = len(data)
     record["wall_time_s"] = time.perf_counter() - start

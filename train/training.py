@@ -152,7 +152,7 @@ def _start(options: TrainOptions, spec: RunSpec, venv: Any, checkpoint: Path | N
     if checkpoint is None:
         model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
                           tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
-        return model, [], _imitate(model, spec, config, options.seed, out)
+        return model, [], _imitate(model, spec, config, options.seed, out, options.progress)
     model = MaskedPPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
     venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
     history = [row for row in _read_history(out / "history.json")
@@ -225,8 +225,8 @@ def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: flo
     return env
 
 
-def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int,
-             out: Path) -> dict[str, Any] | None:
+def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int, out: Path,
+             progress: bool) -> dict[str, Any] | None:
     """DAgger of MPC-only into ``model`` (:mod:`train.imitation`) when
     ``config.imitation_rounds > 0``; saves ``imitation.zip`` (the clone) and
     ``demonstrations.npz``, and sets up the cloning steps of ``config.bc_coef``."""
@@ -245,7 +245,7 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int,
         data, record = imitation.imitate(
             model.policy, sources, config.imitation_rounds, config.imitation_episodes,
             config.imitation_beta, config.bc_epochs, config.bc_batch_size,
-            config.bc_learning_rate, config.gamma, seed)
+            config.bc_learning_rate, config.gamma, seed, progress)
     finally:
         for env, _ in sources:
             env.close()
