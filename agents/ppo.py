@@ -14,6 +14,9 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from agents.routed_goals import routed_observations
+from agents.routing import Router
+
 
 class RunningObservationNorm(BaseFeaturesExtractor):
     """SB3 features extractor: ``clip((obs - mean) / sqrt(var + 1e-8), -clip, +clip)``.
@@ -87,8 +90,11 @@ class PPOPolicy:
             suits these small networks: a batch of a few observations is too small to share,
             and on a busy machine more threads wait for each other at every layer.
 
-    Only the observations are used (``env`` is ignored); all present agents are evaluated in
-    one batch. The observation and action spaces must match the ones the model was trained on.
+    All present agents are evaluated in one batch. The observation and action spaces must
+    match the ones the model was trained on. A model trained with ``route_observations``
+    (:mod:`agents.routed_goals`; the flag is saved with the model as ``route_observations``)
+    acts on :func:`~agents.routed_goals.routed_observations` of what it is given, which needs
+    ``env``; otherwise only the observations are used.
     """
 
     def __init__(self, path: str | Path, deterministic: bool = True, device: str = "cpu",
@@ -104,15 +110,24 @@ class PPOPolicy:
         self.deterministic = deterministic
         self.torch_threads = torch_threads
         self.model = PPO.load(self.path, device=device)
+        self.route_observations = bool(getattr(self.model, "route_observations", False))
+        self.router = Router()
 
     def reset(self, seed: int | None = None) -> None:
-        """Re-seed the action sampling (only matters with ``deterministic=False``)."""
+        """Forget the episode's routes; re-seed the action sampling (only matters with
+        ``deterministic=False``)."""
+        self.router.reset()
         if seed is not None and not self.deterministic:
             self.model.set_random_seed(seed)
 
     def act(self, observations: dict[str, np.ndarray], env: Any = None) -> dict[str, np.ndarray]:
         if not observations:
             return {}
+        if self.route_observations:
+            if env is None:
+                raise ValueError(f"{self.path}: the model was trained on routed observations "
+                                 "(route_observations); act needs the env")
+            observations = routed_observations(observations, env, self.router)
         agents = list(observations)
         batch = np.stack([np.asarray(observations[agent]) for agent in agents])
         threads = torch.get_num_threads()

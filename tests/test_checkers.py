@@ -25,6 +25,7 @@ from pettingzoo.utils import parallel_to_aec
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import pcc_envs
+from agents.routed_goals import RoutedGoals
 from pcc_envs import multi_robot_v0
 from safety_filter.wrappers import CollisionRiskWrapper, SafetyFilterGymWrapper, SafetyFilterWrapper
 
@@ -34,6 +35,7 @@ WRAPPERS = {
     "bare": lambda env: env,
     "risk": CollisionRiskWrapper,
     "filter": lambda env: SafetyFilterWrapper(env, risk_readout=True),
+    "routed": RoutedGoals,
 }
 CASES = [(model, name) for model in MODELS for name in WRAPPERS]
 

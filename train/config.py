@@ -64,6 +64,9 @@ class TrainConfig:
         bc_coef: weight of the behaviour-cloning steps on the demonstrations that follow each
             PPO update (:class:`train.masked_ppo.MaskedPPO`); 0 = none.
         bc_aux_batches: minibatches of those steps per PPO update.
+        route_observations: the policy sees the goal blocks of its observation pointing along
+            the routes around static obstacles (:mod:`agents.routed_goals`), in training, in
+            the demonstrations and, through the flag saved with the model, when deployed.
         env: extra :class:`pcc_envs.config.EnvConfig` fields for the training env (e.g.
             ``{"max_steps": 300}``); ``model``, ``n_agents``, ``scenario`` come from the CLI.
         env_variants: domain randomisation over env copies: a list of further
@@ -104,6 +107,7 @@ class TrainConfig:
     bc_learning_rate: float = 1e-3
     bc_coef: float = 0.0
     bc_aux_batches: int = 0
+    route_observations: bool = False
     env: dict[str, Any] = field(default_factory=dict)
     env_variants: tuple[dict[str, Any], ...] = ()
 
@@ -113,7 +117,7 @@ class TrainConfig:
             _positive_int(name, getattr(self, name))
         for name in ("imitation_rounds", "bc_aux_batches"):
             _non_negative_int(name, getattr(self, name))
-        for name in ("subprocess", "normalize_observations"):
+        for name in ("subprocess", "normalize_observations", "route_observations"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: must be true or false, got {getattr(self, name)!r}")
         for name in ("learning_rate", "clip_range", "max_grad_norm"):

@@ -129,7 +129,8 @@ def _vec_env(options: TrainOptions, spec: RunSpec) -> Any:
     config = options.config
     variants = variant_specs(spec, config)
     factories = [functools.partial(training_env, variants[k % len(variants)],
-                                   config.proximity_weight, config.proximity_distance)
+                                   config.proximity_weight, config.proximity_distance,
+                                   config.route_observations)
                  for k in range(config.n_copies)]
     if options.workers > 1 or options.ray_address is not None:
         from train.ray_vec_env import RayVecEnv
@@ -152,6 +153,7 @@ def _start(options: TrainOptions, spec: RunSpec, venv: Any, checkpoint: Path | N
     if checkpoint is None:
         model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
                           tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
+        model.route_observations = config.route_observations  # saved with the model
         return model, [], _imitate(model, spec, config, options.seed, out, options.progress)
     model = MaskedPPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
     venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
@@ -215,13 +217,19 @@ def _summary(options: TrainOptions, spec: RunSpec, model: Any, venv: Any,
     }
 
 
-def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: float) -> Any:
-    """``spec``'s env, with the proximity shaping of :mod:`train.shaping` when the weight > 0."""
+def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: float,
+                 route_observations: bool = False) -> Any:
+    """``spec``'s env, with the proximity shaping of :mod:`train.shaping` when the weight > 0
+    and the routed goal observations of :mod:`agents.routed_goals` when asked for."""
     env = spec.make_env()
     if proximity_weight > 0:
         from train.shaping import ProximityPenalty
 
         env = ProximityPenalty(env, proximity_weight, proximity_distance)
+    if route_observations:
+        from agents.routed_goals import RoutedGoals
+
+        env = RoutedGoals(env)
     return env
 
 
@@ -240,7 +248,7 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int, out: Pat
     try:
         for variant in variant_specs(spec, config):
             sources.append((training_env(variant.replace(filter=None), config.proximity_weight,
-                                         config.proximity_distance),
+                                         config.proximity_distance, config.route_observations),
                             variant.replace(policy="mpc_only").make_policy()))
         data, record = imitation.imitate(
             model.policy, sources, config.imitation_rounds, config.imitation_episodes,
