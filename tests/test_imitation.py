@@ -172,6 +172,7 @@ def test_imitation_keys_are_validated():
 def test_packaged_imitation_config_is_found_by_name(tmp_path):
     config = load_config("ppo_imitation")
     assert config.imitation_rounds > 0 and config.bc_coef > 0
+    assert config.route_observations and len(config.env_variants) > 1
     with pytest.raises(FileNotFoundError, match="ppo_imitation"):
         load_config(tmp_path / "missing.json")
 
