@@ -77,7 +77,7 @@ def test_the_wrapper_routes_every_observation_of_the_episode():
         bare, *_ = env.step(actions)
 
 
-def test_ppo_trained_on_routed_observations_acts_on_them(tmp_path):
+def test_ppo_trained_on_routed_observations_acts_on_them(tmp_path, capsys):
     config = tmp_path / "c.json"
     config.write_text(json.dumps({
         "n_copies": 1, "n_steps": 32, "batch_size": 32, "n_epochs": 1, "net_arch": [16],
@@ -97,3 +97,10 @@ def test_ppo_trained_on_routed_observations_acts_on_them(tmp_path):
         np.testing.assert_allclose(action, expected[0], atol=1e-6)
     with pytest.raises(ValueError, match="routed observations"):
         policy.act(observations)
+    # resuming it without the flag would feed it unrouted observations: refused
+    plain = json.loads(config.read_text()) | {"route_observations": False}
+    config.write_text(json.dumps(plain))
+    assert main(["train", "--timesteps", "64", "--seed", "2", "--out", str(tmp_path / "more"),
+                 "--config", str(config), "--resume", str(out / "model.zip"),
+                 "--no-progress"]) == 2
+    assert "pcc: route_observations: the checkpoint" in capsys.readouterr().err

@@ -156,6 +156,9 @@ def _start(options: TrainOptions, spec: RunSpec, venv: Any, checkpoint: Path | N
         model.route_observations = config.route_observations  # saved with the model
         return model, [], _imitate(model, spec, config, options.seed, out, options.progress)
     model = MaskedPPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+    if bool(getattr(model, "route_observations", False)) != config.route_observations:
+        raise ValueError(f"route_observations: the checkpoint {checkpoint} was trained with "
+                         f"{not config.route_observations}; resume with the same value")
     venv.seed(options.seed + model.num_timesteps)  # a fresh episode stream
     history = [row for row in _read_history(out / "history.json")
                if row["timesteps"] <= model.num_timesteps]
