@@ -25,7 +25,7 @@ import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
 from agents.routing import Router
-from pcc_envs.observations import observation_layout
+from pcc_envs.observations import observation_layout, unit_rows
 
 
 def routed_observations(observations: dict[str, np.ndarray], env: Any,
@@ -46,8 +46,7 @@ def routed_observations(observations: dict[str, np.ndarray], env: Any,
     d = kinematics.position_dim
     body = kinematics.world_to_body(means[rerouted],
                                     (aims[rerouted] - means[rerouted, :d])[:, None, :])[:, 0]
-    length = np.linalg.norm(body, axis=1, keepdims=True)
-    direction = np.divide(body, length, out=np.zeros_like(body), where=length > 0)
+    direction = unit_rows(body)
     layout = observation_layout(base.config.model, base.config.k_nearest)
     routed = dict(observations)
     for row, k in enumerate(rerouted):

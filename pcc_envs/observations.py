@@ -53,6 +53,13 @@ def observation_size(model: str, k_nearest: int) -> int:
     return observation_layout(model, k_nearest)["neighbours"].stop
 
 
+def unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """Each row of ``vectors (n, d)`` divided by its length (a zero row stays zero): the
+    ``goal_direction`` block of a ``goal`` block."""
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
+
+
 class ObservationBuilder:
     """Observations of the ``n`` robots of one episode (goals and obstacles fixed).
 
@@ -112,9 +119,7 @@ class ObservationBuilder:
         body = self._kinematics.world_to_body(means, np.concatenate(vectors, axis=1))
         goal = body[:, 0]
         out[:, layout["goal"]] = goal
-        length = np.linalg.norm(goal, axis=1, keepdims=True)
-        out[:, layout["goal_direction"]] = np.divide(goal, length, out=np.zeros_like(goal),
-                                                     where=length > 0)
+        out[:, layout["goal_direction"]] = unit_rows(goal)
         if self._count:
             robot_std = np.sqrt(np.trace(covs[:, :d, :d], axis1=1, axis2=2) / d)
             entity_std = np.concatenate([robot_std, self._obstacle_std])

@@ -142,19 +142,19 @@ def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: in
     start = time.perf_counter()
     trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
 
+    driver = drivers[0]  # the current episode's (set in the loop below)
+
+    def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
+        for agent, obs in driver.observations.items():
+            trajectories.setdefault(agent, []).append(
+                (np.asarray(obs, dtype=np.float32), driver.labels[agent],
+                 float(rewards[agent])))
+            if agent not in env.agents:
+                counts["agent_episodes"] += 1
+                counts["goals"] += bool(infos[agent].get("goal_reached"))
+
     for episode in range(episodes):
         env, driver = sources[episode % len(sources)][0], drivers[episode % len(sources)]
-
-        def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any,
-                   driver: _DAggerDriver = driver) -> None:
-            for agent, obs in driver.observations.items():
-                trajectories.setdefault(agent, []).append(
-                    (np.asarray(obs, dtype=np.float32), driver.labels[agent],
-                     float(rewards[agent])))
-                if agent not in env.agents:
-                    counts["agent_episodes"] += 1
-                    counts["goals"] += bool(infos[agent].get("goal_reached"))
-
         trajectories.clear()
         run_episode(None, imitation_seed(seed, round_index, episode), env=env, policy=driver,
                     observer=record)
