@@ -130,8 +130,10 @@ class _Recorder(BaseCallback):
     def __init__(self) -> None:
         super().__init__()
         self.rollouts: list[dict[str, np.ndarray]] = []
+        self.infos: list[dict] = []
 
     def _on_step(self) -> bool:
+        self.infos.extend(self.locals["infos"])
         return True
 
     def _on_rollout_end(self) -> None:
@@ -146,23 +148,14 @@ class _Recorder(BaseCallback):
 
 def _learn(venv) -> tuple[_Recorder, np.ndarray, list]:
     recorder = _Recorder()
-    infos: list = []
     model = MaskedPPO("MlpPolicy", venv, n_steps=24, batch_size=48, n_epochs=2, seed=11,
                       device="cpu", policy_kwargs={"net_arch": [16, 16]})
-    original = venv.step_wait
-
-    def step_wait():
-        result = original()
-        infos.extend(result[3])
-        return result
-
-    venv.step_wait = step_wait
     try:
         model.learn(3 * 24 * venv.num_envs, callback=recorder)
     finally:
         venv.close()
     params = np.concatenate([p.detach().numpy().ravel() for p in model.policy.parameters()])
-    return recorder, params, infos
+    return recorder, params, recorder.infos
 
 
 def test_same_seed_same_masked_ppo_learning_curve_with_the_filter(ray_instance):

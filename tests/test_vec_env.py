@@ -205,3 +205,70 @@ def test_same_seed_same_ppo_training():
 
     np.testing.assert_array_equal(train(0), train(0))
     assert not np.array_equal(train(0), train(1))
+
+
+def _buffers_after(venv: ParallelVecEnv, seed: int, rollouts: int = 2) -> tuple[dict, np.ndarray]:
+    """The last rollout buffer's arrays and the final parameters of a seeded MaskedPPO run."""
+    model = MaskedPPO("MlpPolicy", venv, n_steps=12, batch_size=12, n_epochs=1, seed=seed,
+                      device="cpu", policy_kwargs={"net_arch": [8]})
+    try:
+        model.learn(rollouts * 12 * venv.num_envs)
+    finally:
+        venv.close()
+    buffer = model.rollout_buffer
+    n_envs = buffer.n_envs
+    arrays = {name: np.array(getattr(buffer, name)).reshape(n_envs, buffer.buffer_size, -1)
+              for name in ("observations", "actions", "rewards", "episode_starts", "values",
+                           "log_probs", "advantages", "returns", "valid")}
+    return arrays, np.concatenate([p.detach().numpy().ravel() for p in model.policy.parameters()])
+
+
+def test_ppo_rollouts_equal_in_process_and_in_worker_processes():
+    # each copy samples its actions from its own stream where it lives (train.copy_rollout):
+    # worker processes give the in-process run's buffers and parameters bit for bit
+    local, local_params = _buffers_after(make_vec(n_copies=2), seed=3)
+    remote, remote_params = _buffers_after(make_vec(n_copies=2, subprocess=True), seed=3)
+    for name in local:
+        np.testing.assert_array_equal(local[name], remote[name], err_msg=name)
+    np.testing.assert_array_equal(local_params, remote_params)
+    assert 0 < local["valid"].mean() < 1  # padding happened and was masked
+
+
+def test_a_copys_first_rollout_does_not_depend_on_the_other_copies():
+    # copy 1 of a 2-copy VecEnv seeded 5 starts from seed 5 + n_agents, for its episodes and
+    # its sampling stream, so its slots of the first rollout are those of a 1-copy VecEnv
+    # seeded 8 holding the same policy parameters
+    n_agents = 3
+    model = MaskedPPO("MlpPolicy", make_vec(n_copies=2, n_agents=n_agents), n_steps=12,
+                      batch_size=12, n_epochs=1, seed=5, device="cpu",
+                      policy_kwargs={"net_arch": [8]})
+    alone = MaskedPPO("MlpPolicy", make_vec(n_copies=1, n_agents=n_agents), n_steps=12,
+                      batch_size=12, n_epochs=1, seed=5 + n_agents, device="cpu",
+                      policy_kwargs={"net_arch": [8]})
+    alone.policy.load_state_dict(model.policy.state_dict())
+    buffers = []
+    for ppo in (model, alone):
+        ppo._setup_learn(12 * ppo.env.num_envs, callback=None)
+        ppo.collect_rollouts(ppo.env, ppo._init_callback(None), ppo.rollout_buffer, 12)
+        buffers.append(ppo.rollout_buffer)
+    both, single = buffers
+    for name in ("observations", "actions", "rewards", "episode_starts", "values", "log_probs",
+                 "valid"):
+        np.testing.assert_array_equal(getattr(both, name)[:, n_agents:],
+                                      getattr(single, name), err_msg=name)
+    assert not np.array_equal(both.actions[:, :n_agents], both.actions[:, n_agents:])
+
+
+def test_a_stopping_callback_stops_the_copy_rollout_at_its_step():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.n_calls < 5
+
+    venv = make_vec(n_copies=2)
+    model = MaskedPPO("MlpPolicy", venv, n_steps=12, batch_size=12, n_epochs=1, seed=0,
+                      device="cpu")
+    model.learn(10 * 12 * venv.num_envs, callback=StopAt())
+    assert model.num_timesteps == 5 * venv.num_envs  # SB3 counts the step it stopped at
+    assert venv.env_steps == 12 * 2  # the copies ran their whole rollout

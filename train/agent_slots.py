@@ -1,8 +1,10 @@
 """One PettingZoo ``ParallelEnv`` copy as a fixed array of agent slots (the per-copy logic of
 :class:`train.vec_env.ParallelVecEnv`, documented there).
 
-This module imports neither stable-baselines3 nor torch, so the processes that only step env
-copies (the Ray actors of :mod:`train.ray_vec_env`) stay light.
+A copy also runs its share of every PPO rollout itself (:meth:`AgentSlots.rollout`,
+:mod:`train.copy_rollout`), so the processes that hold copies (worker processes, the Ray actors
+of :mod:`train.ray_vec_env`) import torch and stable-baselines3 with this module, when they
+start, not during the first rollout.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from train import copy_rollout
+
 CopyStep = tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], np.ndarray]
 
 
@@ -27,7 +31,13 @@ class AgentSlots:
     """One ParallelEnv copy seen as a fixed array of agent slots (padding and auto-reset).
 
     This is the per-copy logic of :class:`ParallelVecEnv`; it runs in-process or in a worker.
+
+    Attributes:
+        sampling_state: the copy's torch random stream for :meth:`rollout` (``None`` until
+            its first rollout).
     """
+
+    sampling_state: Any = None
 
     def __init__(self, env: ParallelEnv, success_key: str | None = None) -> None:
         self.env = env
@@ -101,6 +111,12 @@ class AgentSlots:
             for info, reset_info in zip(slot_infos, reset_infos, strict=True):
                 info["reset_info"] = reset_info
         return obs, reward, done, slot_infos, acted
+
+    def rollout(self, policy: bytes, n_steps: int, observation: np.ndarray, gamma: float,
+                seed: int | None) -> copy_rollout.CopyRollout:
+        """``n_steps`` transitions with actions sampled from the pickled SB3 ``policy`` in this
+        process (:func:`train.copy_rollout.collect`)."""
+        return copy_rollout.collect(self, pickle.loads(policy), n_steps, observation, gamma, seed)
 
     def get_attr(self, name: str) -> Any:
         return getattr(self.env, name)

@@ -28,9 +28,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import RolloutBufferSamples
+from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
 from agents.ppo import RunningObservationNorm
+from train.copy_rollout import env_actions
+from train.vec_env import ParallelVecEnv
 
 _SAMPLED_ARRAYS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
 
@@ -120,15 +123,70 @@ class MaskedPPO(PPO):
 
     def collect_rollouts(self, env: VecEnv, callback: BaseCallback,
                          rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+        """SB3's rollout, or on a :class:`~train.vec_env.ParallelVecEnv` (itself, not
+        wrapped) :meth:`_collect_copy_rollouts`; records which transitions are real."""
         if not isinstance(rollout_buffer, MaskedRolloutBuffer):
             return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
-        rollout_buffer.mask_source = lambda: getattr(env, "acting_mask", None)
-        try:
-            collected = super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
-        finally:
-            rollout_buffer.mask_source = None
+        if isinstance(env, ParallelVecEnv) and not self.use_sde:
+            collected = self._collect_copy_rollouts(env, callback, rollout_buffer,
+                                                    n_rollout_steps)
+        else:
+            rollout_buffer.mask_source = lambda: getattr(env, "acting_mask", None)
+            try:
+                collected = super().collect_rollouts(env, callback, rollout_buffer,
+                                                     n_rollout_steps)
+            finally:
+                rollout_buffer.mask_source = None
         self.logger.record("rollout/valid_fraction", rollout_buffer.valid_fraction)
         return collected
+
+    def _collect_copy_rollouts(self, env: ParallelVecEnv, callback: BaseCallback,
+                               rollout_buffer: MaskedRolloutBuffer, n_rollout_steps: int) -> bool:
+        """SB3's ``collect_rollouts`` with every env copy running its part of the rollout where
+        it lives (:mod:`train.copy_rollout`), then the parts put into the buffer step by step.
+
+        The callbacks see SB3's per-step locals (``infos``, ``dones``, ``new_obs``,
+        ``rewards``, ``actions``, ``clipped_actions``, ``values``, ``log_probs``) replayed after
+        the copies are done, so ``training_env`` is then already at the rollout's end; a
+        callback that stops training stops it at its step, as in SB3 (the copies have run on).
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        parts = env.copy_rollouts(self.policy, n_rollout_steps, self._last_obs, self.gamma)
+
+        def joined(name: str) -> np.ndarray:  # (n_steps, num_envs, ...) in slot order
+            return np.concatenate([getattr(part, name) for part in parts], axis=1)
+
+        observations, actions, rewards, dones, acted, values, log_probs = (
+            joined(name) for name in ("observations", "actions", "rewards", "dones", "acted",
+                                      "values", "log_probs"))
+        for t in range(n_rollout_steps):
+            infos = [info for part in parts for info in part.infos[t]]
+            new_obs = (observations[t + 1] if t + 1 < n_rollout_steps
+                       else np.concatenate([part.last_observation for part in parts]))
+            self.num_timesteps += env.num_envs
+            clipped_actions = env_actions(self.policy, actions[t])
+            callback.update_locals({
+                "infos": infos, "dones": dones[t], "new_obs": new_obs, "rewards": rewards[t],
+                "actions": actions[t], "clipped_actions": clipped_actions,
+                "values": values[t], "log_probs": log_probs[t], "n_steps": t, "env": env})
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones[t])
+            rollout_buffer.valid[rollout_buffer.pos] = acted[t]
+            rollout_buffer.add(observations[t], actions[t], rewards[t],
+                               self._last_episode_starts, torch.as_tensor(values[t]),
+                               torch.as_tensor(log_probs[t]))
+            self._last_obs, self._last_episode_starts = new_obs, dones[t]
+        with torch.no_grad():
+            last_values = self.policy.predict_values(obs_as_tensor(self._last_obs, self.device))
+        rollout_buffer.compute_returns_and_advantage(last_values=last_values,
+                                                     dones=self._last_episode_starts)
+        callback.update_locals({"values": last_values, "dones": self._last_episode_starts})
+        callback.on_rollout_end()
+        return True
 
     def train(self) -> None:
         """The PPO update, then the observation statistics of a

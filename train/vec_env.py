@@ -27,7 +27,15 @@ Episode ends
 Seeding
     ``seed(s)`` (SB3's semantics: slot ``j`` gets ``s + j``) makes the next ``reset()`` reset
     copy ``k`` with the seed of its first slot, ``s + k * n_agents``; later automatic resets
-    are unseeded, so one seed fixes the whole stream of episodes.
+    are unseeded, so one seed fixes the whole stream of episodes. It also restarts copy
+    ``k``'s action-sampling stream of :meth:`ParallelVecEnv.copy_rollouts` from
+    ``s + k * n_agents``.
+
+Rollouts
+    :meth:`ParallelVecEnv.copy_rollouts` lets every copy run a whole PPO rollout where it lives,
+    with a copy of the policy and a sampling stream of its own (:mod:`train.copy_rollout`);
+    :class:`train.masked_ppo.MaskedPPO` collects its rollouts that way, so worker processes and
+    Ray actors exchange one message per copy per rollout and run the policy themselves.
 
 Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
     address the ParallelEnv of a slot's copy; a call for several slots of one copy is made once
@@ -37,8 +45,9 @@ Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
 from __future__ import annotations
 
 import multiprocessing
+import pickle
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from pettingzoo import ParallelEnv
@@ -50,6 +59,9 @@ from stable_baselines3.common.vec_env.base_vec_env import (
 )
 
 from train.agent_slots import AgentSlots, CopyStep, call_reply, reply_value
+
+if TYPE_CHECKING:
+    from train.copy_rollout import CopyRollout
 
 EnvFactory = Callable[[], ParallelEnv]
 __all__ = ["AgentSlots", "CopyStep", "EnvCopy", "EnvFactory", "ParallelVecEnv"]
@@ -167,6 +179,7 @@ class ParallelVecEnv(VecEnv):
         self.env_steps = 0
         self.agent_steps = 0
         self._actions: np.ndarray | None = None
+        self._sampling_seeds: list[int | None] = [None] * len(env_fns)
         super().__init__(len(env_fns) * n_agents, observation_space, action_space)
 
     def _start_copies(self, env_fns: Sequence[EnvFactory], success_key: str | None,
@@ -194,6 +207,37 @@ class ParallelVecEnv(VecEnv):
         self.reset_infos = [info for _, infos in results for info in infos]
         self.acting_mask[:] = True
         return np.concatenate([obs for obs, _ in results])
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """SB3's ``seed`` (for the next ``reset``), and the restart of every copy's sampling
+        stream at its next :meth:`copy_rollouts` (module docstring, *Seeding*)."""
+        seeds = super().seed(seed)
+        self._sampling_seeds = [seeds[k * self.n_agents] for k in range(len(self._copies))]
+        return seeds
+
+    def copy_rollouts(self, policy: Any, n_steps: int, observations: np.ndarray,
+                      gamma: float) -> list[CopyRollout]:
+        """Every copy's next ``n_steps`` transitions from ``observations`` (the last ones this
+        VecEnv returned), actions sampled from ``policy`` where the copy lives (in-process, in
+        its worker process or its Ray actor), in copy order. Every copy acts with a copy of
+        ``policy`` unpickled from one ``pickle.dumps`` of it, in-process too.
+
+        Counts the steps in :attr:`env_steps`/:attr:`agent_steps` and leaves :attr:`acting_mask`
+        at the last step's, as that many ``step`` calls would.
+        """
+        n = self.n_agents
+        observations = np.asarray(observations)
+        # plain pickle for every backend: each copy acts with its own copy of the policy
+        policy_bytes = pickle.dumps(policy, protocol=pickle.HIGHEST_PROTOCOL)
+        parts: list[CopyRollout] = self._call_all(
+            "rollout", per_copy=[(policy_bytes, n_steps, observations[k * n:(k + 1) * n], gamma,
+                                  self._sampling_seeds[k]) for k in range(len(self._copies))])
+        self._sampling_seeds = [None] * len(self._copies)
+        acted = np.concatenate([part.acted for part in parts], axis=1)
+        self.acting_mask = acted[-1].copy()
+        self.env_steps += n_steps * len(self._copies)
+        self.agent_steps += int(acted.sum())
+        return parts
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions).reshape(self.num_envs, *self.action_space.shape)
