@@ -63,6 +63,11 @@ class LineEnv(ParallelEnv):
     def scale(self, factor: float) -> float:
         return factor * len(self.agents)
 
+    def torch_threads(self) -> int:
+        import torch
+
+        return torch.get_num_threads()
+
     def _obs(self, agent: str) -> np.ndarray:
         return np.array([self._pos[agent], self._t], dtype=np.float32)
 
@@ -232,6 +237,15 @@ def test_ppo_rollouts_equal_in_process_and_in_worker_processes():
         np.testing.assert_array_equal(local[name], remote[name], err_msg=name)
     np.testing.assert_array_equal(local_params, remote_params)
     assert 0 < local["valid"].mean() < 1  # padding happened and was masked
+
+
+def test_worker_processes_run_torch_on_one_thread():
+    # their forward passes are tiny; one worker per copy on all cores would oversubscribe them
+    venv = make_vec(n_copies=2, subprocess=True)
+    try:
+        assert venv.env_method("torch_threads") == [1] * venv.num_envs
+    finally:
+        venv.close()
 
 
 def test_a_copys_first_rollout_does_not_depend_on_the_other_copies():

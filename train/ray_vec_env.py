@@ -1,17 +1,20 @@
 """:class:`~train.vec_env.ParallelVecEnv` with its env copies in Ray actors (local or a cluster).
 
-SB3 (the policy, PPO's updates) stays in this process; every env copy — safety filter included,
-as the env factory builds it — lives in a Ray actor. ``step_wait`` sends each copy its rows of
-the actions, the actors step their copies concurrently, and the results are gathered in copy
-order, so the VecEnv's slots, padding, automatic resets, seeding and attribute access are those
-of :class:`ParallelVecEnv` (the same :class:`~train.agent_slots.AgentSlots` code runs in the
-actor, which imports neither torch nor stable-baselines3).
-With the same seeds, a run gives the same transitions as the in-process VecEnv.
+SB3 (the learning policy, PPO's updates) stays in this process; every env copy — safety filter
+included, as the env factory builds it — lives in a Ray actor. A :class:`train.masked_ppo.MaskedPPO`
+rollout is one call per copy (:meth:`ParallelVecEnv.copy_rollouts`): the actor runs the copy's
+whole part of the rollout with a copy of the policy (:mod:`train.copy_rollout`). ``step_wait``
+(other algorithms, scripts) sends each copy its rows of the actions, the actors step their
+copies concurrently, and the results are gathered in copy order. Either way the VecEnv's
+slots, padding, automatic resets, seeding and attribute access are those of
+:class:`ParallelVecEnv` (the same :class:`~train.agent_slots.AgentSlots` code runs in the
+actor). With the same seeds, a run gives the same transitions as the in-process VecEnv.
 
 What is sent to the workers: the env factories once (pickled with cloudpickle: use a picklable
 factory such as ``functools.partial(train.training.training_env, spec, ...)`` or an
-``RunSpec``'s ``make_env``), then per step each copy's action rows; back come observations,
-rewards, dones, infos (the filter's ``info["filter"]`` included) and the live-agent mask. The
+``RunSpec``'s ``make_env``), then per rollout the pickled policy (per step the action rows,
+with ``step``); back come the transitions: observations, rewards, dones, infos (the filter's
+``info["filter"]`` included) and the live-agent mask. The
 workers import ``pcc`` themselves, so on a cluster it must be installed on every node (or shipped
 with ``runtime_env={"working_dir": ...}``).
 

@@ -105,7 +105,14 @@ class _LocalCopy:
 
 def _worker(remote: Any, parent_remote: Any, factory: CloudpickleWrapper,
             success_key: str | None) -> None:
-    """Serve ``(method, args)`` requests on one :class:`AgentSlots` until ``close``."""
+    """Serve ``(method, args)`` requests on one :class:`AgentSlots` until ``close``.
+
+    The worker runs torch with one thread: its forward passes (:meth:`AgentSlots.rollout`) are
+    small, and every worker using all cores would oversubscribe them many times over.
+    """
+    import torch
+
+    torch.set_num_threads(1)
     parent_remote.close()
     slots = AgentSlots(factory.var(), success_key)
     while True:
