@@ -23,8 +23,9 @@ Per run:
 
 ``cpu_bound_speedup`` turns the CPU times into the speed-up on otherwise idle cores with at
 least ``--workers`` of them: the in-process CPU per env step over this process's CPU plus the
-actors' CPU divided by ``--workers`` (the actors step in parallel while this process waits; the
-policy runs while they wait). It assumes the copies split evenly over the actors.
+actors' CPU divided by ``--workers`` (the actors run their copies' rollouts, policy included,
+in parallel while this process waits; this process fills the buffer and updates the policy
+while they wait). It assumes the copies split evenly over the actors.
 
 The ``speedup`` is the ratio of the medians, Ray over in-process. Both runs must produce the same
 final policy parameters (``same_parameters``), as they are seeded alike.
