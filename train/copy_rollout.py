@@ -8,7 +8,7 @@ actors the learner then exchanges one message per copy per rollout instead of on
 the policy's forward passes run in the workers, beside the env steps, instead of between them.
 
 Sampling is per copy: copy ``k`` draws its actions from a torch random stream of its own
-(:attr:`CopyRollout.sampling_state`, seeded by ``ParallelVecEnv.seed``), so a copy's rollout
+(``AgentSlots.sampling_state``, seeded by ``ParallelVecEnv.seed``), so a copy's rollout
 depends only on its env, its stream and the policy, and the same seeds give the same rollouts
 whether the copies run in this process, in subprocesses or on Ray actors, and in whatever order
 they finish. The forward pass is the policy's own (``policy(obs)``, SB3's ``collect_rollouts``)
@@ -87,7 +87,7 @@ def collect(slots: AgentSlots, policy: BasePolicy, n_steps: int, observation: np
     """Step ``slots`` ``n_steps`` times from ``observation`` with actions sampled from
     ``policy`` (module docstring). ``seed`` restarts the copy's sampling stream (else it goes
     on from the copy's last rollout; a copy never seeded starts from fresh entropy)."""
-    if seed is not None or getattr(slots, "sampling_state", None) is None:
+    if seed is not None or slots.sampling_state is None:
         slots.sampling_state = sampling_state(seed)
     policy.set_training_mode(False)
     space = policy.action_space
@@ -95,10 +95,15 @@ def collect(slots: AgentSlots, policy: BasePolicy, n_steps: int, observation: np
     shape = (n_steps, n)
     part = CopyRollout(
         observations=np.zeros((*shape, *observation.shape[1:]), dtype=observation.dtype),
-        actions=np.zeros((*shape, get_action_dim(space)), dtype=np.float32), rewards=np.zeros(shape,
-        dtype=np.float32), dones=np.zeros(shape, dtype=bool), acted=np.zeros(shape, dtype=bool),
-        values=np.zeros(shape, dtype=np.float32), log_probs=np.zeros(shape, dtype=np.float32),
-        infos=[], last_observation=observation)
+        actions=np.zeros((*shape, get_action_dim(space)), dtype=np.float32),
+        rewards=np.zeros(shape, dtype=np.float32),
+        dones=np.zeros(shape, dtype=bool),
+        acted=np.zeros(shape, dtype=bool),
+        values=np.zeros(shape, dtype=np.float32),
+        log_probs=np.zeros(shape, dtype=np.float32),
+        infos=[],
+        last_observation=observation,
+    )
     for t in range(n_steps):
         part.observations[t] = observation
         with torch.no_grad(), torch.random.fork_rng(devices=[]):
