@@ -152,8 +152,8 @@ class _KappaTable:
 
     def __init__(self, dim: int, epsilon: float):
         self.dim, self.epsilon = dim, epsilon
-        self._t = np.linspace(np.log(special.chdtri(dim, 1.0 - epsilon)),
-                              np.log(_KAPPA_ASYMPTOTIC), _KAPPA_NODES)
+        self.quantile = special.chdtri(dim, 1.0 - epsilon)  # F_chi2^-1(epsilon; dim)
+        self._t = np.linspace(np.log(self.quantile), np.log(_KAPPA_ASYMPTOTIC), _KAPPA_NODES)
         self._step = self._t[1] - self._t[0]
         self.t0, self.inverse_step = self._t[0], 1.0 / self._step
         self.shift = abs(special.ndtri(1.0 - epsilon)) + 1.0
@@ -165,8 +165,9 @@ class _KappaTable:
 
     def coefficients(self, interval: np.ndarray) -> np.ndarray:
         """The cubic's coefficients ``(len(interval), 4)`` of every interval index."""
-        missing = np.unique(interval[~self._ready[interval]])
-        if missing.size:
+        ready = self._ready[interval]
+        if not ready.all():
+            missing = np.unique(interval[~ready])
             nodes = np.union1d(missing, missing + 1)
             new = nodes[~self._node_ready[nodes]]
             if new.size:
@@ -201,7 +202,7 @@ def _interpolated_kappa(threshold: np.ndarray, dim: int, epsilon: float) -> np.n
 def _above_central_quantile(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
     """``F_chi2(threshold; dim) > epsilon`` for one ``epsilon``: against the quantile, with
     ``scipy.special.chndtr`` only within 1e-9 of it (the two agree far closer than that)."""
-    quantile = special.chdtri(dim, 1.0 - float(epsilon.flat[0]))
+    quantile = _kappa_table(dim, float(epsilon.flat[0])).quantile
     needed = threshold > quantile * (1.0 + 1e-9)
     close = (threshold >= quantile * (1.0 - 1e-9)) & ~needed
     if close.any():

@@ -686,9 +686,9 @@ class SafetyFilter:
             states = model.rollout(mean, inputs)
             return states, inputs, model.jacobians_batch(states[:-1], inputs)[0]
         prev_states, prev_inputs = self._plan_states, self._plan_inputs
-        last = model.step(prev_states[-1], prev_inputs[-1])
-        states = np.vstack([prev_states[1:], last[None]])
-        inputs = np.vstack([prev_inputs[1:], prev_inputs[-1:]])
+        states, inputs = np.empty_like(prev_states), np.empty_like(prev_inputs)
+        states[:-1], inputs[:-1], inputs[-1] = prev_states[1:], prev_inputs[1:], prev_inputs[-1]
+        states[-1] = model.step(prev_states[-1], prev_inputs[-1])
         if model.angle_indices:  # keep the plan's angles continuous with the wrapped belief
             idx = list(model.angle_indices)
             delta = mean[idx] - states[0, idx]

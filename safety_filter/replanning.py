@@ -52,24 +52,26 @@ class PlanDeviation:
     def reset(self) -> None:
         """Forget every plan and deviation (episode start)."""
         n, d = self.horizon, self.position_dim
-        self._plans = np.zeros((n, n + 1, d))  # the last N published plans, newest last
+        self._plans = np.zeros((n, n + 1, d))  # the last N published plans, a ring
+        self._newest = n - 1  # the ring slot of the newest plan
         self._count = 0  # how many of them are real
         self._moment = np.zeros((n + 1, d, d))  # forgotten sum of e e^T per lag
         self._weight = np.zeros(n + 1)  # forgotten number of samples per lag
+        self._lags = np.arange(1, n + 1)
 
     def update(self, position: np.ndarray, plan_means: np.ndarray) -> None:
         """Measure the deviation of ``position (d,)`` (the belief mean now) from what every
         stored plan predicted for now, then store ``plan_means (N + 1, d)``."""
-        n = self.horizon
-        lags = np.arange(1, n + 1)
+        n, lags = self.horizon, self._lags
         valid = (lags <= self._count).astype(float)
-        errors = position[None, :] - self._plans[n - lags, lags]  # (N, d); lag l: l calls ago
+        # lag l: the plan published l calls ago, at position l
+        errors = position[None, :] - self._plans[(self._newest + 1 - lags) % n, lags]  # (N, d)
         self._moment *= self.forgetting
         self._weight *= self.forgetting
         self._moment[1:] += valid[:, None, None] * errors[:, :, None] * errors[:, None, :]
         self._weight[1:] += valid
-        self._plans = np.roll(self._plans, -1, axis=0)
-        self._plans[-1] = plan_means
+        self._newest = (self._newest + 1) % n
+        self._plans[self._newest] = plan_means
         self._count = min(self._count + 1, n)
 
     def covariances(self) -> np.ndarray:

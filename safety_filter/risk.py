@@ -199,7 +199,7 @@ def halfspace_tail(rel_mean: np.ndarray, cov: np.ndarray, radius: np.ndarray) ->
     ``rel_mean (..., d)`` relative mean, ``cov (..., d, d)`` relative covariance, ``radius
     (...)`` combined radius; returns ``(...)``.
     """
-    dist = np.linalg.norm(rel_mean, axis=-1)
+    dist = np.sqrt(np.add.reduce(rel_mean * rel_mean, axis=-1))  # np.linalg.norm's numbers
     direction = rel_mean / np.maximum(dist, 1e-12)[..., None]
     sigma = np.sqrt(np.maximum(np.einsum("...a,...ab,...b->...", direction, cov, direction),
                                1e-18))
