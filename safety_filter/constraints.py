@@ -35,9 +35,10 @@ Every valid method's region ``g(d) >= 0`` implies ``P_exact(collision) <= epsilo
 One call serves a whole filter step (every planned step x neighbour), so the batch is small
 (30-200 pairs) and the cost is numpy's per-operation overhead: 2x2 eigen-decompositions in
 closed form, a fast accept of exactly symmetric positive definite covariances (validation's
-eigenvalues otherwise), a component-first half-space optimiser, the ncx2 table as one cubic
-per interval. ``pcc bench constraints`` times it against the implementation before these
-changes (same numbers to ~1e-14, tested to 1e-10).
+eigenvalues otherwise), the half-space candidates as one CasADi call
+(:mod:`safety_filter.halfspace`), the ncx2 table as one cubic per interval.
+``pcc bench constraints`` times it against the implementation before these changes (same
+numbers to ~1e-14, tested to 1e-10).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from scipy import special
 
-from safety_filter import methods
+from safety_filter import halfspace, methods
 from safety_filter.validation import (
     _ATOL,
     SYMMETRY_RTOL,
@@ -245,59 +245,23 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
         return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
 
 
-def _halfspace_candidates(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """Candidate directions ``(d, 5, B)`` (eigenbasis) for the optimal half-space.
-
-    Component-first: ``m``, ``eigval`` are ``(d, B)``, ``radius`` ``(B,)``. The maximiser of
-    ``(a^T m - r) / sqrt(a^T L a)`` over unit ``a`` satisfies ``m = (r I + c L) a``
-    (Lagrange), i.e. ``a_i = m_i / (r + c l_i)`` with ``||a|| = 1`` and ``c > -r / l_max``: a
-    secular equation solved by monotone Newton steps. The other candidates cover its
-    degenerate cases: the Zhu direction ``m / ||m||``, the top eigenvector (coincident means),
-    the "hard case" where ``m`` has no component along the top eigenvector
-    (``c = -r / l_max``), and the null-space direction of a singular ``S``. Candidates may be
-    NaN where undefined.
-    """
-    candidates = np.zeros((len(m), 5, m.shape[1]))
-    m2 = m * m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        start = np.where(eigval > 0, (np.abs(m) - radius) / eigval, -np.inf).max(0)
-        # Jensen (1/(r + c l)^2 is convex in l): with the Rayleigh quotient l_bar = m^T L m /
-        # |m|^2, ||x((|m| - r) / l_bar)|| >= 1 too (a start closer to the root; exact for
-        # isotropic S); where l_bar = 0 or m = 0 it is not defined and not used
-        norm2 = _row_sum(m2)
-        jensen = (np.sqrt(norm2) - radius) * norm2 / _row_sum(m2 * eigval)
-        start = np.maximum(start, np.where(np.isfinite(jensen), jensen, -np.inf))
-        lower = -radius / eigval[-1]
-        start = np.where(np.isfinite(start), np.maximum(start, lower), 0.0)
-        c = _secular_root(m2, eigval, radius, np.ones_like(radius), start)
-        candidates[:, 0] = m / (radius + c * eigval)
-        candidates[:, 1] = m
-        candidates[-1, 2] = 1.0
-        perp = m[:-1] / (radius + lower * eigval[:-1])
-        candidates[:-1, 3] = perp
-        candidates[-1, 3] = np.sqrt(np.maximum(1.0 - _row_sum(perp**2), 0.0))
-        candidates[:, 4] = np.where(eigval > 0, 0.0, m)
-        return candidates / np.sqrt(_row_sum(candidates * candidates))
-
-
 def optimal_halfspace(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
     """The optimal half-space bound ``min_a Phi((r - a^T mu) / sqrt(a^T S a))``.
 
-    Returns ``(direction (B, d) in world coordinates, bound (B,))``. The direction is found
-    by a Lagrange-multiplier root in the eigenbasis (see :func:`_halfspace_candidates`); the
-    bound is the exact half-space probability of the returned direction, so it is a valid
-    upper bound even where the optimiser is not exact.
+    Returns ``(direction (B, d) in world coordinates, bound (B,))``. The maximiser of
+    ``(a^T m - r) / sqrt(a^T L a)`` over unit ``a`` satisfies ``m = (r I + c L) a``
+    (Lagrange), a secular equation in ``c`` solved by monotone Newton steps; the candidates of
+    its degenerate cases (:mod:`safety_filter.halfspace`) are evaluated beside it and the
+    least bound wins. The bound is the exact half-space probability of the returned
+    direction, so it is a valid upper bound even where the optimiser is not exact.
     """
-    m, eigval = pairs.m.T, pairs.eigval.T
-    candidates = _halfspace_candidates(m, eigval, pairs.radius)
-    # halfspace_probability of every candidate, component-first
-    std = np.sqrt(_row_sum(candidates * candidates * eigval[:, None]))
-    centre = _row_sum(candidates * m[:, None])
-    values = _ratio_cdf(pairs.radius - centre, std)
-    values[np.isnan(centre)] = np.inf  # an undefined (NaN) candidate
-    best = values.argmin(0)
-    columns = np.arange(len(best))
-    return pairs.to_world(candidates[:, best, columns].T), values[best, columns]
+    candidates, numerator, std = halfspace.candidates(pairs.m, pairs.eigval, pairs.radius,
+                                                      _NEWTON_MAX_STEPS)
+    values = _ratio_cdf(numerator, std)
+    values[np.isnan(numerator)] = np.inf  # an undefined (NaN) candidate
+    best = values.argmin(1)
+    rows = np.arange(len(best))
+    return pairs.to_world(candidates[rows, best]), values[rows, best]
 
 
 def halfspace_floor(pairs: Pairs) -> np.ndarray:

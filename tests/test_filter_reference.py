@@ -12,7 +12,12 @@ loop amplifies that beyond the tolerance, and every discrete decision of the old
 (active rows, fallbacks and their actions, the flags) was unchanged. The quadrotor episode
 was re-recorded again when the initial mean error came from per-robot covariances
 (``EnvConfig.initial_measurements``; the recordings keep the one-measurement start belief):
-the same draw, rounded differently, and every decision unchanged.
+the same draw, rounded differently, and every decision unchanged. All four were re-recorded
+when the optimal half-space's candidates became one CasADi function
+(:mod:`safety_filter.halfspace`): on recorded filter pairs its directions and bounds match
+numpy's to rounding; in the closed loop one report counted one more active row (a row well
+inside its boundary whose HPIPM multiplier, solver noise, crossed the threshold that counts a
+row as active), and every other decision was unchanged.
 
 What must match: every discrete decision exactly (active rows, fallback actions, flags), and
 the numbers to :data:`TOLERANCES`. Those cover the floating-point rounding of another machine
