@@ -115,6 +115,8 @@ _KAPPA_NODES = 600
 # thresholds beyond: the large-ball expansion (chndtrinc takes milliseconds there; the
 # expansion's CDF error is < 2e-8 beyond 1e7 and on the safe side for eps < 0.5)
 _KAPPA_ASYMPTOTIC = 1e7
+# distinct per-pair probabilities up to which each gets its own table (each costs a table)
+_TABLE_GROUPS = 8
 
 
 def _kappa_scale(threshold: np.ndarray, epsilon: float) -> np.ndarray:
@@ -243,10 +245,28 @@ def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> 
     return np.where(needed, kappa, 0.0)
 
 
+def _tabulated_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray
+                             ) -> np.ndarray:
+    """:func:`ncx2_noncentrality` of a 0-d or ``(B,)`` ``epsilon``, with one cached table per
+    distinct value when there are at most :data:`_TABLE_GROUPS` of them (the filter's per-pair
+    probabilities take a few values of the risk budget's grid, so each pair gets the number
+    its table gives a uniform ``epsilon``); ``scipy.special.chndtrinc`` per pair otherwise."""
+    if epsilon.ndim == 0 or (epsilon == epsilon[0]).all():
+        return ncx2_noncentrality(threshold, dim, epsilon.flat[0])
+    values, group = np.unique(epsilon, return_inverse=True)
+    if len(values) > _TABLE_GROUPS:
+        return ncx2_noncentrality(threshold, dim, epsilon)
+    kappa = np.empty(len(threshold))
+    for g, value in enumerate(values):
+        rows = group == g
+        kappa[rows] = ncx2_noncentrality(threshold[rows], dim, value)
+    return kappa
+
+
 def _ncx2_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
     threshold = probability.ncx2_threshold(pairs)
     finite = np.isfinite(threshold)  # singular S: the bound is 1, the constraint never holds
-    kappa = ncx2_noncentrality(np.where(finite, threshold, 1.0), pairs.dim, epsilon)
+    kappa = _tabulated_noncentrality(np.where(finite, threshold, 1.0), pairs.dim, epsilon)
     with np.errstate(divide="ignore"):
         inverse_eig = np.where(pairs.eigval > 0, 1.0 / pairs.eigval, 0.0)
     inverse = (pairs.eigvec * inverse_eig[:, None, :]) @ pairs.eigvec.transpose(0, 2, 1)

@@ -732,16 +732,12 @@ class SafetyFilter:
             obstacle = checked_covariance("cov_obstacle", covs[:, 1 : n + 1], d)
             cov_robot = np.broadcast_to(robot[:, None], (n, k, d, d))
             cov_obstacle = np.swapaxes(obstacle, 0, 1)
-            q, c, b = np.empty((n, k, d, d)), np.empty((n, k, d)), np.empty((n, k))
             pair_radii = np.broadcast_to(self.robot_radius + radii, (n, k))
-            # one call per distinct probability (the forms take one epsilon for their cached
-            # kappa table)
-            for value in np.unique(pair_epsilon):
-                rows = pair_epsilon == value
-                q[rows], c[rows], b[rows] = pair_coefficients(
-                    self.method, d_ref[rows], cov_robot[rows], cov_obstacle[rows],
-                    pair_radii[rows], np.asarray(float(value)),
-                )
+            q, c, b = (a.reshape((n, k) + a.shape[1:]) for a in pair_coefficients(
+                self.method, d_ref.reshape(n * k, d), cov_robot.reshape(n * k, d, d),
+                cov_obstacle.reshape(n * k, d, d), pair_radii.reshape(n * k),
+                np.ascontiguousarray(pair_epsilon, dtype=float).reshape(n * k),
+            ))
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
             scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
             quadratic[:, :k] = q * scale[..., None, None]
