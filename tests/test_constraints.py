@@ -282,6 +282,23 @@ def test_ncx2_noncentrality_solves_the_cdf_equation(dim, eps):
                                atol=1e-9)
 
 
+@pytest.mark.parametrize("method", ["pcc_bound", "ncx2_bound", "halfspace_bound"])
+def test_a_few_per_pair_probabilities_give_each_value_its_own_numbers(method):
+    """The filter's per-pair probabilities (a few values of the budget's grid) in one call
+    give every pair the numbers of a call with its value alone (one ncx2 table per value)."""
+    from safety_filter.testing import filter_like_inputs
+
+    *args, _ = filter_like_inputs(10, 6, 2, seed=4)
+    eps = np.broadcast_to(np.array([0.01, 0.002, 0.01, 0.05, 0.002, 0.01]), (10, 6))
+    together = constraint_coefficients(method, *args, eps)
+    for value in np.unique(eps):
+        alone = constraint_coefficients(method, *args, value)
+        rows = eps == value
+        for name in ("quadratic", "linear", "offset"):
+            np.testing.assert_array_equal(getattr(together, name)[rows],
+                                          getattr(alone, name)[rows])
+
+
 def equivalence_cases(seed, n, dim):
     """Seeded inputs over the regimes of the filter and the edge cases: near and far pairs,
     anisotropic (ratio up to 100), isotropic and exactly diagonal, singular and zero
