@@ -59,7 +59,6 @@ from safety_filter.validation import (
     check_method,
     check_points,
     check_radius,
-    eigh2,
 )
 
 #: The methods with an MPC form (:data:`safety_filter.methods.METHODS`).
@@ -342,21 +341,6 @@ def checked_covariance(name: str, value: Any, dim: int) -> np.ndarray:
     return check_covariance(name, value, dim)
 
 
-def _symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric eigen-decomposition ``(values (B, d) ascending, vectors (B, d, d))``: the
-    closed form :func:`~safety_filter.validation.eigh2` in 2-D (the numbers of
-    ``validation.symmetric_eigh``, without its stacking), LAPACK in 3-D (a closed-form 3x3
-    solver takes ~200 small-array operations and is no faster on the filter's batches)."""
-    if matrix.shape[-1] == 3:
-        return np.linalg.eigh(matrix)
-    small, big, cos, sin = eigh2(matrix[:, 0, 0], matrix[:, 0, 1], matrix[:, 1, 1])
-    values = np.empty((len(small), 2))
-    vectors = np.empty((len(small), 2, 2))
-    values[:, 0], values[:, 1] = small, big
-    vectors[:, 0, 0], vectors[:, 1, 0], vectors[:, 0, 1], vectors[:, 1, 1] = -sin, cos, cos, sin
-    return values, vectors
-
-
 _FORMS = methods.functions(globals(), "constraint_form")
 
 
@@ -427,8 +411,7 @@ def pair_coefficients(
     :func:`checked_covariance` returns them, combined radii ``(B,)``, ``epsilon`` a 0-d or
     ``(B,)`` array. Returns ``quadratic (B, d, d), linear (B, d), offset (B,)``."""
     pairs = probability.relative_pairs(d_ref, cov_robot + cov_obstacle, radius, (len(d_ref),),
-                                       d_ref, cov_robot, np.zeros_like(d_ref), cov_obstacle,
-                                       eigh=_symmetric_eigh)
+                                       d_ref, cov_robot, np.zeros_like(d_ref), cov_obstacle)
     if method == "bounding_volume":
         return _bounding_volume_form(pairs, k_sigma)
     return _FORMS[method](pairs, epsilon)

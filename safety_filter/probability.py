@@ -143,12 +143,10 @@ def relative_pairs(
     cov_robot: np.ndarray | None = None,
     mu_obstacle: np.ndarray | None = None,
     cov_obstacle: np.ndarray | None = None,
-    eigh: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = symmetric_eigh,
 ) -> Pairs:
     """:class:`Pairs` from already validated flat relative quantities ``(B, d)``, ``(B, d, d)``,
-    ``(B,)``; the robot/obstacle split defaults to a deterministic obstacle at the origin.
-    ``eigh`` is the symmetric eigen-decomposition (ascending eigenvalues, eigenvector columns)."""
-    eigval, eigvec = eigh(cov)
+    ``(B,)``; the robot/obstacle split defaults to a deterministic obstacle at the origin."""
+    eigval, eigvec = symmetric_eigh(cov)
     scale = np.maximum(eigval[:, -1], radius**2)
     eigval = np.where(eigval > _ZERO_EIGENVALUE_RTOL * scale[:, None], eigval, 0.0)
     return Pairs(

@@ -62,14 +62,18 @@ def eigh2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]
 def symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigen-decomposition of symmetric ``(..., d, d)`` matrices, eigenvalues ascending.
 
-    Closed form (:func:`eigh2`) for ``d = 2``, LAPACK for 3. Returns
+    Closed form (:func:`eigh2`) for ``d = 2``, LAPACK for 3 (a closed-form 3x3 solver takes
+    some two hundred small-array operations and is no faster on the filter's batches). Returns
     ``(eigenvalues (..., d), eigenvectors (..., d, d))`` with eigenvectors as columns.
     """
     if matrix.shape[-1] != 2:
         return np.linalg.eigh(matrix)
     small, big, cos, sin = eigh2(matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1])
-    vectors = np.stack([np.stack([-sin, cos], -1), np.stack([cos, sin], -1)], -1)
-    return np.stack([small, big], -1), vectors
+    values, vectors = np.empty(matrix.shape[:-1]), np.empty(matrix.shape)
+    values[..., 0], values[..., 1] = small, big
+    vectors[..., 0, 0], vectors[..., 1, 0] = -sin, cos
+    vectors[..., 0, 1], vectors[..., 1, 1] = cos, sin
+    return values, vectors
 
 
 def symmetric_eigvalsh(matrix: np.ndarray) -> np.ndarray:
