@@ -283,11 +283,18 @@ class RobotModel:
 
     def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States ``(len(inputs) + 1, nx)`` of applying ``inputs (k, nu)`` open loop from
-        ``x0 (nx,)``."""
-        states = np.empty((len(inputs) + 1, self.state_dim))
+        ``x0 (nx,)``: ``f`` chained ``k`` times in one CasADi call (``mapaccum``; the numbers
+        of ``k`` calls of :meth:`step`)."""
+        steps = len(inputs)
+        states = np.empty((steps + 1, self.state_dim))
         states[0] = x0
-        for k, u in enumerate(inputs):
-            states[k + 1] = self.step(states[k], u)
+        if steps:
+            key = ("rollout", steps)
+            if key not in self._evaluators:
+                self._evaluators[key] = BufferedFunction(
+                    self.f.mapaccum(steps), [(self.state_dim,), (steps, self.input_dim)],
+                    [(steps, self.state_dim)])
+            states[1:] = self._evaluators[key].evaluate(x0, inputs)[0]
         return states
 
     def position(self, x: np.ndarray) -> np.ndarray:
