@@ -257,7 +257,10 @@ class RobotModel:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step for one robot: ``x`` shape ``(state_dim,)``, ``u`` ``(input_dim,)``."""
-        return self.step_batch(np.reshape(x, (1, -1)), np.reshape(u, (1, -1)))[0]
+        call = self._evaluators.get("step")
+        if call is None:
+            call = self._evaluators["step"] = BufferedFunction(self.f)
+        return call(np.ravel(x), np.ravel(u))[0]
 
     def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step for ``n`` robots at once: ``x`` ``(n, state_dim)``, ``u`` ``(n, input_dim)``."""

@@ -126,14 +126,16 @@ def least_risk(
 
     Args:
         candidates: ``{action name: (states (N + 1, nx), inputs (N, nu))}``.
-        risk: planned states ``(N + 1, nx)`` -> risk of every (step, neighbour) ``(N, M)``.
+        risk: planned states of every candidate ``(C, N + 1, nx)`` -> the risk of every
+            (step, neighbour) ``(C, N, M)`` (one call for all of them).
 
     Returns:
         the chosen name, its states and inputs, and every candidate's total risk (the sum
         over steps and neighbours), for the report. Ties go to the first in
         :data:`PRIORITY`, then to the other candidates in their order in ``candidates``.
     """
-    totals = {name: float(risk(states).sum()) for name, (states, _) in candidates.items()}
+    risks = risk(np.stack([states for states, _ in candidates.values()]))
+    totals = {name: float(part.sum()) for name, part in zip(candidates, risks, strict=True)}
     best = min(totals.values())
     tolerance = best * _TIE + 1e-15
     order = [name for name in PRIORITY if name in totals]

@@ -531,7 +531,7 @@ class SafetyFilter:
 
         def risk(plan_states: np.ndarray) -> np.ndarray:
             return plan_risk(
-                plan_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
+                plan_states[..., 1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
                 self.robot_radius, radii,
             )
 
@@ -754,9 +754,10 @@ class SafetyFilter:
     ) -> tuple[str, np.ndarray, np.ndarray, dict[str, float]]:
         """The least-risk plan among the candidates of :mod:`safety_filter.fallback`.
 
-        ``risk`` maps planned states to the risk bound of every (step, neighbour) pair. For
-        a model with state limits, candidates whose rollout violates them by more than the
-        stop does (or ``_LIMIT_TOLERANCE``) are not considered: a recovery must not tumble.
+        ``risk`` maps the candidates' stacked planned states to the risk bound of each one's
+        (step, neighbour) pairs. For a model with state limits, candidates whose rollout
+        violates them by more than the stop does (or ``_LIMIT_TOLERANCE``) are not
+        considered: a recovery must not tumble.
         """
         model, n = self.model, self.horizon
         candidates: dict[str, tuple[np.ndarray, np.ndarray]] = {}

@@ -279,9 +279,10 @@ def plan_risk(
     robot_radius: float,
     radii: np.ndarray,
 ) -> np.ndarray:
-    """:func:`halfspace_tail` of every (planned step, neighbour) pair ``(N, M)``: the risk a
-    plan ``robot_means (N, d)``, ``robot_covs (N, d, d)`` runs against neighbours
-    ``means (M, N, d)``, ``covs (M, N, d, d)``, ``radii (M,)`` if it is followed."""
-    rel = robot_means[:, None] - np.swapaxes(means, 0, 1)  # (N, M, d)
+    """:func:`halfspace_tail` of every (planned step, neighbour) pair ``(..., N, M)``: the risk
+    plans ``robot_means (..., N, d)`` (leading axes: several plans), ``robot_covs (N, d, d)``
+    run against neighbours ``means (M, N, d)``, ``covs (M, N, d, d)``, ``radii (M,)`` if they
+    are followed."""
+    rel = robot_means[..., :, None, :] - np.swapaxes(means, 0, 1)  # (..., N, M, d)
     cov = robot_covs[:, None] + np.swapaxes(covs, 0, 1)
     return halfspace_tail(rel, cov, robot_radius + np.asarray(radii)[None])
