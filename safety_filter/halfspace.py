@@ -88,7 +88,11 @@ def _newton(m2: ca.SX, l: ca.SX, r: ca.SX, c: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 
 def _start(m: ca.SX, m2: ca.SX, l: ca.SX, r: ca.SX) -> ca.SX:
-    """The Newton start (module docstring, candidate 0)."""
+    """The Newton start, left of the root: ``max_i (|m_i| - r) / l_i`` (over ``l_i > 0``),
+    and Jensen's (``1 / (r + c l)^2`` is convex in ``l``, so with the Rayleigh quotient
+    ``l_bar = m^T L m / |m|^2``, ``||x((|m| - r) / l_bar)|| >= 1`` too: a start closer to the
+    root, exact for isotropic ``S``; not used where ``l_bar = 0`` or ``m = 0``), at least
+    ``-r / l_max``; 0 where neither is defined."""
     dim = m.numel()
     start = ca.SX(-ca.inf)
     for i in range(dim):
