@@ -114,7 +114,7 @@ _KAPPA_NODES = 600
 # thresholds beyond: the large-ball expansion (chndtrinc takes milliseconds there; the
 # expansion's CDF error is < 2e-8 beyond 1e7 and on the safe side for eps < 0.5)
 _KAPPA_ASYMPTOTIC = 1e7
-# distinct per-pair probabilities up to which each gets its own table (each costs a table)
+# distinct values of epsilon up to which each gets its own table (each costs a table)
 _TABLE_GROUPS = 8
 
 
@@ -190,25 +190,36 @@ def _kappa_table(dim: int, epsilon: float) -> _KappaTable:
     return _KappaTable(dim, epsilon)
 
 
-def _interpolated_kappa(threshold: np.ndarray, dim: int, epsilon: float) -> np.ndarray:
-    """The table's ``kappa`` (meaningful where the central chi-square exceeds ``epsilon``)."""
-    table = _kappa_table(dim, epsilon)
-    position = (np.log(threshold) - table.t0) * table.inverse_step
-    i = np.minimum(np.maximum(position, 0.0), table.intervals - 1).astype(int)
+def _interpolated_kappa(threshold: np.ndarray, tables: list[_KappaTable], group: np.ndarray
+                        ) -> np.ndarray:
+    """The tables' ``kappa`` (meaningful where the central chi-square exceeds ``epsilon``):
+    pair ``j`` reads ``tables[group[j]]``."""
+    t0, inverse_step, shift = (np.array([getattr(t, name) for t in tables])[group]
+                               for name in ("t0", "inverse_step", "shift"))
+    position = (np.log(threshold) - t0) * inverse_step
+    i = np.minimum(np.maximum(position, 0.0), _KAPPA_NODES - 2).astype(int)
     s = position - i
-    c = table.coefficients(i).T
+    if len(tables) == 1:
+        c = tables[0].coefficients(i).T
+    else:
+        c = np.empty((len(i), 4))
+        for g, table in enumerate(tables):
+            rows = group == g
+            c[rows] = table.coefficients(i[rows])
+        c = c.T
     value = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
-    return np.maximum(value * (np.sqrt(threshold) + table.shift) ** 2, 0.0)
+    return np.maximum(value * (np.sqrt(threshold) + shift) ** 2, 0.0)
 
 
-def _above_central_quantile(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> np.ndarray:
-    """``F_chi2(threshold; dim) > epsilon`` for one ``epsilon``: against the quantile, with
-    ``scipy.special.chndtr`` only within 1e-9 of it (the two agree far closer than that)."""
-    quantile = _kappa_table(dim, float(epsilon.flat[0])).quantile
+def _above_central_quantile(threshold: np.ndarray, dim: int, epsilon: np.ndarray,
+                            tables: list[_KappaTable], group: np.ndarray) -> np.ndarray:
+    """``F_chi2(threshold; dim) > epsilon``: against the tables' quantiles, with
+    ``scipy.special.chndtr`` only within 1e-9 of them (the two agree far closer than that)."""
+    quantile = np.array([t.quantile for t in tables])[group]
     needed = threshold > quantile * (1.0 + 1e-9)
     close = (threshold >= quantile * (1.0 - 1e-9)) & ~needed
     if close.any():
-        needed[close] = special.chndtr(threshold[close], dim, 0.0) > float(epsilon.flat[0])
+        needed[close] = special.chndtr(threshold[close], dim, 0.0) > epsilon[close]
     return needed
 
 
@@ -216,56 +227,44 @@ def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> 
     """``kappa`` with ``F_ncx2(threshold; dim, kappa) = epsilon``, 0 where the central
     chi-square already gives ``F(threshold; dim, 0) <= epsilon`` (the constraint always holds).
 
-    For a uniform ``epsilon``: a cached table per ``(dim, epsilon)`` (:func:`_kappa_table`) and,
-    beyond ``threshold = 1e7``, the large-ball expansion ``sqrt(kappa) = R + z - (n - 1) /
-    (2 (R + z))`` (``R = sqrt(threshold)``, ``z = Phi^-1(1 - eps)``; CDF error O(1/R^2));
-    ``scipy.special.chndtrinc`` for per-pair ``epsilon``.
+    For at most :data:`_TABLE_GROUPS` distinct values of ``epsilon`` (one, or the few values
+    of the risk budget's grid the filter plans with): a cached table per ``(dim, epsilon)``
+    (:func:`_kappa_table`), every pair reading its value's table (so a pair gets the number a
+    uniform ``epsilon`` gives it) and, beyond ``threshold = 1e7``, the large-ball expansion
+    ``sqrt(kappa) = R + z - (n - 1) / (2 (R + z))`` (``R = sqrt(threshold)``,
+    ``z = Phi^-1(1 - eps)``; CDF error O(1/R^2)); ``scipy.special.chndtrinc`` per pair for
+    more distinct values.
     """
     threshold, epsilon = np.asarray(threshold, float), np.asarray(epsilon, float)
     shape = np.broadcast_shapes(threshold.shape, epsilon.shape)
-    threshold = np.broadcast_to(threshold, shape)
-    uniform = not epsilon.ndim or (epsilon == epsilon.flat[0]).all()
-    needed = _above_central_quantile(threshold, dim, epsilon) if uniform else (
-        special.chndtr(threshold, dim, 0.0) > epsilon)
+    threshold = np.broadcast_to(threshold, shape).ravel()
+    epsilon = np.broadcast_to(epsilon, shape).ravel()
+    if len(epsilon) and (epsilon == epsilon[0]).all():
+        values, group = epsilon[:1], np.zeros(len(epsilon), dtype=int)
+    else:
+        values, group = np.unique(epsilon, return_inverse=True)
+    if len(values) > _TABLE_GROUPS:
+        kappa = np.zeros(len(threshold))
+        needed = special.chndtr(threshold, dim, 0.0) > epsilon
+        kappa[needed] = special.chndtrinc(threshold[needed], dim, epsilon[needed])
+        return kappa.reshape(shape)
+    tables = [_kappa_table(dim, float(value)) for value in values]
+    needed = _above_central_quantile(threshold, dim, epsilon, tables, group)
     if not needed.any():
         return np.zeros(shape)
-    if not uniform:
-        kappa = np.zeros(shape)
-        kappa[needed] = special.chndtrinc(threshold[needed], dim,
-                                          np.broadcast_to(epsilon, shape)[needed])
-        return kappa
-    eps = float(epsilon.flat[0])
     with np.errstate(divide="ignore", invalid="ignore"):  # garbage where not needed
-        kappa = _interpolated_kappa(threshold, dim, eps)
+        kappa = _interpolated_kappa(threshold, tables, group)
     far = threshold > _KAPPA_ASYMPTOTIC
     if far.any():
-        shifted = np.sqrt(threshold) + special.ndtri(1.0 - eps)
+        shifted = np.sqrt(threshold) + special.ndtri(1.0 - epsilon)
         kappa = np.where(far, (shifted - 0.5 * (dim - 1) / shifted) ** 2, kappa)
-    return np.where(needed, kappa, 0.0)
-
-
-def _tabulated_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray
-                             ) -> np.ndarray:
-    """:func:`ncx2_noncentrality` of a 0-d or ``(B,)`` ``epsilon``, with one cached table per
-    distinct value when there are at most :data:`_TABLE_GROUPS` of them (the filter's per-pair
-    probabilities take a few values of the risk budget's grid, so each pair gets the number
-    its table gives a uniform ``epsilon``); ``scipy.special.chndtrinc`` per pair otherwise."""
-    if epsilon.ndim == 0 or (epsilon == epsilon[0]).all():
-        return ncx2_noncentrality(threshold, dim, epsilon.flat[0])
-    values, group = np.unique(epsilon, return_inverse=True)
-    if len(values) > _TABLE_GROUPS:
-        return ncx2_noncentrality(threshold, dim, epsilon)
-    kappa = np.empty(len(threshold))
-    for g, value in enumerate(values):
-        rows = group == g
-        kappa[rows] = ncx2_noncentrality(threshold[rows], dim, value)
-    return kappa
+    return np.where(needed, kappa, 0.0).reshape(shape)
 
 
 def _ncx2_form(pairs: probability.Pairs, epsilon: np.ndarray) -> tuple:
     threshold = probability.ncx2_threshold(pairs)
     finite = np.isfinite(threshold)  # singular S: the bound is 1, the constraint never holds
-    kappa = _tabulated_noncentrality(np.where(finite, threshold, 1.0), pairs.dim, epsilon)
+    kappa = ncx2_noncentrality(np.where(finite, threshold, 1.0), pairs.dim, epsilon)
     with np.errstate(divide="ignore"):
         inverse_eig = np.where(pairs.eigval > 0, 1.0 / pairs.eigval, 0.0)
     inverse = (pairs.eigvec * inverse_eig[:, None, :]) @ pairs.eigvec.transpose(0, 2, 1)

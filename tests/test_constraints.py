@@ -273,13 +273,19 @@ def test_ncx2_noncentrality_solves_the_cdf_equation(dim, eps):
     assert np.abs(error[~table]).max() < 2e-8
     if eps < 0.5:
         assert np.all(error[~table] <= 0)  # the expansion errs on the safe side
-    # a per-pair epsilon takes scipy's chndtrinc directly: the same numbers
+    # a few distinct values: each pair reads its value's table, the numbers of a uniform eps
     moderate = threshold[threshold < 1e4][:30]
     per_pair = np.full(len(moderate) + 1, eps)
     per_pair[0] = 0.5 * eps
     mixed = ncx2_noncentrality(np.concatenate([[10.0], moderate]), dim, per_pair)
-    np.testing.assert_allclose(mixed[1:], ncx2_noncentrality(moderate, dim, eps), rtol=1e-7,
-                               atol=1e-9)
+    np.testing.assert_array_equal(mixed[1:], ncx2_noncentrality(moderate, dim, eps))
+    # many distinct values take scipy's chndtrinc per pair: it solves the equation too
+    spread = eps * (1.0 + 1e-3 * np.arange(len(moderate)))
+    kappa = ncx2_noncentrality(moderate, dim, spread)
+    needed = special.chndtr(moderate, dim, 0.0) > spread
+    np.testing.assert_array_equal(kappa == 0, ~needed)
+    error = special.chndtr(moderate[needed], dim, kappa[needed]) - spread[needed]
+    assert np.abs(error).max() < 1e-9
 
 
 @pytest.mark.parametrize("method", ["pcc_bound", "ncx2_bound", "halfspace_bound"])
