@@ -301,7 +301,8 @@ class MultiRobotEnv(ParallelEnv):
         unplanned = np.array(
             [j for j in others if self.possible_agents[j] not in self._plans], dtype=int
         )
-        cv_means, cv_covs = self._constant_velocity(unplanned, horizon)
+        if len(unplanned):  # (once every robot has published a plan, none is needed)
+            cv_means, cv_covs = self._constant_velocity(unplanned, horizon)
         cv_index = {j: k for k, j in enumerate(unplanned)}
         result = []
         for j in others:

@@ -86,6 +86,20 @@ _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _OVERSPEND_TOLERANCE = 1e-3  # relative: step risk above budget * (1 + this) is overspent
 _COPIED_STATE = ("budget", "deviation")  # state objects a step mutates (see snapshot)
 _LIMIT_TOLERANCE = 0.1  # row units (rad, m, m/s): state-limit violation a fallback may plan
+_IMMUTABLE = (bool, int, float, str, bytes, tuple, frozenset, type(None))
+
+
+def _copied(state: Any) -> Any:
+    """A copy of a state object (:data:`_COPIED_STATE`) that shares nothing a step mutates:
+    its numpy arrays copied, immutable attributes shared, anything else deep-copied (a
+    ``copy.deepcopy`` that skips its generic machinery for the arrays and numbers)."""
+    new = copy.copy(state)
+    for name, value in vars(state).items():
+        if isinstance(value, np.ndarray):
+            setattr(new, name, value.copy())
+        elif not isinstance(value, _IMMUTABLE):
+            setattr(new, name, copy.deepcopy(value))
+    return new
 
 
 @dataclass(frozen=True)
@@ -316,7 +330,7 @@ class SafetyFilter:
         re-planning deviation, which are copied."""
         state = dict(vars(self))
         for name in _COPIED_STATE:
-            state[name] = copy.deepcopy(state[name])
+            state[name] = _copied(state[name])
         return state
 
     def restore(self, snapshot: dict[str, Any]) -> None:
@@ -325,7 +339,7 @@ class SafetyFilter:
         vars(self).clear()
         vars(self).update(snapshot)
         for name in _COPIED_STATE:
-            vars(self)[name] = copy.deepcopy(snapshot[name])
+            vars(self)[name] = _copied(snapshot[name])
         if mpc is not None and (self._mpc is None or self._mpc.max_neighbours < mpc.max_neighbours):
             self._mpc = mpc
 
