@@ -114,8 +114,9 @@ _KAPPA_NODES = 600
 # thresholds beyond: the large-ball expansion (chndtrinc takes milliseconds there; the
 # expansion's CDF error is < 2e-8 beyond 1e7 and on the safe side for eps < 0.5)
 _KAPPA_ASYMPTOTIC = 1e7
-# distinct values of epsilon up to which each gets its own table (each costs a table)
-_TABLE_GROUPS = 8
+TABLE_EPSILONS = 8
+"""Most distinct values of ``epsilon`` one :func:`ncx2_noncentrality` call serves from the
+cached tables (each value costs a table); more take ``scipy.special.chndtrinc`` per pair."""
 
 
 def _kappa_scale(threshold: np.ndarray, epsilon: float) -> np.ndarray:
@@ -227,7 +228,7 @@ def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> 
     """``kappa`` with ``F_ncx2(threshold; dim, kappa) = epsilon``, 0 where the central
     chi-square already gives ``F(threshold; dim, 0) <= epsilon`` (the constraint always holds).
 
-    For at most :data:`_TABLE_GROUPS` distinct values of ``epsilon`` (one, or the few values
+    For at most :data:`TABLE_EPSILONS` distinct values of ``epsilon`` (one, or the few values
     of the risk budget's grid the filter plans with): a cached table per ``(dim, epsilon)``
     (:func:`_kappa_table`), every pair reading its value's table (so a pair gets the number a
     uniform ``epsilon`` gives it) and, beyond ``threshold = 1e7``, the large-ball expansion
@@ -243,7 +244,7 @@ def ncx2_noncentrality(threshold: np.ndarray, dim: int, epsilon: np.ndarray) -> 
         values, group = epsilon[:1], np.zeros(len(epsilon), dtype=int)
     else:
         values, group = np.unique(epsilon, return_inverse=True)
-    if len(values) > _TABLE_GROUPS:
+    if len(values) > TABLE_EPSILONS:
         kappa = np.zeros(len(threshold))
         needed = special.chndtr(threshold, dim, 0.0) > epsilon
         kappa[needed] = special.chndtrinc(threshold[needed], dim, epsilon[needed])

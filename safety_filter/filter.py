@@ -61,7 +61,7 @@ from pcc_envs.ekf import check_covariance, propagate_covariance, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
-from safety_filter.constraints import checked_covariance, pair_coefficients
+from safety_filter.constraints import TABLE_EPSILONS, checked_covariance, pair_coefficients
 from safety_filter.mpc import (
     RTI_SOLVERS,
     ChanceConstrainedMPC,
@@ -202,6 +202,45 @@ class _Plan:
     action: str | None
     turned_away: bool
     fallback_risks: dict[str, float]
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """The (planned step, neighbour) pairs of a step's chance-constraint rows: the centres
+    ``(N, k, d)`` and, flat over ``N * k``, :func:`~safety_filter.constraints.
+    pair_coefficients`' arguments after the method."""
+
+    centres: np.ndarray
+    d_ref: np.ndarray
+    cov_robot: np.ndarray
+    cov_obstacle: np.ndarray
+    radius: np.ndarray
+    epsilon: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """One robot's step up to its chance-constraint rows (:meth:`SafetyFilter._prepare`)."""
+
+    elapsed: float  # s spent preparing
+    cost: CostParameters
+    u_nominal: np.ndarray | None
+    mean: np.ndarray
+    cov: np.ndarray
+    names: list[str]
+    radii: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    mpc: ChanceConstrainedMPC
+    guess_states: np.ndarray
+    guess_inputs: np.ndarray
+    robot_covs: np.ndarray
+    pair_epsilon: np.ndarray
+    pairs: _Pairs | None  # None without neighbours
+
+
+def _arguments(pairs: _Pairs) -> tuple[np.ndarray, ...]:
+    return pairs.d_ref, pairs.cov_robot, pairs.cov_obstacle, pairs.radius, pairs.epsilon
 
 
 class SafetyFilter:
@@ -381,6 +420,13 @@ class SafetyFilter:
         Raises:
             ValueError: on malformed inputs (shapes, NaN), never because of the solver.
         """
+        return certify_together([(self, belief, u_nominal, neighbours, destination)])[0]
+
+    def _prepare_certify(
+        self, belief: Any, u_nominal: Any, neighbours: Sequence[Any],
+        destination: np.ndarray | None,
+    ) -> _Prepared:
+        """:meth:`certify_action`'s arguments checked, and its step up to the coefficients."""
         u_nominal = np.asarray(u_nominal, dtype=float)
         if u_nominal.shape != (self.model.input_dim,) or not np.all(np.isfinite(u_nominal)):
             raise ValueError(
@@ -390,7 +436,7 @@ class SafetyFilter:
         cost = filter_cost(self.model, self.horizon, u_nominal)
         if destination is not None:
             destination = self._checked_position("destination", destination)
-        return self._step(belief, neighbours, cost, u_nominal, u_nominal, destination)
+        return self._prepare(belief, neighbours, cost, u_nominal, u_nominal, destination)
 
     def plan_to_goal(
         self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any],
@@ -407,7 +453,8 @@ class SafetyFilter:
         destination = goal if destination is None else self._checked_position(
             "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        return self._step(belief, neighbours, cost, self.model.fallback_input, None, destination)
+        return _solve_together([self], [self._prepare(
+            belief, neighbours, cost, self.model.fallback_input, None, destination)])[0]
 
     # ------------------------------------------------------------------ internals
     def _checked_position(self, name: str, position: Any) -> np.ndarray:
@@ -425,18 +472,17 @@ class SafetyFilter:
         return arrival_steps(distance, self.model.kinematics.travel_speed(self.model),
                              self.model.dt)
 
-    def _step(
+    def _prepare(
         self,
         belief: Any,
         neighbours: Sequence[Any],
         cost: CostParameters,
         cold_input: np.ndarray,
         u_nominal: np.ndarray | None,
-        destination: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, SolveInfo]:
-        """The pipeline: validate, warm start, covariances along it, per-pair probabilities,
-        constraint coefficients, solve, check, plan choice (fallback), risk accounting,
-        report."""
+        destination: np.ndarray | None,
+    ) -> _Prepared:
+        """The step up to the constraint coefficients: validate, warm start, covariances along
+        it, per-pair probabilities, the pairs of the rows."""
         start = time.perf_counter()
         mean, cov = self._checked_belief(belief)
         names, radii, means, covs = self._checked_neighbours(neighbours)
@@ -445,8 +491,20 @@ class SafetyFilter:
         robot_covs = self._propagate(cov, jacobians)
         pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs,
                                           destination)
-        collision = self._collision(guess_states, robot_covs, radii, means, covs, mpc, pair_epsilon)
-        problem = MPCProblem(mean, guess_states, guess_inputs, cost, collision)
+        pairs = self._pairs(guess_states, robot_covs, radii, means, covs, pair_epsilon)
+        return _Prepared(time.perf_counter() - start, cost, u_nominal, mean, cov, names, radii,
+                         means, covs, mpc, guess_states, guess_inputs, robot_covs, pair_epsilon,
+                         pairs)
+
+    def _finish(
+        self, prepared: _Prepared, collision: CollisionParameters, start: float
+    ) -> tuple[np.ndarray, SolveInfo]:
+        """The step from its chance-constraint rows: solve, check, plan choice (fallback), risk
+        accounting, report (its ``total_time`` counts from ``start``)."""
+        p = prepared
+        mean, cov, radii, means, covs, mpc = p.mean, p.cov, p.radii, p.means, p.covs, p.mpc
+        robot_covs, pair_epsilon = p.robot_covs, p.pair_epsilon
+        problem = MPCProblem(mean, p.guess_states, p.guess_inputs, p.cost, collision)
         self.last_problem = problem
         solution = mpc.solve(problem)
         values, max_slack, reason = self._check(solution, collision)
@@ -454,7 +512,7 @@ class SafetyFilter:
         for _ in range(self.refinements if reason is not None and solution.success else 0):
             # the plan needs slack: re-linearise at it and solve again while that helps
             refined, refined_rows, refined_covs, refined_problem = self._refine(
-                mean, solution, cost, mpc, pair_epsilon, cov, radii, means, covs)
+                mean, solution, p.cost, mpc, pair_epsilon, cov, radii, means, covs)
             check = self._check(refined, refined_rows)
             refinements += 1
             if not refined.success or check[1] >= max_slack:
@@ -470,10 +528,10 @@ class SafetyFilter:
         applied_slack = max_slack if reason is None and not plan.turned_away else float(
             max(-(collision.values(plan.states[1:, :d]) + self.margin).min(), 0.0))
         u_safe = plan.inputs[0].copy()
-        step_budget = float(pair_epsilon[0].sum()) if len(names) else 0.0
+        step_budget = float(pair_epsilon[0].sum()) if len(p.names) else 0.0
         consumed, excess = self._charge(mean, cov, u_safe, radii, means, covs, step_budget)
         return u_safe, self._report(
-            start, solution, plan, names, values, robot_covs, u_safe, u_nominal,
+            start, solution, plan, p.names, values, robot_covs, u_safe, p.u_nominal,
             max_slack=max_slack, applied_slack=applied_slack, reason=reason,
             step_risk=consumed, step_budget=step_budget, refinements=refinements,
             overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
@@ -732,26 +790,51 @@ class SafetyFilter:
     ) -> CollisionParameters:
         """Scaled coefficients ``(N, M_slots, ...)`` of ``g - margin`` for the probabilities
         ``pair_epsilon (N, k)``; unused slots give 1."""
+        pairs = self._pairs(guess_states, robot_covs, radii, means, covs, pair_epsilon)
+        return self._rows(mpc, pairs, None if pairs is None
+                          else pair_coefficients(self.method, *_arguments(pairs)))
+
+    def _pairs(
+        self,
+        guess_states: np.ndarray,
+        robot_covs: np.ndarray,
+        radii: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+        pair_epsilon: np.ndarray,
+    ) -> _Pairs | None:
+        """The pairs of the rows (``None`` without neighbours), covariances validated."""
+        n, d, k = self.horizon, self.model.position_dim, len(radii)
+        if not k:
+            return None
+        centres = np.swapaxes(means[:, 1 : n + 1], 0, 1)  # (N, k, d)
+        d_ref = guess_states[1:, None, :d] - centres
+        # validated once here (PSD), then the unvalidated per-pair entry point
+        robot = checked_covariance("cov_robot", robot_covs[1:, :d, :d], d)
+        obstacle = checked_covariance("cov_obstacle", covs[:, 1 : n + 1], d)
+        cov_robot = np.broadcast_to(robot[:, None], (n, k, d, d))
+        cov_obstacle = np.swapaxes(obstacle, 0, 1)
+        pair_radii = np.broadcast_to(self.robot_radius + radii, (n, k))
+        return _Pairs(centres, d_ref.reshape(n * k, d), cov_robot.reshape(n * k, d, d),
+                      cov_obstacle.reshape(n * k, d, d), pair_radii.reshape(n * k),
+                      np.ascontiguousarray(pair_epsilon, dtype=float).reshape(n * k))
+
+    def _rows(
+        self, mpc: ChanceConstrainedMPC, pairs: _Pairs | None,
+        coefficients: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    ) -> CollisionParameters:
+        """The MPC's rows from the pairs' coefficients (flat ``quadratic, linear, offset``),
+        each scaled by its gradient at the reference, the margin added; unused slots give 1."""
         n, d, m = self.horizon, self.model.position_dim, mpc.max_neighbours
-        k = len(radii)
         centres = np.zeros((n, m, d))
         quadratic = np.zeros((n, m, d, d))
         linear = np.zeros((n, m, d))
         offset = np.full((n, m), -1.0)
-        if k:
-            centres[:, :k] = np.swapaxes(means[:, 1 : n + 1], 0, 1)  # (N, k, d)
-            d_ref = guess_states[1:, None, :d] - centres[:, :k]
-            # validated once here (PSD), then the unvalidated per-pair entry point
-            robot = checked_covariance("cov_robot", robot_covs[1:, :d, :d], d)
-            obstacle = checked_covariance("cov_obstacle", covs[:, 1 : n + 1], d)
-            cov_robot = np.broadcast_to(robot[:, None], (n, k, d, d))
-            cov_obstacle = np.swapaxes(obstacle, 0, 1)
-            pair_radii = np.broadcast_to(self.robot_radius + radii, (n, k))
-            q, c, b = (a.reshape((n, k) + a.shape[1:]) for a in pair_coefficients(
-                self.method, d_ref.reshape(n * k, d), cov_robot.reshape(n * k, d, d),
-                cov_obstacle.reshape(n * k, d, d), pair_radii.reshape(n * k),
-                np.ascontiguousarray(pair_epsilon, dtype=float).reshape(n * k),
-            ))
+        if pairs is not None:
+            k = pairs.centres.shape[1]
+            centres[:, :k] = pairs.centres
+            d_ref = pairs.d_ref.reshape(n, k, d)
+            q, c, b = (a.reshape((n, k) + a.shape[1:]) for a in coefficients)
             gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
             scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
             quadratic[:, :k] = q * scale[..., None, None]
@@ -871,3 +954,66 @@ class SafetyFilter:
         if not names:
             return names, np.zeros(0), np.zeros((0, n + 1, d)), np.zeros((0, n + 1, d, d))
         return names, np.array(radii), np.stack(means), np.stack(covs)
+
+
+#: One robot's :meth:`SafetyFilter.certify_action` arguments: the filter, the belief, the
+#: nominal input, the neighbours and the destination (``None``: none).
+CertifyRequest = tuple["SafetyFilter", Any, Any, Sequence[Any], "np.ndarray | None"]
+
+
+def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarray, SolveInfo]]:
+    """:meth:`SafetyFilter.certify_action` of several robots of one step, in order, with the
+    constraint coefficients of all of them in one call per method.
+
+    For robots whose neighbours do not include each other's plans of this step
+    (``coordination="simultaneous"``), so that every robot's rows can be formed before any
+    of them solves. The coefficients are computed pair by pair, so every robot gets the
+    numbers of its own call: this only saves the per-call overhead, which on a filter's
+    batches is most of the cost. Each report's ``total_time`` is its own preparation and
+    finishing plus an even share of the shared part. An invalid request raises before any
+    robot is solved.
+    """
+    prepared = [f._prepare_certify(belief, u_nominal, neighbours, destination)
+                for f, belief, u_nominal, neighbours, destination in requests]
+    return _solve_together([request[0] for request in requests], prepared)
+
+
+def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
+                    ) -> list[tuple[np.ndarray, SolveInfo]]:
+    """The prepared steps' rows (one coefficient call per method and run of
+    :func:`_table_chunks`), then each step finished in order."""
+    start = time.perf_counter()
+    coefficients: list[tuple[np.ndarray, ...] | None] = [None] * len(prepared)
+    for method in dict.fromkeys(f.method for f in filters):
+        members = [i for i, (f, p) in enumerate(zip(filters, prepared, strict=True))
+                   if f.method == method and p.pairs is not None]
+        for chunk in _table_chunks(members, prepared):
+            joined = pair_coefficients(method, *(
+                np.concatenate(parts) for parts in zip(*(_arguments(prepared[i].pairs)
+                                                         for i in chunk), strict=True)))
+            bounds = np.cumsum([0] + [len(prepared[i].pairs.radius) for i in chunk])
+            for i, first, last in zip(chunk, bounds[:-1], bounds[1:], strict=True):
+                coefficients[i] = tuple(a[first:last] for a in joined)
+    rows = [f._rows(p.mpc, p.pairs, c)
+            for f, p, c in zip(filters, prepared, coefficients, strict=True)]
+    share = (time.perf_counter() - start) / max(len(prepared), 1)
+    return [f._finish(p, r, time.perf_counter() - p.elapsed - share)
+            for f, p, r in zip(filters, prepared, rows, strict=True)]
+
+
+def _table_chunks(members: list[int], prepared: list[_Prepared]) -> list[list[int]]:
+    """``members`` in consecutive runs whose per-pair probabilities take at most
+    :data:`~safety_filter.constraints.TABLE_EPSILONS` values together (a robot whose own
+    take more forms a run alone): every run's call then serves each robot as its own call
+    would (the ncx2 tables, or ``chndtrinc`` for that robot alone)."""
+    chunks: list[list[int]] = []
+    values: set[float] = set()
+    for i in members:
+        own = set(np.unique(prepared[i].pairs.epsilon).tolist())
+        if chunks and len(values | own) <= TABLE_EPSILONS:
+            chunks[-1].append(i)
+            values |= own
+        else:
+            chunks.append([i])
+            values = own
+    return chunks

@@ -52,7 +52,7 @@ from pettingzoo.utils import BaseParallelWrapper
 from pcc_envs.actions import check_action, stack_actions
 from safety_filter.config import FilterConfig
 from safety_filter.coordination import StepPlans
-from safety_filter.filter import SafetyFilter, SolveInfo
+from safety_filter.filter import SafetyFilter, SolveInfo, certify_together
 from safety_filter.probability import METHODS, collision_probability
 from safety_filter.validation import check_method
 
@@ -162,15 +162,9 @@ def _filter_infos(
     return infos
 
 
-def _certify(
-    safety_filter: SafetyFilter, base: Any, nominal: np.ndarray, belief: Any, neighbours: Any,
-    destination: np.ndarray,
-) -> tuple[np.ndarray, SolveInfo]:
-    """The safe action (action units, in the box) for an in-box ``nominal`` action of a robot
-    whose episode ends at ``destination`` (its goal)."""
-    u_safe, info = safety_filter.certify_action(belief, base.action_to_input(nominal), neighbours,
-                                                destination)
-    return np.clip(base.input_to_action(u_safe), -1.0, 1.0), info
+def _action(base: Any, u_safe: np.ndarray) -> np.ndarray:
+    """A certified physical input as an action (action units, in the box)."""
+    return np.clip(base.input_to_action(u_safe), -1.0, 1.0)
 
 
 class CollisionRiskWrapper(BaseParallelWrapper):
@@ -265,13 +259,17 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         safe, reports = np.empty_like(nominal), []
         plans = StepPlans()
         try:  # certify all robots on the same beliefs (in turn: safety_filter.coordination) ...
-            for i, (agent, safety_filter) in enumerate(zip(live, filters, strict=True)):
-                safe[i], report = _certify(
-                    safety_filter, base, nominal[i], base.belief(agent),
-                    plans.neighbours(base, agent, safety_filter.horizon), base.goal(agent),
-                )
-                reports.append(report)
-                plans.add(agent, safety_filter.coordination, report)
+            # simultaneous robots have their chance-constraint rows formed together
+            together = all(f.coordination == "simultaneous" for f in filters)
+            for group in [range(len(live))] if together else [[i] for i in range(len(live))]:
+                results = certify_together([
+                    (filters[i], base.belief(live[i]), base.action_to_input(nominal[i]),
+                     plans.neighbours(base, live[i], filters[i].horizon), base.goal(live[i]))
+                    for i in group])
+                for i, (u_safe, report) in zip(group, results, strict=True):
+                    safe[i] = _action(base, u_safe)
+                    reports.append(report)
+                    plans.add(live[i], filters[i].coordination, report)
         except BaseException:  # ... or none: every filter back to its state before the step
             for safety_filter, snapshot in zip(filters, snapshots, strict=True):
                 safety_filter.restore(snapshot)
@@ -338,14 +336,10 @@ class SafetyFilterGymWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         clipped = int(np.count_nonzero(nominal != requested))
         snapshot = self.filter.snapshot()
         try:
-            safe, report = _certify(
-                self.filter,
-                base,
-                nominal,
-                base.belief(),
-                base.neighbour_predictions(self.filter.horizon),
-                base.goal(),
-            )
+            u_safe, report = self.filter.certify_action(
+                base.belief(), base.action_to_input(nominal),
+                base.neighbour_predictions(self.filter.horizon), base.goal())
+            safe = _action(base, u_safe)
             base.publish_plan(report.plan_means, report.publish_covs)
             observation, reward, terminated, truncated, info = self.env.step(safe)
         except BaseException:

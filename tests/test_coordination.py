@@ -38,16 +38,26 @@ def test_coordination_defaults_to_the_model_and_is_validated():
 
 def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
     """One step of a 3-unicycle swap; what each robot planned against, and its plan."""
+    from safety_filter import wrappers
+
     seen = {}
-    for method in ("certify_action", "plan_to_goal"):
-        original = getattr(SafetyFilter, method)
+    original = SafetyFilter.plan_to_goal  # MPCOnly's
 
-        def record(self, belief, target, neighbours, destination=None, _original=original):
-            u, info = _original(self, belief, target, neighbours, destination)
+    def record(self, belief, target, neighbours, destination=None):
+        u, info = original(self, belief, target, neighbours, destination)
+        seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
+        return u, info
+
+    together = wrappers.certify_together  # the wrapper's
+
+    def record_together(requests):
+        results = together(requests)
+        for (_, _, _, neighbours, _), (_, info) in zip(requests, results, strict=True):
             seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
-            return u, info
+        return results
 
-        monkeypatch.setattr(SafetyFilter, method, record)
+    monkeypatch.setattr(SafetyFilter, "plan_to_goal", record)
+    monkeypatch.setattr(wrappers, "certify_together", record_together)
     env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="swap", max_steps=5)
     config = FilterConfig(coordination=coordination)
     if policy_kind == "wrapper":

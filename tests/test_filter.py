@@ -447,3 +447,47 @@ def test_rti_refinements_keep_the_solve_with_the_least_slack():
     assert np.any(refined < single - 1e-3)
     held = single <= 1e-6
     assert np.all(used[held] == 0) and np.all(refined[held] == single[held])
+
+
+def test_robots_certified_together_get_their_own_numbers(monkeypatch):
+    """certify_together forms the rows of several robots in one coefficient call; every robot
+    gets what certify_action alone gives it, with spent budgets so different that the robots'
+    per-pair probabilities take more values together than one call serves from its tables
+    (the call is then split), and an invalid request raises before any robot is solved."""
+    from safety_filter import filter as filter_module
+    from safety_filter.constraints import TABLE_EPSILONS
+    from safety_filter.filter import certify_together
+
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=12, scenario="swap")
+    env.reset(seed=4)
+    agents = list(env.agents)
+    base = env.unwrapped
+
+    def filters():
+        made = [SafetyFilter.for_env(env) for _ in agents]
+        for k, f in enumerate(made):  # different budgets left: different probabilities
+            f.budget.consumed = 0.05 * (1 - 0.6 ** (k + 1))
+        return made
+
+    requests = [(base.belief(a), np.array([0.6, 0.1 * k]), base.neighbour_predictions(a, 10),
+                 base.goal(a)) for k, a in enumerate(agents)]
+    alone = [f.certify_action(*r) for f, r in zip(filters(), requests, strict=True)]
+    calls = []
+    original = filter_module.pair_coefficients
+    monkeypatch.setattr(filter_module, "pair_coefficients",
+                        lambda *args: calls.append(np.unique(args[-1])) or original(*args))
+    together = certify_together([(f, *r) for f, r in zip(filters(), requests, strict=True)])
+    assert len(np.unique(np.concatenate(calls))) > TABLE_EPSILONS  # more than one call serves
+    assert len(calls) > 1 and all(len(values) <= TABLE_EPSILONS for values in calls)
+    for (u_a, info_a), (u_t, info_t) in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(u_t, u_a)
+        np.testing.assert_array_equal(info_t.plan_inputs, info_a.plan_inputs)
+        assert (info_t.step_risk, info_t.active_constraints) == (info_a.step_risk,
+                                                                 info_a.active_constraints)
+
+    untouched = filters()
+    bad = [(untouched[0], *requests[0]), (untouched[1], requests[1][0], np.array([np.nan, 0.0]),
+                                          *requests[1][2:])]
+    with pytest.raises(ValueError, match="u_nominal"):
+        certify_together(bad)
+    assert untouched[0]._plan_states is None and untouched[0].budget.step == 0
