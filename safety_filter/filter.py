@@ -239,6 +239,18 @@ class _Prepared:
     pairs: _Pairs | None  # None without neighbours
 
 
+@dataclass(frozen=True)
+class _Solved:
+    """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): the report's
+    fields and the pairs of the charge (``step_risk``'s arguments, ``None`` without
+    neighbours)."""
+
+    u_safe: np.ndarray
+    step_budget: float
+    charge: tuple[np.ndarray, ...] | None
+    report: dict[str, Any]
+
+
 def _arguments(pairs: _Pairs) -> tuple[np.ndarray, ...]:
     return pairs.d_ref, pairs.cov_robot, pairs.cov_obstacle, pairs.radius, pairs.epsilon
 
@@ -496,11 +508,9 @@ class SafetyFilter:
                          means, covs, mpc, guess_states, guess_inputs, robot_covs, pair_epsilon,
                          pairs)
 
-    def _finish(
-        self, prepared: _Prepared, collision: CollisionParameters, start: float
-    ) -> tuple[np.ndarray, SolveInfo]:
-        """The step from its chance-constraint rows: solve, check, plan choice (fallback), risk
-        accounting, report (its ``total_time`` counts from ``start``)."""
+    def _solved(self, prepared: _Prepared, collision: CollisionParameters) -> _Solved:
+        """The step from its chance-constraint rows to its input: solve, check, plan choice
+        (fallback); the risk charge's pairs."""
         p = prepared
         mean, cov, radii, means, covs, mpc = p.mean, p.cov, p.radii, p.means, p.covs, p.mpc
         robot_covs, pair_epsilon = p.robot_covs, p.pair_epsilon
@@ -529,12 +539,24 @@ class SafetyFilter:
             max(-(collision.values(plan.states[1:, :d]) + self.margin).min(), 0.0))
         u_safe = plan.inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(p.names) else 0.0
-        consumed, excess = self._charge(mean, cov, u_safe, radii, means, covs, step_budget)
-        return u_safe, self._report(
-            start, solution, plan, p.names, values, robot_covs, u_safe, p.u_nominal,
-            max_slack=max_slack, applied_slack=applied_slack, reason=reason,
-            step_risk=consumed, step_budget=step_budget, refinements=refinements,
-            overspent=excess > step_budget * _OVERSPEND_TOLERANCE,
+        report = dict(solution=solution, plan=plan, names=p.names, values=values,
+                      robot_covs=robot_covs, u_nominal=p.u_nominal, max_slack=max_slack,
+                      applied_slack=applied_slack, reason=reason, refinements=refinements)
+        return _Solved(u_safe, step_budget, self._charge_pairs(mean, cov, u_safe, p), report)
+
+    def _accounted(self, solved: _Solved, risks: np.ndarray | None, start: float
+                   ) -> tuple[np.ndarray, SolveInfo]:
+        """Charge the step's believed risk (the sum of ``risks``, its pairs' ``step_risk``) to
+        the budget and report (``total_time`` counted from ``start``)."""
+        consumed = 0.0 if risks is None else float(risks.sum())
+        excess = self.budget.charge(consumed, solved.step_budget)
+        r = solved.report
+        return solved.u_safe, self._report(
+            start, r["solution"], r["plan"], r["names"], r["values"], r["robot_covs"],
+            solved.u_safe, r["u_nominal"], max_slack=r["max_slack"],
+            applied_slack=r["applied_slack"], reason=r["reason"], step_risk=consumed,
+            step_budget=solved.step_budget, refinements=r["refinements"],
+            overspent=excess > solved.step_budget * _OVERSPEND_TOLERANCE,
         )
 
     def _refine(
@@ -703,37 +725,23 @@ class SafetyFilter:
         )
         return np.broadcast_to(split_budget(budget, relevance), (n, k))
 
-    def _charge(
-        self,
-        mean: np.ndarray,
-        cov: np.ndarray,
-        u_safe: np.ndarray,
-        radii: np.ndarray,
-        means: np.ndarray,
-        covs: np.ndarray,
-        step_budget: float,
-    ) -> tuple[float, float]:
-        """Charge the believed risk of executing ``u_safe`` to the budget (allowed:
-        ``step_budget``); returns it and its excess over the budget.
-
-        The robot's next state is believed ``N(f(mean, u), A cov A^T + Q)`` (the EKF
-        prediction, ``A`` at the mean and ``u``); the neighbours are at index 1 of their
-        predictions.
-        """
+    def _charge_pairs(self, mean: np.ndarray, cov: np.ndarray, u_safe: np.ndarray,
+                      prepared: _Prepared) -> tuple[np.ndarray, ...] | None:
+        """:func:`~safety_filter.risk.step_risk`'s arguments, one row per neighbour, for the
+        believed risk of executing ``u_safe``: the robot's next state is believed
+        ``N(f(mean, u), A cov A^T + Q)`` (the EKF prediction, ``A`` at the mean and ``u``);
+        the neighbours are at index 1 of their predictions. ``None`` without neighbours."""
+        radii = prepared.radii
         if len(radii) == 0:
-            self.budget.charge(0.0, step_budget)
-            return 0.0, 0.0
-        d = self.model.position_dim
+            return None
+        d, k = self.model.position_dim, len(radii)
         next_mean, jac = self.model.step_with_jacobian_batch(mean[None], u_safe[None])
         next_mean, jac = next_mean[0], jac[0]
         next_cov = jac @ cov @ jac.T + self.process_cov
-        risk = float(
-            step_risk(
-                next_mean[:d], 0.5 * (next_cov + next_cov.T)[:d, :d], means[:, 1], covs[:, 1],
-                self.robot_radius, radii,
-            ).sum()
-        )
-        return risk, self.budget.charge(risk, step_budget)
+        robot_cov = 0.5 * (next_cov + next_cov.T)[:d, :d]
+        return (np.broadcast_to(next_mean[:d], (k, d)), np.broadcast_to(robot_cov, (k, d, d)),
+                prepared.means[:, 1], prepared.covs[:, 1],
+                np.full(k, self.robot_radius), radii)
 
     def _mpc_for(self, n_neighbours: int) -> ChanceConstrainedMPC:
         if self._mpc is None or self._mpc.max_neighbours < n_neighbours:
@@ -963,15 +971,15 @@ CertifyRequest = tuple["SafetyFilter", Any, Any, Sequence[Any], "np.ndarray | No
 
 def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarray, SolveInfo]]:
     """:meth:`SafetyFilter.certify_action` of several robots of one step, in order, with the
-    constraint coefficients of all of them in one call per method.
+    constraint coefficients of all of them in one call per method and their risk charges in
+    one :func:`~safety_filter.risk.step_risk` call.
 
     For robots whose neighbours do not include each other's plans of this step
     (``coordination="simultaneous"``), so that every robot's rows can be formed before any
-    of them solves. The coefficients are computed pair by pair, so every robot gets the
-    numbers of its own call: this only saves the per-call overhead, which on a filter's
-    batches is most of the cost. Each report's ``total_time`` is its own preparation and
-    finishing plus an even share of the shared part. An invalid request raises before any
-    robot is solved.
+    of them solves. Both are computed pair by pair, so every robot gets the numbers of its
+    own call: this only saves the per-call overhead, which on a filter's batches is most of
+    the cost. Each report's ``total_time`` is its own part plus an even share of the shared
+    ones. An invalid request raises before any robot is solved.
     """
     prepared = [f._prepare_certify(belief, u_nominal, neighbours, destination)
                 for f, belief, u_nominal, neighbours, destination in requests]
@@ -981,7 +989,8 @@ def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarra
 def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
                     ) -> list[tuple[np.ndarray, SolveInfo]]:
     """The prepared steps' rows (one coefficient call per method and run of
-    :func:`_table_chunks`), then each step finished in order."""
+    :func:`_table_chunks`), each step solved in order, then every risk charge in one call
+    and each step accounted and reported in order."""
     start = time.perf_counter()
     coefficients: list[tuple[np.ndarray, ...] | None] = [None] * len(prepared)
     for method in dict.fromkeys(f.method for f in filters):
@@ -997,8 +1006,24 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
     rows = [f._rows(p.mpc, p.pairs, c)
             for f, p, c in zip(filters, prepared, coefficients, strict=True)]
     share = (time.perf_counter() - start) / max(len(prepared), 1)
-    return [f._finish(p, r, time.perf_counter() - p.elapsed - share)
-            for f, p, r in zip(filters, prepared, rows, strict=True)]
+    solved, elapsed = [], []
+    for f, p, r in zip(filters, prepared, rows, strict=True):
+        begin = time.perf_counter()
+        solved.append(f._solved(p, r))
+        elapsed.append(p.elapsed + share + time.perf_counter() - begin)
+    start = time.perf_counter()
+    # every robot's risk charge in one call (step_risk pair by pair: each robot's numbers)
+    charged = [i for i, s in enumerate(solved) if s.charge is not None]
+    risks: list[np.ndarray | None] = [None] * len(solved)
+    if charged:
+        joined = step_risk(*(np.concatenate(parts) for parts in zip(
+            *(solved[i].charge for i in charged), strict=True)))
+        bounds = np.cumsum([0] + [len(solved[i].charge[-1]) for i in charged])
+        for i, first, last in zip(charged, bounds[:-1], bounds[1:], strict=True):
+            risks[i] = joined[first:last]
+    share = (time.perf_counter() - start) / max(len(solved), 1)
+    return [f._accounted(s, risk, time.perf_counter() - e - share)
+            for f, s, risk, e in zip(filters, solved, risks, elapsed, strict=True)]
 
 
 def _table_chunks(members: list[int], prepared: list[_Prepared]) -> list[list[int]]:

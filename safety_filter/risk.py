@@ -231,17 +231,19 @@ def step_risk(
     robot_cov: np.ndarray,
     means: np.ndarray,
     covs: np.ndarray,
-    robot_radius: float,
+    robot_radius: float | np.ndarray,
     radii: np.ndarray,
 ) -> np.ndarray:
     """Believed collision probability ``(M,)`` with every neighbour at one step (upper bound).
 
-    ``robot_mean (d,)``, ``robot_cov (d, d)``; ``means (M, d)``, ``covs (M, d, d)``,
-    ``radii (M,)``. The least of ``exact + EXACT_TOLERANCE``, ``pcc_bound`` (what the filter's
-    rows bound) and :func:`halfspace_tail`: all are valid upper bounds of the probability
-    under the beliefs. The expensive ones are computed only where they can decide the value:
-    ``pcc_bound`` where the half-space bound is not negligible, and the exact probability
-    (one batched evaluation) only where both bounds exceed ``EXACT_TOLERANCE``; where a bound
+    ``robot_mean (d,)``, ``robot_cov (d, d)`` (or one per pair, ``(M, d)``, ``(M, d, d)``,
+    with ``robot_radius (M,)``: several robots' pairs in one call, each pair's number the
+    same); ``means (M, d)``, ``covs (M, d, d)``, ``radii (M,)``. The least of
+    ``exact + EXACT_TOLERANCE``, ``pcc_bound`` (what the filter's rows bound) and
+    :func:`halfspace_tail`: all are valid upper bounds of the probability under the beliefs.
+    The expensive ones are computed only where they can decide the value: ``pcc_bound``
+    where the half-space bound is not negligible, and the exact probability (one batched
+    evaluation) only where both bounds exceed ``EXACT_TOLERANCE``; where a bound
     ``b <= EXACT_TOLERANCE``, ``exact + EXACT_TOLERANCE >= b`` (the exact value is >= 0), so
     the least of the three is ``b`` without it.
     """
@@ -254,7 +256,8 @@ def step_risk(
     close = np.flatnonzero(bound > _NEGLIGIBLE)
     if close.size:
         sym = 0.5 * (covs[close] + np.swapaxes(covs[close], -1, -2))
-        cov = 0.5 * (robot_cov + robot_cov.T) + sym
+        own = robot_cov[close] if robot_cov.ndim == 3 else robot_cov
+        cov = 0.5 * (own + np.swapaxes(own, -1, -2)) + sym
         pairs = probability.relative_pairs(rel[close], cov, radius[close], (close.size,))
         # pcc_bound = min(ncx2_bound, halfspace_bound): the optimal half-space only where
         # its lower bound does not already put it above the least of the others

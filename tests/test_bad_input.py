@@ -287,10 +287,10 @@ def test_a_filter_raising_mid_step_leaves_every_filter_as_before():
     def broken(*args, **kwargs):
         raise RuntimeError("solver crashed")
 
-    third._finish = broken  # after robot_0 and robot_1 have finished theirs
+    third._solved = broken  # after robot_0 and robot_1 have solved theirs
     with pytest.raises(RuntimeError, match="crashed"):
         env.step(_actions(2, env.agents))
-    del third._finish
+    del third._solved
     assert data_equivalence(_run(env, 3, first=2), _clean_run(2, 3)[2:])
 
 

@@ -450,8 +450,8 @@ def test_rti_refinements_keep_the_solve_with_the_least_slack():
 
 
 def test_robots_certified_together_get_their_own_numbers(monkeypatch):
-    """certify_together forms the rows of several robots in one coefficient call; every robot
-    gets what certify_action alone gives it, with spent budgets so different that the robots'
+    """certify_together forms the rows of several robots in one coefficient call and charges
+    their risks in one step_risk call; every robot gets what certify_action alone gives it, with spent budgets so different that the robots'
     per-pair probabilities take more values together than one call serves from its tables
     (the call is then split), and an invalid request raises before any robot is solved."""
     from safety_filter import filter as filter_module
@@ -482,8 +482,9 @@ def test_robots_certified_together_get_their_own_numbers(monkeypatch):
     for (u_a, info_a), (u_t, info_t) in zip(alone, together, strict=True):
         np.testing.assert_array_equal(u_t, u_a)
         np.testing.assert_array_equal(info_t.plan_inputs, info_a.plan_inputs)
-        assert (info_t.step_risk, info_t.active_constraints) == (info_a.step_risk,
-                                                                 info_a.active_constraints)
+        assert ((info_t.step_risk, info_t.episode_risk, info_t.active_constraints)
+                == (info_a.step_risk, info_a.episode_risk, info_a.active_constraints))
+    assert sum(info.step_risk > 0 for _, info in together) > 1  # several risk charges joined
 
     untouched = filters()
     bad = [(untouched[0], *requests[0]), (untouched[1], requests[1][0], np.array([np.nan, 0.0]),
