@@ -451,9 +451,10 @@ def test_rti_refinements_keep_the_solve_with_the_least_slack():
 
 def test_robots_certified_together_get_their_own_numbers(monkeypatch):
     """certify_together forms the rows of several robots in one coefficient call and charges
-    their risks in one step_risk call; every robot gets what certify_action alone gives it, with spent budgets so different that the robots'
-    per-pair probabilities take more values together than one call serves from its tables
-    (the call is then split), and an invalid request raises before any robot is solved."""
+    their risks in one step_risk call; every robot gets what certify_action alone gives it,
+    with spent budgets so different that the robots' per-pair probabilities take more values
+    together than one call serves from its tables (the call is then split), and an invalid
+    request raises before any robot is solved."""
     from safety_filter import filter as filter_module
     from safety_filter.constraints import TABLE_EPSILONS
     from safety_filter.filter import certify_together
