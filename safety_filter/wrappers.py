@@ -10,7 +10,9 @@
   validated, then every robot is certified on the same beliefs and neighbour predictions (each
   filter's state is snapshot first and restored if any robot's certification raises; with
   ``coordination="sequential"`` each robot also sees this step's plans of the robots
-  certified before it, :mod:`safety_filter.coordination`), then every robot's plan is
+  certified before it, :mod:`safety_filter.coordination`; when every robot plans
+  simultaneously they are certified together, :func:`~safety_filter.filter.certify_together`,
+  the same numbers in fewer calls), then every robot's plan is
   published (``env.publish_plan``) so the others see it at the next step, then the env steps
   with the safe actions. A ``step`` that raises before the env steps
   leaves the env and every filter as they were, so retrying it gives the trajectory of a clean
