@@ -2,9 +2,10 @@
 
 Closed-loop swaps (``swap`` scenario, seeded) with a ``GoalSeeking(keep_right=0.5)`` nominal
 through :class:`safety_filter.wrappers.SafetyFilterWrapper` at the filter defaults. For every
-robot-step it reads the filter's own timings: the whole ``certify_action`` (belief checks,
-covariance propagation, constraint coefficients, the MPC call, fallback and report) and the MPC
-solve inside it (QP data and QP). Per setup (``unicycle-4-swap``, ``quadrotor-6-swap``,
+robot-step it reads the filter's own timings: the whole certification (belief checks,
+covariance propagation, constraint coefficients, the MPC call, fallback, risk charge and
+report; for robots certified together, :func:`safety_filter.filter.certify_together`, an
+even share of the calls they share) and the MPC solve inside it (QP data and QP). Per setup (``unicycle-4-swap``, ``quadrotor-6-swap``,
 ``unicycle-16-swap``, ``quadrotor-10-swap``):
 
 * ``whole_median_ms`` / ``whole_p95_ms`` -- the whole call; ``qp_median_ms`` -- the solve;

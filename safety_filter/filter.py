@@ -111,7 +111,9 @@ class SolveInfo:
         solver_status: the solver's own return status (HPIPM: ``0`` = success).
         solve_time: wall time of the MPC solve, QP data and QP (s).
         solve_cpu_time: its process CPU time (s), insensitive to other processes' load.
-        total_time: wall time of the whole call, covariances and coefficients included (s).
+        total_time: wall time of the whole call, covariances and coefficients included (s; for
+            robots certified together, :func:`certify_together`, with an even share of the
+            calls they share).
         iterations: solver iterations (QP iterations for RTI; -1 if the solver does not say).
         max_slack: largest slack or constraint violation of the MPC solution (m, see the module
             docstring); 0 means every chance constraint holds at every planned step. It decides
