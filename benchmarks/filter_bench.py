@@ -5,8 +5,8 @@ through :class:`safety_filter.wrappers.SafetyFilterWrapper` at the filter defaul
 robot-step it reads the filter's own timings: the whole certification (belief checks,
 covariance propagation, constraint coefficients, the MPC call, fallback, risk charge and
 report; for robots certified together, :func:`safety_filter.filter.certify_together`, an
-even share of the calls they share) and the MPC solve inside it (QP data and QP). Per setup (``unicycle-4-swap``, ``quadrotor-6-swap``,
-``unicycle-16-swap``, ``quadrotor-10-swap``):
+even share of the calls they share) and the MPC solve inside it (QP data and QP). Per setup
+(``unicycle-4-swap``, ``quadrotor-6-swap``, ``unicycle-16-swap``, ``quadrotor-10-swap``):
 
 * ``whole_median_ms`` / ``whole_p95_ms`` -- the whole call; ``qp_median_ms`` -- the solve;
 * ``outside_qp_share`` -- ``1 - sum(solve) / sum(whole)``: the share of the call spent outside
