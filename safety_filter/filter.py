@@ -219,6 +219,10 @@ class _Pairs:
     radius: np.ndarray
     epsilon: np.ndarray
 
+    def arguments(self) -> tuple[np.ndarray, ...]:
+        """``pair_coefficients``' arguments after the method."""
+        return self.d_ref, self.cov_robot, self.cov_obstacle, self.radius, self.epsilon
+
 
 @dataclass(frozen=True)
 class _Prepared:
@@ -243,18 +247,23 @@ class _Prepared:
 
 @dataclass(frozen=True)
 class _Solved:
-    """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): the report's
-    fields and the pairs of the charge (``step_risk``'s arguments, ``None`` without
+    """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): what the report
+    needs and the pairs of the charge (``step_risk``'s arguments, ``None`` without
     neighbours)."""
 
     u_safe: np.ndarray
     step_budget: float
     charge: tuple[np.ndarray, ...] | None
-    report: dict[str, Any]
-
-
-def _arguments(pairs: _Pairs) -> tuple[np.ndarray, ...]:
-    return pairs.d_ref, pairs.cov_robot, pairs.cov_obstacle, pairs.radius, pairs.epsilon
+    solution: Any
+    plan: _Plan
+    names: list[str]
+    values: np.ndarray
+    robot_covs: np.ndarray
+    u_nominal: np.ndarray | None
+    max_slack: float
+    applied_slack: float
+    reason: str | None
+    refinements: int
 
 
 class SafetyFilter:
@@ -541,24 +550,22 @@ class SafetyFilter:
             max(-(collision.values(plan.states[1:, :d]) + self.margin).min(), 0.0))
         u_safe = plan.inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(p.names) else 0.0
-        report = dict(solution=solution, plan=plan, names=p.names, values=values,
-                      robot_covs=robot_covs, u_nominal=p.u_nominal, max_slack=max_slack,
-                      applied_slack=applied_slack, reason=reason, refinements=refinements)
-        return _Solved(u_safe, step_budget, self._charge_pairs(mean, cov, u_safe, p), report)
+        return _Solved(u_safe, step_budget, self._charge_pairs(u_safe, p), solution, plan,
+                       p.names, values, robot_covs, p.u_nominal, max_slack, applied_slack,
+                       reason, refinements)
 
     def _accounted(self, solved: _Solved, risks: np.ndarray | None, start: float
                    ) -> tuple[np.ndarray, SolveInfo]:
         """Charge the step's believed risk (the sum of ``risks``, its pairs' ``step_risk``) to
         the budget and report (``total_time`` counted from ``start``)."""
         consumed = 0.0 if risks is None else float(risks.sum())
-        excess = self.budget.charge(consumed, solved.step_budget)
-        r = solved.report
-        return solved.u_safe, self._report(
-            start, r["solution"], r["plan"], r["names"], r["values"], r["robot_covs"],
-            solved.u_safe, r["u_nominal"], max_slack=r["max_slack"],
-            applied_slack=r["applied_slack"], reason=r["reason"], step_risk=consumed,
-            step_budget=solved.step_budget, refinements=r["refinements"],
-            overspent=excess > solved.step_budget * _OVERSPEND_TOLERANCE,
+        s = solved
+        excess = self.budget.charge(consumed, s.step_budget)
+        return s.u_safe, self._report(
+            start, s.solution, s.plan, s.names, s.values, s.robot_covs, s.u_safe, s.u_nominal,
+            max_slack=s.max_slack, applied_slack=s.applied_slack, reason=s.reason,
+            step_risk=consumed, step_budget=s.step_budget, refinements=s.refinements,
+            overspent=excess > s.step_budget * _OVERSPEND_TOLERANCE,
         )
 
     def _refine(
@@ -727,13 +734,13 @@ class SafetyFilter:
         )
         return np.broadcast_to(split_budget(budget, relevance), (n, k))
 
-    def _charge_pairs(self, mean: np.ndarray, cov: np.ndarray, u_safe: np.ndarray,
-                      prepared: _Prepared) -> tuple[np.ndarray, ...] | None:
+    def _charge_pairs(self, u_safe: np.ndarray, prepared: _Prepared
+                      ) -> tuple[np.ndarray, ...] | None:
         """:func:`~safety_filter.risk.step_risk`'s arguments, one row per neighbour, for the
         believed risk of executing ``u_safe``: the robot's next state is believed
         ``N(f(mean, u), A cov A^T + Q)`` (the EKF prediction, ``A`` at the mean and ``u``);
         the neighbours are at index 1 of their predictions. ``None`` without neighbours."""
-        radii = prepared.radii
+        mean, cov, radii = prepared.mean, prepared.cov, prepared.radii
         if len(radii) == 0:
             return None
         d, k = self.model.position_dim, len(radii)
@@ -802,7 +809,7 @@ class SafetyFilter:
         ``pair_epsilon (N, k)``; unused slots give 1."""
         pairs = self._pairs(guess_states, robot_covs, radii, means, covs, pair_epsilon)
         return self._rows(mpc, pairs, None if pairs is None
-                          else pair_coefficients(self.method, *_arguments(pairs)))
+                          else pair_coefficients(self.method, *pairs.arguments()))
 
     def _pairs(
         self,
@@ -1000,7 +1007,7 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
                    if f.method == method and p.pairs is not None]
         for chunk in _table_chunks(members, prepared):
             joined = pair_coefficients(method, *(
-                np.concatenate(parts) for parts in zip(*(_arguments(prepared[i].pairs)
+                np.concatenate(parts) for parts in zip(*(prepared[i].pairs.arguments()
                                                          for i in chunk), strict=True)))
             bounds = np.cumsum([0] + [len(prepared[i].pairs.radius) for i in chunk])
             for i, first, last in zip(chunk, bounds[:-1], bounds[1:], strict=True):
