@@ -324,20 +324,29 @@ def _positive_definite(matrix: np.ndarray) -> bool:
     return bool(positive.all())
 
 
-def checked_covariance(name: str, value: Any, dim: int) -> np.ndarray:
-    """:func:`~safety_filter.validation.check_covariance` with a fast accept.
+def plainly_valid_covariance(value: Any, dim: int) -> bool:
+    """Whether ``value`` is a finite, exactly symmetric float array of ``(dim, dim)`` matrices
+    that all have a Cholesky factorisation in floating point: positive semi-definite to
+    ``O(eps ||C||)`` (Cholesky is backward stable), far inside
+    :func:`~safety_filter.validation.check_covariance`'s tolerance (``1e-9`` of the largest
+    entry), which returns such an array unchanged. Singular or zero covariances are not
+    plainly valid (the check itself decides them)."""
+    if not (isinstance(value, np.ndarray) and value.dtype == float and value.ndim >= 2
+            and value.shape[-2:] == (dim, dim) and value.size):
+        return False
+    return bool(np.isfinite(value).all() and (value == np.swapaxes(value, -1, -2)).all()
+                and _positive_definite(value))
 
-    A finite, exactly symmetric array of ``(dim, dim)`` matrices that all have a Cholesky
-    factorisation in floating point is positive semi-definite to ``O(eps ||C||)`` (Cholesky is
-    backward stable), far inside the check's tolerance (``1e-9`` of the largest entry), and
-    is what the check returns; it is returned without the check's eigenvalues. Anything else
-    (singular or zero covariances included) goes through the check itself (same errors).
-    """
-    if isinstance(value, np.ndarray) and value.ndim >= 2 and value.shape[-2:] == (dim, dim):
-        array = value.astype(float, copy=False)
-        if (array.size and np.isfinite(array).all() and (array == np.swapaxes(array, -1, -2)).all()
-                and _positive_definite(array)):
-            return array
+
+def checked_covariance(name: str, value: Any, dim: int) -> np.ndarray:
+    """:func:`~safety_filter.validation.check_covariance` with a fast accept: a
+    :func:`plainly_valid_covariance` array is returned as it is (what the check would return),
+    without the check's eigenvalues. Anything else (singular or zero covariances included)
+    goes through the check itself (same errors)."""
+    if isinstance(value, np.ndarray) and value.dtype != float:
+        value = value.astype(float)
+    if plainly_valid_covariance(value, dim):
+        return value
     return check_covariance(name, value, dim)
 
 

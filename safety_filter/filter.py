@@ -52,7 +52,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -61,7 +61,12 @@ from pcc_envs.ekf import check_covariance, propagate_covariance, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
-from safety_filter.constraints import TABLE_EPSILONS, checked_covariance, pair_coefficients
+from safety_filter.constraints import (
+    TABLE_EPSILONS,
+    checked_covariance,
+    pair_coefficients,
+    plainly_valid_covariance,
+)
 from safety_filter.mpc import (
     RTI_SOLVERS,
     ChanceConstrainedMPC,
@@ -225,10 +230,12 @@ class _Pairs:
 
 
 @dataclass(frozen=True)
-class _Prepared:
-    """One robot's step up to its chance-constraint rows (:meth:`SafetyFilter._prepare`)."""
+class _Started:
+    """One robot's step up to its pairs (:meth:`SafetyFilter._start`): the checked inputs,
+    the warm start, the covariances along it and the step's budget (``"episode"``
+    allocation; ``None`` otherwise)."""
 
-    elapsed: float  # s spent preparing
+    elapsed: float  # s spent so far
     cost: CostParameters
     u_nominal: np.ndarray | None
     mean: np.ndarray
@@ -241,19 +248,25 @@ class _Prepared:
     guess_states: np.ndarray
     guess_inputs: np.ndarray
     robot_covs: np.ndarray
+    budget: float | None
+
+
+@dataclass(frozen=True)
+class _Prepared(_Started):
+    """One robot's step up to its chance-constraint rows (:func:`_prepared_together`): the
+    probability of every (planned step, neighbour) row ``(N, k)`` and the rows' pairs."""
+
     pair_epsilon: np.ndarray
     pairs: _Pairs | None  # None without neighbours
 
 
 @dataclass(frozen=True)
 class _Solved:
-    """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): what the report
-    needs and the pairs of the charge (``step_risk``'s arguments, ``None`` without
-    neighbours)."""
+    """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): what the charge
+    and the report need."""
 
     u_safe: np.ndarray
     step_budget: float
-    charge: tuple[np.ndarray, ...] | None
     solution: Any
     plan: _Plan
     names: list[str]
@@ -448,8 +461,8 @@ class SafetyFilter:
     def _prepare_certify(
         self, belief: Any, u_nominal: Any, neighbours: Sequence[Any],
         destination: np.ndarray | None,
-    ) -> _Prepared:
-        """:meth:`certify_action`'s arguments checked, and its step up to the coefficients."""
+    ) -> _Started:
+        """:meth:`certify_action`'s arguments checked, and its step up to the pairs."""
         u_nominal = np.asarray(u_nominal, dtype=float)
         if u_nominal.shape != (self.model.input_dim,) or not np.all(np.isfinite(u_nominal)):
             raise ValueError(
@@ -459,7 +472,7 @@ class SafetyFilter:
         cost = filter_cost(self.model, self.horizon, u_nominal)
         if destination is not None:
             destination = self._checked_position("destination", destination)
-        return self._prepare(belief, neighbours, cost, u_nominal, u_nominal, destination)
+        return self._start(belief, neighbours, cost, u_nominal, u_nominal, destination)
 
     def plan_to_goal(
         self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any],
@@ -476,8 +489,9 @@ class SafetyFilter:
         destination = goal if destination is None else self._checked_position(
             "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        return _solve_together([self], [self._prepare(
-            belief, neighbours, cost, self.model.fallback_input, None, destination)])[0]
+        started = self._start(belief, neighbours, cost, self.model.fallback_input, None,
+                              destination)
+        return _solve_together([self], _prepared_together([self], [started]))[0]
 
     # ------------------------------------------------------------------ internals
     def _checked_position(self, name: str, position: Any) -> np.ndarray:
@@ -495,7 +509,7 @@ class SafetyFilter:
         return arrival_steps(distance, self.model.kinematics.travel_speed(self.model),
                              self.model.dt)
 
-    def _prepare(
+    def _start(
         self,
         belief: Any,
         neighbours: Sequence[Any],
@@ -503,27 +517,29 @@ class SafetyFilter:
         cold_input: np.ndarray,
         u_nominal: np.ndarray | None,
         destination: np.ndarray | None,
-    ) -> _Prepared:
-        """The step up to the constraint coefficients: validate, warm start, covariances along
-        it, per-pair probabilities, the pairs of the rows."""
+    ) -> _Started:
+        """The step up to its pairs: validate, warm start, covariances along it, and with
+        ``risk_allocation="episode"`` this step's budget
+        :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected until
+        ``destination``, from the belief mean)."""
         start = time.perf_counter()
         mean, cov = self._checked_belief(belief)
         names, radii, means, covs = self._checked_neighbours(neighbours)
         mpc = self._mpc_for(len(names))
         guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
         robot_covs = self._propagate(cov, jacobians)
-        pair_epsilon = self._pair_epsilon(guess_states, robot_covs, radii, means, covs,
-                                          destination)
-        pairs = self._pairs(guess_states, robot_covs, radii, means, covs, pair_epsilon)
-        return _Prepared(time.perf_counter() - start, cost, u_nominal, mean, cov, names, radii,
-                         means, covs, mpc, guess_states, guess_inputs, robot_covs, pair_epsilon,
-                         pairs)
+        budget = None
+        if self.risk_allocation == "episode":
+            budget = self.budget.allocation(self._arrival(guess_states[0], destination))
+            self.step_epsilon = budget
+        return _Started(time.perf_counter() - start, cost, u_nominal, mean, cov, names, radii,
+                        means, covs, mpc, guess_states, guess_inputs, robot_covs, budget)
 
     def _solved(self, prepared: _Prepared, collision: CollisionParameters) -> _Solved:
         """The step from its chance-constraint rows to its input: solve, check, plan choice
-        (fallback); the risk charge's pairs."""
+        (fallback)."""
         p = prepared
-        mean, cov, radii, means, covs, mpc = p.mean, p.cov, p.radii, p.means, p.covs, p.mpc
+        mean, radii, means, covs, mpc = p.mean, p.radii, p.means, p.covs, p.mpc
         robot_covs, pair_epsilon = p.robot_covs, p.pair_epsilon
         problem = MPCProblem(mean, p.guess_states, p.guess_inputs, p.cost, collision)
         self.last_problem = problem
@@ -532,8 +548,7 @@ class SafetyFilter:
         refinements = 0
         for _ in range(self.refinements if reason is not None and solution.success else 0):
             # the plan needs slack: re-linearise at it and solve again while that helps
-            refined, refined_rows, refined_covs, refined_problem = self._refine(
-                mean, solution, p.cost, mpc, pair_epsilon, cov, radii, means, covs)
+            refined, refined_rows, refined_covs, refined_problem = self._refine(p, solution)
             check = self._check(refined, refined_rows)
             refinements += 1
             if not refined.success or check[1] >= max_slack:
@@ -550,9 +565,8 @@ class SafetyFilter:
             max(-(collision.values(plan.states[1:, :d]) + self.margin).min(), 0.0))
         u_safe = plan.inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(p.names) else 0.0
-        return _Solved(u_safe, step_budget, self._charge_pairs(u_safe, p), solution, plan,
-                       p.names, values, robot_covs, p.u_nominal, max_slack, applied_slack,
-                       reason, refinements)
+        return _Solved(u_safe, step_budget, solution, plan, p.names, values, robot_covs,
+                       p.u_nominal, max_slack, applied_slack, reason, refinements)
 
     def _accounted(self, solved: _Solved, risks: np.ndarray | None, start: float
                    ) -> tuple[np.ndarray, SolveInfo]:
@@ -568,28 +582,22 @@ class SafetyFilter:
             overspent=excess > s.step_budget * _OVERSPEND_TOLERANCE,
         )
 
-    def _refine(
-        self,
-        mean: np.ndarray,
-        solution: Any,
-        cost: CostParameters,
-        mpc: ChanceConstrainedMPC,
-        pair_epsilon: np.ndarray,
-        cov: np.ndarray,
-        radii: np.ndarray,
-        means: np.ndarray,
-        covs: np.ndarray,
-    ) -> tuple[Any, CollisionParameters, np.ndarray, MPCProblem]:
+    def _refine(self, prepared: _Prepared, solution: Any
+                ) -> tuple[Any, CollisionParameters, np.ndarray, MPCProblem]:
         """One more real-time iteration: the problem linearised at ``solution`` (dynamics,
         covariances along it and collision rows, the same per-pair probabilities) and solved
         again; returns the solution, its collision rows, covariances and problem."""
+        p = prepared
         states, inputs = solution.states.copy(), solution.inputs
-        states[0] = mean
+        states[0] = p.mean
         jacobians = self.model.jacobians_batch(states[:-1], inputs)[0]
-        robot_covs = self._propagate(cov, jacobians)
-        collision = self._collision(states, robot_covs, radii, means, covs, mpc, pair_epsilon)
-        problem = MPCProblem(mean, states, inputs, cost, collision)
-        return mpc.solve(problem), collision, robot_covs, problem
+        robot_covs = self._propagate(p.cov, jacobians)
+        pairs = _prepared_together([self], [replace(p, guess_states=states, robot_covs=robot_covs)],
+                                   [p.pair_epsilon])[0].pairs
+        collision = self._rows(p.mpc, pairs, None if pairs is None
+                               else pair_coefficients(self.method, *pairs.arguments()))
+        problem = MPCProblem(p.mean, states, inputs, p.cost, collision)
+        return p.mpc.solve(problem), collision, robot_covs, problem
 
     def _check(
         self, solution: Any, collision: CollisionParameters
@@ -703,55 +711,6 @@ class SafetyFilter:
         self.deviation.update(plan_means[0], plan_means)
         return covs + self.deviation.covariances()
 
-    def _pair_epsilon(
-        self,
-        guess_states: np.ndarray,
-        robot_covs: np.ndarray,
-        radii: np.ndarray,
-        means: np.ndarray,
-        covs: np.ndarray,
-        destination: np.ndarray | None,
-    ) -> np.ndarray:
-        """The probability every (planned step, neighbour) row is planned with ``(N, k)``.
-
-        ``"step"``: ``epsilon``; ``"horizon"``: ``epsilon / N``; ``"episode"``: this step's
-        budget :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected
-        until ``destination``, from the warm start's first state, the belief mean), split over
-        the neighbours by
-        their reach (:func:`safety_filter.risk.split_budget`), the same split at every planned
-        step (later steps will get at least this budget, see :mod:`safety_filter.risk`).
-        """
-        n, k, d = self.horizon, len(radii), self.model.position_dim
-        if self.risk_allocation != "episode":
-            return np.full((n, k), self.step_epsilon)
-        budget = self.budget.allocation(self._arrival(guess_states[0], destination))
-        self.step_epsilon = budget
-        if k == 0:
-            return np.zeros((n, 0))
-        relevance = reach_relevance(
-            guess_states[1:, :d], robot_covs[1:, :d, :d], means[:, 1:], covs[:, 1:],
-            self.robot_radius + radii,
-        )
-        return np.broadcast_to(split_budget(budget, relevance), (n, k))
-
-    def _charge_pairs(self, u_safe: np.ndarray, prepared: _Prepared
-                      ) -> tuple[np.ndarray, ...] | None:
-        """:func:`~safety_filter.risk.step_risk`'s arguments, one row per neighbour, for the
-        believed risk of executing ``u_safe``: the robot's next state is believed
-        ``N(f(mean, u), A cov A^T + Q)`` (the EKF prediction, ``A`` at the mean and ``u``);
-        the neighbours are at index 1 of their predictions. ``None`` without neighbours."""
-        mean, cov, radii = prepared.mean, prepared.cov, prepared.radii
-        if len(radii) == 0:
-            return None
-        d, k = self.model.position_dim, len(radii)
-        next_mean, jac = self.model.step_with_jacobian_batch(mean[None], u_safe[None])
-        next_mean, jac = next_mean[0], jac[0]
-        next_cov = jac @ cov @ jac.T + self.process_cov
-        robot_cov = 0.5 * (next_cov + next_cov.T)[:d, :d]
-        return (np.broadcast_to(next_mean[:d], (k, d)), np.broadcast_to(robot_cov, (k, d, d)),
-                prepared.means[:, 1], prepared.covs[:, 1],
-                np.full(k, self.robot_radius), radii)
-
     def _mpc_for(self, n_neighbours: int) -> ChanceConstrainedMPC:
         if self._mpc is None or self._mpc.max_neighbours < n_neighbours:
             self._mpc = ChanceConstrainedMPC(
@@ -794,47 +753,6 @@ class SafetyFilter:
         with the expected measurements, see the module docstring)."""
         return propagate_covariance(cov, jacobians, self.process_cov, self._measurement,
                                     self.model.jacobian_template)
-
-    def _collision(
-        self,
-        guess_states: np.ndarray,
-        robot_covs: np.ndarray,
-        radii: np.ndarray,
-        means: np.ndarray,
-        covs: np.ndarray,
-        mpc: ChanceConstrainedMPC,
-        pair_epsilon: np.ndarray,
-    ) -> CollisionParameters:
-        """Scaled coefficients ``(N, M_slots, ...)`` of ``g - margin`` for the probabilities
-        ``pair_epsilon (N, k)``; unused slots give 1."""
-        pairs = self._pairs(guess_states, robot_covs, radii, means, covs, pair_epsilon)
-        return self._rows(mpc, pairs, None if pairs is None
-                          else pair_coefficients(self.method, *pairs.arguments()))
-
-    def _pairs(
-        self,
-        guess_states: np.ndarray,
-        robot_covs: np.ndarray,
-        radii: np.ndarray,
-        means: np.ndarray,
-        covs: np.ndarray,
-        pair_epsilon: np.ndarray,
-    ) -> _Pairs | None:
-        """The pairs of the rows (``None`` without neighbours), covariances validated."""
-        n, d, k = self.horizon, self.model.position_dim, len(radii)
-        if not k:
-            return None
-        centres = np.swapaxes(means[:, 1 : n + 1], 0, 1)  # (N, k, d)
-        d_ref = guess_states[1:, None, :d] - centres
-        # validated once here (PSD), then the unvalidated per-pair entry point
-        robot = checked_covariance("cov_robot", robot_covs[1:, :d, :d], d)
-        obstacle = checked_covariance("cov_obstacle", covs[:, 1 : n + 1], d)
-        cov_robot = np.broadcast_to(robot[:, None], (n, k, d, d))
-        cov_obstacle = np.swapaxes(obstacle, 0, 1)
-        pair_radii = np.broadcast_to(self.robot_radius + radii, (n, k))
-        return _Pairs(centres, d_ref.reshape(n * k, d), cov_robot.reshape(n * k, d, d),
-                      cov_obstacle.reshape(n * k, d, d), pair_radii.reshape(n * k),
-                      np.ascontiguousarray(pair_epsilon, dtype=float).reshape(n * k))
 
     def _rows(
         self, mpc: ChanceConstrainedMPC, pairs: _Pairs | None,
@@ -990,9 +908,80 @@ def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarra
     the cost. Each report's ``total_time`` is its own part plus an even share of the shared
     ones. An invalid request raises before any robot is solved.
     """
-    prepared = [f._prepare_certify(belief, u_nominal, neighbours, destination)
-                for f, belief, u_nominal, neighbours, destination in requests]
-    return _solve_together([request[0] for request in requests], prepared)
+    filters = [request[0] for request in requests]
+    started = [f._prepare_certify(belief, u_nominal, neighbours, destination)
+               for f, belief, u_nominal, neighbours, destination in requests]
+    return _solve_together(filters, _prepared_together(filters, started))
+
+
+def _prepared_together(filters: Sequence[SafetyFilter], started: Sequence[_Started],
+                       pair_epsilon: Sequence[np.ndarray] | None = None) -> list[_Prepared]:
+    """The started steps' per-pair probabilities and pairs, the steps of one shape (horizon,
+    neighbours, position dimension) together.
+
+    Per-pair probabilities ``(N, k)``: ``pair_epsilon`` when given (a re-linearised step
+    keeps its own), else ``epsilon`` for ``"step"``, ``epsilon / N`` for ``"horizon"``
+    (``step_epsilon``), and for ``"episode"`` the step's budget split over its neighbours by
+    their reach (:func:`safety_filter.risk.split_budget` of
+    :func:`safety_filter.risk.reach_relevance`), the same split at every planned step (later
+    steps will get at least this budget, see :mod:`safety_filter.risk`): one call for all
+    steps of a shape, every row of it a robot's own numbers. The pairs' covariances are
+    validated in one :func:`~safety_filter.constraints.plainly_valid_covariance` check per
+    shape; only where that does not plainly accept, robot by robot
+    (:func:`~safety_filter.constraints.checked_covariance`, whose errors name the robot's
+    covariance and the index in it). Each step's ``elapsed`` gets an even share of this call.
+    """
+    start = time.perf_counter()
+    epsilon: list[np.ndarray | None] = (
+        [None] * len(started) if pair_epsilon is None else list(pair_epsilon))
+    pairs: list[_Pairs | None] = [None] * len(started)
+    shapes: dict[tuple[int, int, int, bool], list[int]] = {}
+    for i, (f, s) in enumerate(zip(filters, started, strict=True)):
+        split = pair_epsilon is None and f.risk_allocation == "episode"
+        if len(s.radii):
+            shapes.setdefault((f.horizon, len(s.radii), f.model.position_dim, split),
+                              []).append(i)
+        elif pair_epsilon is None:
+            epsilon[i] = np.zeros((f.horizon, 0))
+    for (n, k, d, split), members in shapes.items():
+        group = [started[i] for i in members]
+        positions = np.stack([s.guess_states[1:, :d] for s in group])  # (R, N, d)
+        own = np.stack([s.robot_covs[1:, :d, :d] for s in group])  # (R, N, d, d)
+        means = np.stack([s.means[:, 1:] for s in group])  # (R, k, N, d)
+        covs = np.stack([s.covs[:, 1:] for s in group])  # (R, k, N, d, d)
+        radius = np.stack([filters[i].robot_radius + s.radii for i, s in zip(members, group,
+                                                                              strict=True)])
+        if pair_epsilon is not None:
+            shares = np.stack([epsilon[i] for i in members])  # (R, N, k)
+        elif split:
+            budgets = np.array([s.budget for s in group])
+            shares = np.broadcast_to(split_budget(budgets, reach_relevance(
+                positions, own, means, covs, radius))[:, None], (len(group), n, k))
+        else:
+            shares = np.broadcast_to(np.array([filters[i].step_epsilon for i in members])[
+                :, None, None], (len(group), n, k))
+        if not plainly_valid_covariance(own, d):
+            own = np.stack([checked_covariance("cov_robot", s.robot_covs[1:, :d, :d], d)
+                            for s in group])
+        if not plainly_valid_covariance(covs, d):
+            covs = np.stack([checked_covariance("cov_obstacle", s.covs[:, 1:], d)
+                             for s in group])
+        centres = np.swapaxes(means, 1, 2)  # (R, N, k, d)
+        d_ref = (positions[:, :, None] - centres).reshape(len(group), n * k, d)
+        cov_robot = np.broadcast_to(own[:, :, None], (len(group), n, k, d, d)).reshape(
+            len(group), n * k, d, d)
+        cov_obstacle = np.swapaxes(covs, 1, 2).reshape(len(group), n * k, d, d)
+        pair_radii = np.broadcast_to(radius[:, None], (len(group), n, k)).reshape(
+            len(group), n * k)
+        flat_epsilon = np.ascontiguousarray(shares, dtype=float).reshape(len(group), n * k)
+        for r, i in enumerate(members):
+            epsilon[i] = shares[r]
+            pairs[i] = _Pairs(centres[r], d_ref[r], cov_robot[r], cov_obstacle[r],
+                              pair_radii[r], flat_epsilon[r])
+    share = (time.perf_counter() - start) / max(len(started), 1)
+    return [_Prepared(**{f.name: getattr(s, f.name) for f in fields(_Started)} | {
+        "elapsed": s.elapsed + share}, pair_epsilon=e, pairs=p)
+        for s, e, p in zip(started, epsilon, pairs, strict=True)]
 
 
 def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
@@ -1021,18 +1010,49 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
         solved.append(f._solved(p, r))
         elapsed.append(p.elapsed + share + time.perf_counter() - begin)
     start = time.perf_counter()
-    # every robot's risk charge in one call (step_risk pair by pair: each robot's numbers)
-    charged = [i for i, s in enumerate(solved) if s.charge is not None]
-    risks: list[np.ndarray | None] = [None] * len(solved)
-    if charged:
-        joined = step_risk(*(np.concatenate(parts) for parts in zip(
-            *(solved[i].charge for i in charged), strict=True)))
-        bounds = np.cumsum([0] + [len(solved[i].charge[-1]) for i in charged])
-        for i, first, last in zip(charged, bounds[:-1], bounds[1:], strict=True):
-            risks[i] = joined[first:last]
+    risks = _risks_together(filters, prepared, solved)
     share = (time.perf_counter() - start) / max(len(solved), 1)
     return [f._accounted(s, risk, time.perf_counter() - e - share)
             for f, s, risk, e in zip(filters, solved, risks, elapsed, strict=True)]
+
+
+def _risks_together(filters: Sequence[SafetyFilter], prepared: Sequence[_Prepared],
+                    solved: Sequence[_Solved]) -> list[np.ndarray | None]:
+    """Every step's believed risk per neighbour (``None`` without neighbours) of executing its
+    ``u_safe``, in one :func:`~safety_filter.risk.step_risk` call (pair by pair: each robot's
+    numbers). The robot's next state is believed ``N(f(mean, u), A cov A^T + Q)`` (the EKF
+    prediction, ``A`` at the mean and ``u``; one model call per model for all its robots);
+    the neighbours are at index 1 of their predictions."""
+    risks: list[np.ndarray | None] = [None] * len(solved)
+    charged = [i for i, p in enumerate(prepared) if len(p.radii)]
+    if not charged:
+        return risks
+    by_model: dict[int, list[int]] = {}
+    for i in charged:
+        by_model.setdefault(id(filters[i].model), []).append(i)
+    next_means: dict[int, np.ndarray] = {}
+    next_covs: dict[int, np.ndarray] = {}
+    for members in by_model.values():
+        model = filters[members[0]].model
+        d = model.position_dim
+        means, jacobians = model.step_with_jacobian_batch(
+            np.stack([prepared[i].mean for i in members]),
+            np.stack([solved[i].u_safe for i in members]))
+        for mean, jac, i in zip(means, jacobians, members, strict=True):
+            cov = jac @ prepared[i].cov @ jac.T + filters[i].process_cov
+            next_means[i], next_covs[i] = mean[:d], 0.5 * (cov + cov.T)[:d, :d]
+    counts = [len(prepared[i].radii) for i in charged]
+    joined = step_risk(
+        np.repeat(np.stack([next_means[i] for i in charged]), counts, axis=0),
+        np.repeat(np.stack([next_covs[i] for i in charged]), counts, axis=0),
+        np.concatenate([prepared[i].means[:, 1] for i in charged]),
+        np.concatenate([prepared[i].covs[:, 1] for i in charged]),
+        np.repeat([filters[i].robot_radius for i in charged], counts),
+        np.concatenate([prepared[i].radii for i in charged]))
+    bounds = np.cumsum([0] + counts)
+    for i, first, last in zip(charged, bounds[:-1], bounds[1:], strict=True):
+        risks[i] = joined[first:last]
+    return risks
 
 
 def _table_chunks(members: list[int], prepared: list[_Prepared]) -> list[list[int]]:

@@ -52,9 +52,8 @@ Measured choice (``pcc bench mpc`` against IPOPT on the same problems; figures a
 ``inf = 1e4`` (its default 1e8 runs every QP to the iteration limit), ``mode = speed`` with
 ``iter_max = 50`` and ``warm_start = 1`` (fewer QP iterations from the shifted plan). The
 RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
-dynamics and rows, the part of the RTI outside the QP solver) of large problems (the
-quadrotor's; small ones are dominated by the QP solver) is compiled to C once per problem size
-and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
+dynamics and rows, the part of the RTI outside the QP solver) is compiled to C once per problem
+size and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
 ``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
 ready, and wherever there is no C compiler, the interpreted function is used, with the same
 results.
@@ -82,9 +81,9 @@ _QP_OPTIONS = {
     "hpipm": {"inf": 1e4, "hpipm": {"mode": "speed", "iter_max": 50, "warm_start": 1}},
     "piqp": {"piqp": {}},
 }
-# QP-data functions smaller than this are not compiled: their interpretation is a small part of
-# the RTI (the QP solver dominates), so the compiler's time would not pay back
-_CODEGEN_MIN_INSTRUCTIONS = 20_000
+# QP-data functions smaller than this stay interpreted: a compiler run for them would not pay
+# back (every filter problem is larger; compiled, its QP data costs a fraction of interpreted)
+_CODEGEN_MIN_INSTRUCTIONS = 1_000
 _IPOPT_OPTIONS = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False}
 
 

@@ -164,25 +164,25 @@ def arrival_steps(distance: float, speed: float, dt: float) -> int:
     return max(int(np.ceil(ARRIVAL_SLACK * distance / (speed * dt) + SETTLE_TIME / dt)), 1)
 
 
-def split_budget(budget: float, relevance: np.ndarray, floor_fraction: float = 0.05) -> np.ndarray:
-    """Per-neighbour probabilities ``(M,)`` summing to at most ``budget``.
+def split_budget(budget: float | np.ndarray, relevance: np.ndarray,
+                 floor_fraction: float = 0.05) -> np.ndarray:
+    """Per-neighbour probabilities ``(..., M)`` summing to at most ``budget``.
 
     Neighbours whose ``relevance`` (an upper estimate of the probability they can reach
     during the plan) is below ``floor_fraction * budget / M`` get that floor; the others share
     the rest equally. Every neighbour keeps a row: a far one whose risk grows unexpectedly is
-    still bounded by its floor.
+    still bounded by its floor. Leading axes are independent splits (several robots' steps in
+    one call), ``budget`` a number or one per split ``(...)``.
     """
     relevance = np.asarray(relevance, dtype=float)
-    m = len(relevance)
+    m = relevance.shape[-1]
     if m == 0:
-        return np.zeros(0)
+        return np.zeros(relevance.shape)
+    budget = np.asarray(budget, dtype=float)[..., None]
     floor = floor_fraction * budget / m
     relevant = relevance >= floor
-    shares = np.full(m, floor)
-    if relevant.any():
-        shares[relevant] = (budget - floor * np.count_nonzero(~relevant)) / np.count_nonzero(
-            relevant
-        )
+    sharing = np.count_nonzero(relevant, axis=-1)[..., None]
+    shares = np.where(relevant, (budget - floor * (m - sharing)) / np.maximum(sharing, 1), floor)
     return grid_floor(np.maximum(shares, MIN_BUDGET))
 
 
@@ -214,16 +214,18 @@ def reach_relevance(
     radius: np.ndarray,
     inflation: float = 2.0,
 ) -> np.ndarray:
-    """Cheap upper estimate ``(M,)`` of how much collision probability a neighbour can carry.
+    """Cheap upper estimate ``(..., M)`` of how much collision probability a neighbour can
+    carry.
 
-    ``robot_means (N, d)``, ``robot_covs (N, d, d)``: the warm start's planned steps;
-    ``means (M, N, d)``, ``covs (M, N, d, d)``: the neighbours'; ``radius (M,)`` combined radii.
+    ``robot_means (..., N, d)``, ``robot_covs (..., N, d, d)``: the warm start's planned
+    steps; ``means (..., M, N, d)``, ``covs (..., M, N, d, d)``: the neighbours'; ``radius
+    (..., M)`` combined radii (leading axes: several robots' steps in one call).
     :func:`halfspace_tail` with the relative covariance scaled by ``inflation^2``, maximised
     over the steps; the inflation covers the plan moving during the solve.
     """
-    rel = robot_means[None] - means  # (M, N, d)
-    cov = inflation**2 * (robot_covs[None] + covs)
-    return halfspace_tail(rel, cov, radius[:, None]).max(axis=1)
+    rel = robot_means[..., None, :, :] - means  # (..., M, N, d)
+    cov = inflation**2 * (robot_covs[..., None, :, :, :] + covs)
+    return halfspace_tail(rel, cov, radius[..., None]).max(axis=-1)
 
 
 def step_risk(

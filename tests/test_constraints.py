@@ -360,7 +360,7 @@ def test_coefficients_equal_the_recorded_reference(dim, method, eps):
 def test_covariance_fast_accept_matches_the_check(dim):
     """Exactly symmetric positive definite input is accepted as is; slightly asymmetric,
     singular and zero covariances take validation's path with the same result."""
-    from safety_filter.constraints import checked_covariance
+    from safety_filter.constraints import checked_covariance, plainly_valid_covariance
     from safety_filter.validation import check_covariance
 
     _, cov, _, _ = random_setup(70 + dim, 50, dim)
@@ -371,8 +371,13 @@ def test_covariance_fast_accept_matches_the_check(dim):
                   cov.tolist()):
         np.testing.assert_array_equal(checked_covariance("c", value, dim),
                                       check_covariance("c", value, dim))
+    assert plainly_valid_covariance(cov, dim)
+    assert not any(plainly_valid_covariance(value, dim) for value in (
+        asymmetric, np.zeros((4, dim, dim)), np.diag([0.04] + [0.0] * (dim - 1)), cov.tolist(),
+        cov.astype(np.float32), cov[:0]))
     bad = cov.copy()
     bad[3] *= -1
+    assert not plainly_valid_covariance(bad, dim)
     with pytest.raises(ValueError, match=r"c\[3\] is not positive semi-definite"):
         checked_covariance("c", bad, dim)
 

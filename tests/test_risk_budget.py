@@ -18,6 +18,7 @@ from safety_filter.risk import (
     RiskBudget,
     arrival_steps,
     grid_floor,
+    reach_relevance,
     split_budget,
     step_risk,
 )
@@ -176,6 +177,29 @@ def test_split_budget_sums_to_at_most_the_budget_and_favours_the_near_neighbours
     np.testing.assert_array_equal(grid_floor(shares), shares)  # on the grid, rounded down
     assert np.all(grid_floor(np.array([0.3, 7e-5])) <= [0.3, 7e-5])
 
+
+
+def test_split_and_relevance_of_several_robots_are_each_robots_own_numbers():
+    """Leading axes are independent robots: each row is, bit for bit, that robot's own call
+    (the filter forms the steps of robots certified together in one call)."""
+    rng = np.random.default_rng(3)
+    robots, m, n = 3, 4, 6
+    robot_means, means = rng.normal(size=(robots, n, 2)), rng.normal(size=(robots, m, n, 2))
+    a, b = rng.normal(size=(robots, n, 2, 2)), rng.normal(size=(robots, m, n, 2, 2))
+    robot_covs = 0.05 * a @ np.swapaxes(a, -1, -2)
+    covs = 0.05 * b @ np.swapaxes(b, -1, -2)
+    radius = rng.uniform(0.2, 0.5, size=(robots, m))
+    budgets = np.array([1e-4, 3e-3, 2e-2])
+    relevance = reach_relevance(robot_means, robot_covs, means, covs, radius)
+    shares = split_budget(budgets, relevance)
+    assert relevance.shape == shares.shape == (robots, m)
+    for r in range(robots):
+        own = reach_relevance(robot_means[r], robot_covs[r], means[r], covs[r], radius[r])
+        np.testing.assert_array_equal(relevance[r], own)
+        np.testing.assert_array_equal(shares[r], split_budget(float(budgets[r]), own))
+    # a robot whose neighbours are all far gets the floor for each, and still sums within
+    far = split_budget(np.array([1e-4, 1e-4]), np.array([[0.0, 0.0], [0.5, 0.0]]))
+    assert far[0, 0] == far[0, 1] < 0.05e-4 and far[1].sum() <= 1e-4 < 2 * far[1, 0]
 
 def test_step_risk_is_an_upper_bound_of_the_exact_probability():
     means = np.array([[0.5, 0.0], [0.0, 0.9], [3.0, 3.0]])
