@@ -260,6 +260,10 @@ class _Prepared(_Started):
     pairs: _Pairs | None  # None without neighbours
 
 
+# the fields a _Prepared takes over from its _Started, after ``elapsed`` (its first)
+_CARRIED = tuple(f.name for f in fields(_Started))[1:]
+
+
 @dataclass(frozen=True)
 class _Solved:
     """One robot's step up to its risk charge (:meth:`SafetyFilter._solved`): what the charge
@@ -979,9 +983,8 @@ def _prepared_together(filters: Sequence[SafetyFilter], started: Sequence[_Start
             pairs[i] = _Pairs(centres[r], d_ref[r], cov_robot[r], cov_obstacle[r],
                               pair_radii[r], flat_epsilon[r])
     share = (time.perf_counter() - start) / max(len(started), 1)
-    return [_Prepared(**{f.name: getattr(s, f.name) for f in fields(_Started)} | {
-        "elapsed": s.elapsed + share}, pair_epsilon=e, pairs=p)
-        for s, e, p in zip(started, epsilon, pairs, strict=True)]
+    return [_Prepared(s.elapsed + share, *(getattr(s, name) for name in _CARRIED), e, p)
+            for s, e, p in zip(started, epsilon, pairs, strict=True)]
 
 
 def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]

@@ -206,18 +206,15 @@ def filter_cost(
     """
     weight = _input_weight(model)
     continuation = model.kinematics.filter_continuation(model, u_nominal)
-    u_weight = np.tile(continuation.input_scale * plan_weight * weight, (horizon, 1))
-    u_weight[0] = weight
-    u_ref = np.tile(continuation.inputs, (horizon, 1))
-    u_ref[0] = u_nominal
-    x_weight = np.tile(continuation.state_weights, (horizon, 1))
+    nx, nu = model.state_dim, model.input_dim
+    u_weight, u_ref = np.empty((horizon, nu)), np.empty((horizon, nu))
+    x_weight, x_ref = np.empty((horizon, nx)), np.empty((horizon, nx))
+    u_weight[1:], u_weight[0] = continuation.input_scale * plan_weight * weight, weight
+    u_ref[1:], u_ref[0] = continuation.inputs, u_nominal
+    x_weight[1:] = continuation.state_weights
     x_weight[0] = 0.0  # no state term on x_1: u_0 is the nominal command projected, alone
-    return CostParameters(
-        u_ref=u_ref,
-        u_weight=u_weight,
-        x_ref=np.tile(continuation.states, (horizon, 1)),
-        x_weight=x_weight,
-    )
+    x_ref[:] = continuation.states
+    return CostParameters(u_ref=u_ref, u_weight=u_weight, x_ref=x_ref, x_weight=x_weight)
 
 
 def goal_cost(
@@ -383,7 +380,7 @@ class ChanceConstrainedMPC:
         except RuntimeError as error:  # a solver crash is reported, never raised
             w, lam_g, jac = w0, np.zeros(layout.n_g), None
             success, status, iterations = False, f"exception: {error}", 0
-        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(lam_g))):
+        if not (np.isfinite(w).all() and np.isfinite(lam_g).all()):
             w, lam_g, jac = w0, np.zeros(layout.n_g), None
             success, status = False, f"non-finite solution ({status})"
         if jac is None:
