@@ -598,8 +598,8 @@ class SafetyFilter:
         robot_covs = self._propagate(p.cov, jacobians)
         pairs = _prepared_together([self], [replace(p, guess_states=states, robot_covs=robot_covs)],
                                    [p.pair_epsilon])[0].pairs
-        collision = self._rows(p.mpc, pairs, None if pairs is None
-                               else pair_coefficients(self.method, *pairs.arguments()))
+        collision = self._rows(p.mpc, pairs, None if pairs is None else _scaled_rows(
+            pair_coefficients(self.method, *pairs.arguments()), pairs.d_ref, self.margin))
         problem = MPCProblem(p.mean, states, inputs, p.cost, collision)
         return p.mpc.solve(problem), collision, robot_covs, problem
 
@@ -760,10 +760,10 @@ class SafetyFilter:
 
     def _rows(
         self, mpc: ChanceConstrainedMPC, pairs: _Pairs | None,
-        coefficients: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
     ) -> CollisionParameters:
-        """The MPC's rows from the pairs' coefficients (flat ``quadratic, linear, offset``),
-        each scaled by its gradient at the reference, the margin added; unused slots give 1."""
+        """The MPC's rows in its neighbour slots from the pairs' :func:`_scaled_rows` (flat
+        ``quadratic, linear, offset``); unused slots give 1."""
         n, d, m = self.horizon, self.model.position_dim, mpc.max_neighbours
         centres = np.zeros((n, m, d))
         quadratic = np.zeros((n, m, d, d))
@@ -772,13 +772,8 @@ class SafetyFilter:
         if pairs is not None:
             k = pairs.centres.shape[1]
             centres[:, :k] = pairs.centres
-            d_ref = pairs.d_ref.reshape(n, k, d)
-            q, c, b = (a.reshape((n, k) + a.shape[1:]) for a in coefficients)
-            gradient = 2.0 * np.einsum("kjab,kjb->kja", q, d_ref) + c
-            scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
-            quadratic[:, :k] = q * scale[..., None, None]
-            linear[:, :k] = c * scale[..., None]
-            offset[:, :k] = b * scale + self.margin
+            q, c, b = (a.reshape((n, k) + a.shape[1:]) for a in rows)
+            quadratic[:, :k], linear[:, :k], offset[:, :k] = q, c, b
         return CollisionParameters(centres, quadratic, linear, offset)
 
     def _fallback(
@@ -949,14 +944,14 @@ def _prepared_together(filters: Sequence[SafetyFilter], started: Sequence[_Start
             epsilon[i] = np.zeros((f.horizon, 0))
     for (n, k, d, split), members in shapes.items():
         group = [started[i] for i in members]
-        positions = np.stack([s.guess_states[1:, :d] for s in group])  # (R, N, d)
-        own = np.stack([s.robot_covs[1:, :d, :d] for s in group])  # (R, N, d, d)
-        means = np.stack([s.means[:, 1:] for s in group])  # (R, k, N, d)
-        covs = np.stack([s.covs[:, 1:] for s in group])  # (R, k, N, d, d)
-        radius = np.stack([filters[i].robot_radius + s.radii for i, s in zip(members, group,
+        positions = np.array([s.guess_states[1:, :d] for s in group])  # (R, N, d)
+        own = np.array([s.robot_covs[1:, :d, :d] for s in group])  # (R, N, d, d)
+        means = np.array([s.means[:, 1:] for s in group])  # (R, k, N, d)
+        covs = np.array([s.covs[:, 1:] for s in group])  # (R, k, N, d, d)
+        radius = np.array([filters[i].robot_radius + s.radii for i, s in zip(members, group,
                                                                               strict=True)])
         if pair_epsilon is not None:
-            shares = np.stack([epsilon[i] for i in members])  # (R, N, k)
+            shares = np.array([epsilon[i] for i in members])  # (R, N, k)
         elif split:
             budgets = np.array([s.budget for s in group])
             shares = np.broadcast_to(split_budget(budgets, reach_relevance(
@@ -965,10 +960,10 @@ def _prepared_together(filters: Sequence[SafetyFilter], started: Sequence[_Start
             shares = np.broadcast_to(np.array([filters[i].step_epsilon for i in members])[
                 :, None, None], (len(group), n, k))
         if not plainly_valid_covariance(own, d):
-            own = np.stack([checked_covariance("cov_robot", s.robot_covs[1:, :d, :d], d)
+            own = np.array([checked_covariance("cov_robot", s.robot_covs[1:, :d, :d], d)
                             for s in group])
         if not plainly_valid_covariance(covs, d):
-            covs = np.stack([checked_covariance("cov_obstacle", s.covs[:, 1:], d)
+            covs = np.array([checked_covariance("cov_obstacle", s.covs[:, 1:], d)
                              for s in group])
         centres = np.swapaxes(means, 1, 2)  # (R, N, k, d)
         d_ref = (positions[:, :, None] - centres).reshape(len(group), n * k, d)
@@ -993,19 +988,23 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
     :func:`_table_chunks`), each step solved in order, then every risk charge in one call
     and each step accounted and reported in order."""
     start = time.perf_counter()
-    coefficients: list[tuple[np.ndarray, ...] | None] = [None] * len(prepared)
+    scaled: list[tuple[np.ndarray, ...] | None] = [None] * len(prepared)
     for method in dict.fromkeys(f.method for f in filters):
         members = [i for i, (f, p) in enumerate(zip(filters, prepared, strict=True))
                    if f.method == method and p.pairs is not None]
         for chunk in _table_chunks(members, prepared):
-            joined = pair_coefficients(method, *(
-                np.concatenate(parts) for parts in zip(*(prepared[i].pairs.arguments()
-                                                         for i in chunk), strict=True)))
-            bounds = np.cumsum([0] + [len(prepared[i].pairs.radius) for i in chunk])
+            arguments = [np.concatenate(parts) for parts in zip(
+                *(prepared[i].pairs.arguments() for i in chunk), strict=True)]
+            counts = [len(prepared[i].pairs.radius) for i in chunk]
+            margins = {filters[i].margin for i in chunk}
+            joined = _scaled_rows(pair_coefficients(method, *arguments), arguments[0],
+                                  margins.pop() if len(margins) == 1 else np.repeat(
+                                      [filters[i].margin for i in chunk], counts))
+            bounds = np.cumsum([0] + counts)
             for i, first, last in zip(chunk, bounds[:-1], bounds[1:], strict=True):
-                coefficients[i] = tuple(a[first:last] for a in joined)
+                scaled[i] = tuple(a[first:last] for a in joined)
     rows = [f._rows(p.mpc, p.pairs, c)
-            for f, p, c in zip(filters, prepared, coefficients, strict=True)]
+            for f, p, c in zip(filters, prepared, scaled, strict=True)]
     share = (time.perf_counter() - start) / max(len(prepared), 1)
     solved, elapsed = [], []
     for f, p, r in zip(filters, prepared, rows, strict=True):
@@ -1017,6 +1016,18 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
     share = (time.perf_counter() - start) / max(len(solved), 1)
     return [f._accounted(s, risk, time.perf_counter() - e - share)
             for f, s, risk, e in zip(filters, solved, risks, elapsed, strict=True)]
+
+
+def _scaled_rows(coefficients: tuple[np.ndarray, np.ndarray, np.ndarray], d_ref: np.ndarray,
+                 margin: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flat pair coefficients ``quadratic (B, d, d), linear (B, d), offset (B,)`` as MPC rows:
+    each scaled by the inverse norm of its gradient at the pair's reference ``d_ref (B, d)``
+    (floored at ``_MIN_GRADIENT``), so that row values and slacks are about distances in
+    metres, and ``margin`` (m; a number or one per pair) added to the offset."""
+    q, c, b = coefficients
+    gradient = 2.0 * np.einsum("pab,pb->pa", q, d_ref) + c
+    scale = 1.0 / np.maximum(np.linalg.norm(gradient, axis=-1), _MIN_GRADIENT)
+    return q * scale[:, None, None], c * scale[:, None], b * scale + margin
 
 
 def _risks_together(filters: Sequence[SafetyFilter], prepared: Sequence[_Prepared],
@@ -1039,15 +1050,15 @@ def _risks_together(filters: Sequence[SafetyFilter], prepared: Sequence[_Prepare
         model = filters[members[0]].model
         d = model.position_dim
         means, jacobians = model.step_with_jacobian_batch(
-            np.stack([prepared[i].mean for i in members]),
-            np.stack([solved[i].u_safe for i in members]))
+            np.array([prepared[i].mean for i in members]),
+            np.array([solved[i].u_safe for i in members]))
         for mean, jac, i in zip(means, jacobians, members, strict=True):
             cov = jac @ prepared[i].cov @ jac.T + filters[i].process_cov
             next_means[i], next_covs[i] = mean[:d], 0.5 * (cov + cov.T)[:d, :d]
     counts = [len(prepared[i].radii) for i in charged]
     joined = step_risk(
-        np.repeat(np.stack([next_means[i] for i in charged]), counts, axis=0),
-        np.repeat(np.stack([next_covs[i] for i in charged]), counts, axis=0),
+        np.repeat(np.array([next_means[i] for i in charged]), counts, axis=0),
+        np.repeat(np.array([next_covs[i] for i in charged]), counts, axis=0),
         np.concatenate([prepared[i].means[:, 1] for i in charged]),
         np.concatenate([prepared[i].covs[:, 1] for i in charged]),
         np.repeat([filters[i].robot_radius for i in charged], counts),
