@@ -195,30 +195,39 @@ def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 6
 
 def _propagation_inputs(model: str, n_agents: int, seed: int, max_steps: int) -> list[tuple]:
     """``propagate_covariance`` arguments of every filter solve of one swap (recorded by
-    wrapping the filter's reference to it for the episode)."""
+    wrapping the filter's references to it and to ``propagate_covariances`` for the episode;
+    a call for several robots is recorded as one call per robot)."""
     import numpy as np
 
     import pcc_envs
-    import safety_filter.filter
+    import safety_filter.filter as module
     from agents.goal_seeking import GoalSeeking
     from safety_filter.wrappers import SafetyFilterWrapper
 
-    recorded, original = [], safety_filter.filter.propagate_covariance
+    recorded, single, together = [], module.propagate_covariance, module.propagate_covariances
 
-    def record(*args):
+    def record_single(*args):
         recorded.append(tuple(np.copy(a) if isinstance(a, np.ndarray) else a for a in args))
-        return original(*args)
+        return single(*args)
+
+    def record_together(covs, jacobians, process_covs, measurement=None, template=None):
+        for r in range(len(covs)):
+            recorded.append((covs[r].copy(), jacobians[r].copy(), process_covs[r].copy(),
+                             None if measurement is None else (measurement[0],
+                                                               measurement[1][r].copy()),
+                             template))
+        return together(covs, jacobians, process_covs, measurement, template)
 
     env = SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
                                                     scenario="swap", max_steps=max_steps))
     policy = GoalSeeking(keep_right=0.5)
     observations, _ = env.reset(seed=seed)
-    safety_filter.filter.propagate_covariance = record
+    module.propagate_covariance, module.propagate_covariances = record_single, record_together
     try:
         while env.agents:
             observations, *_ = env.step(policy.act(observations, env))
     finally:
-        safety_filter.filter.propagate_covariance = original
+        module.propagate_covariance, module.propagate_covariances = single, together
     return recorded
 
 

@@ -22,7 +22,7 @@ from pcc_envs.kinematics import wrap_angle
 from pcc_envs.models import BufferedFunction, RobotModel
 
 __all__ = ["ExtendedKalmanFilter", "check_covariance", "joseph_update", "propagate_covariance",
-           "wrap_angle"]
+           "propagate_covariances", "wrap_angle"]
 
 
 def _symmetrise(cov: np.ndarray) -> np.ndarray:
@@ -70,24 +70,61 @@ def propagate_covariance(
     arithmetic of the Jacobians' constant entries; it is used only when every ``A_k`` has
     exactly those constants (else the dense function runs).
     """
-    cov = np.asarray(cov, dtype=float)
+    noise = None if measurement is None else (measurement[0], np.asarray(measurement[1])[None])
+    return propagate_covariances(np.asarray(cov, dtype=float)[None],
+                                 np.asarray(jacobians, dtype=float)[None],
+                                 np.asarray(process_cov, dtype=float)[None], noise, template)[0]
+
+
+def propagate_covariances(
+    covs: np.ndarray,
+    jacobians: np.ndarray,
+    process_covs: np.ndarray,
+    measurement: tuple[tuple[int, ...], np.ndarray] | None = None,
+    template: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`propagate_covariance` of ``R`` robots in one call: ``covs (R, nx, nx)``,
+    ``jacobians (R, N, nx, nx)``, ``process_covs (R, nx, nx)``, ``measurement = (measured
+    indices, noise covariances (R, nz, nz))``; returns ``(R, N + 1, nx, nx)``.
+
+    One mapped CasADi function runs the recursion of every robot (the robots whose Jacobians
+    have ``template``'s constants together, the others with the dense function), the same
+    instructions per robot: each robot gets the numbers of its own call, for the per-call
+    cost of one.
+    """
+    covs = np.asarray(covs, dtype=float)
     jacobians = np.asarray(jacobians, dtype=float)
-    nx, steps = cov.shape[-1], len(jacobians)
-    if template is not None and ((jacobians != template) & ~np.isnan(template)).any():
-        template = None  # a constant entry differs: these are not the template's Jacobians
+    process_covs = np.asarray(process_covs, dtype=float)
+    count, steps, nx = jacobians.shape[0], jacobians.shape[1], covs.shape[-1]
     measured = None if measurement is None else tuple(int(i) for i in measurement[0])
-    riccati = _riccati(nx, steps, measured,
-                       None if template is None else np.asarray(template, float).tobytes())
-    args = [cov, jacobians, process_cov] + ([measurement[1]] if measured is not None else [])
-    out = riccati.evaluate(*(np.ravel(np.asarray(a, dtype=float)) for a in args))[0]
-    return out.reshape(steps + 1, nx, nx).copy()
+    noise = None if measurement is None else np.asarray(measurement[1], dtype=float)
+    fits = np.zeros(count, dtype=bool)
+    if template is not None:  # a constant entry differs: not the template's Jacobians
+        fits = ~((jacobians != template) & ~np.isnan(template)).any(axis=(1, 2, 3))
+        template = np.asarray(template, dtype=float).tobytes()
+    out = np.empty((count, steps + 1, nx, nx))
+    for key, rows in ((template, fits), (None, ~fits)):
+        if not rows.any():
+            continue
+        every = bool(rows.all())
+        args = [a if every else a[rows] for a in (covs, jacobians, process_covs)
+                ] + ([] if noise is None else [noise if every else noise[rows]])
+        riccati = _riccati(nx, steps, measured, key, int(rows.sum()))
+        result = riccati.evaluate(*(np.ravel(a) for a in args))[0].reshape(-1, steps + 1, nx, nx)
+        if every:
+            out[...] = result
+        else:
+            out[rows] = result
+    return out
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _riccati(nx: int, steps: int, measured: tuple[int, ...] | None,
-             template: bytes | None) -> BufferedFunction:
+             template: bytes | None, count: int = 1) -> BufferedFunction:
     """The recursion of :func:`propagate_covariance` as a buffered CasADi function of the
-    row-major flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``.
+    row-major flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``,
+    mapped over ``count`` robots (each input and the output: the robots' flattened blocks one
+    after another).
 
     Only the lower triangle of every ``P_k`` is computed (``SX`` functions evaluate only what
     their outputs depend on); the gain solves ``S K^T = H P`` by Cholesky (``S = H P H^T + R``
@@ -124,7 +161,8 @@ def _riccati(nx: int, steps: int, measured: tuple[int, ...] | None,
                                          else constants[i, j])
         prior = _symmetric(ca.mtimes([block, prior, block.T]) + process)
         outputs.append(ca.reshape(prior.T, -1, 1))
-    return BufferedFunction(ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)]))
+    function = ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)])
+    return BufferedFunction(function if count == 1 else function.map(count))
 
 
 def _row_major(flat: ca.SX, rows: int, columns: int) -> ca.SX:

@@ -57,7 +57,12 @@ from typing import Any
 
 import numpy as np
 
-from pcc_envs.ekf import check_covariance, propagate_covariance, wrap_angle
+from pcc_envs.ekf import (
+    check_covariance,
+    propagate_covariance,
+    propagate_covariances,
+    wrap_angle,
+)
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
@@ -462,13 +467,13 @@ class SafetyFilter:
         """
         return certify_together([(self, belief, u_nominal, neighbours, destination)])[0]
 
-    def _prepare_certify(
+    def _certify_request(
         self, belief: Any, u_nominal: Any, neighbours: Sequence[Any],
         destination: np.ndarray | None,
-    ) -> _Started:
-        """:meth:`certify_action`'s arguments checked, and its step up to the pairs."""
+    ) -> _StartRequest:
+        """:meth:`certify_action`'s arguments checked, as the request of its step."""
         u_nominal = np.asarray(u_nominal, dtype=float)
-        if u_nominal.shape != (self.model.input_dim,) or not np.all(np.isfinite(u_nominal)):
+        if u_nominal.shape != (self.model.input_dim,) or not np.isfinite(u_nominal).all():
             raise ValueError(
                 f"u_nominal must be a finite array of shape ({self.model.input_dim},), "
                 f"got {u_nominal!r}"
@@ -476,7 +481,7 @@ class SafetyFilter:
         cost = filter_cost(self.model, self.horizon, u_nominal)
         if destination is not None:
             destination = self._checked_position("destination", destination)
-        return self._start(belief, neighbours, cost, u_nominal, u_nominal, destination)
+        return belief, neighbours, cost, u_nominal, u_nominal, destination
 
     def plan_to_goal(
         self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any],
@@ -493,9 +498,9 @@ class SafetyFilter:
         destination = goal if destination is None else self._checked_position(
             "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        started = self._start(belief, neighbours, cost, self.model.fallback_input, None,
-                              destination)
-        return _solve_together([self], _prepared_together([self], [started]))[0]
+        started = _started_together([self], [(belief, neighbours, cost, self.model.fallback_input,
+                                               None, destination)])
+        return _solve_together([self], _prepared_together([self], started))[0]
 
     # ------------------------------------------------------------------ internals
     def _checked_position(self, name: str, position: Any) -> np.ndarray:
@@ -512,32 +517,6 @@ class SafetyFilter:
         distance = float(np.linalg.norm(destination - mean[: self.model.position_dim]))
         return arrival_steps(distance, self.model.kinematics.travel_speed(self.model),
                              self.model.dt)
-
-    def _start(
-        self,
-        belief: Any,
-        neighbours: Sequence[Any],
-        cost: CostParameters,
-        cold_input: np.ndarray,
-        u_nominal: np.ndarray | None,
-        destination: np.ndarray | None,
-    ) -> _Started:
-        """The step up to its pairs: validate, warm start, covariances along it, and with
-        ``risk_allocation="episode"`` this step's budget
-        :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected until
-        ``destination``, from the belief mean)."""
-        start = time.perf_counter()
-        mean, cov = self._checked_belief(belief)
-        names, radii, means, covs = self._checked_neighbours(neighbours)
-        mpc = self._mpc_for(len(names))
-        guess_states, guess_inputs, jacobians = self._warm_start(mean, cold_input)
-        robot_covs = self._propagate(cov, jacobians)
-        budget = None
-        if self.risk_allocation == "episode":
-            budget = self.budget.allocation(self._arrival(guess_states[0], destination))
-            self.step_epsilon = budget
-        return _Started(time.perf_counter() - start, cost, u_nominal, mean, cov, names, radii,
-                        means, covs, mpc, guess_states, guess_inputs, robot_covs, budget)
 
     def _solved(self, prepared: _Prepared, collision: CollisionParameters) -> _Solved:
         """The step from its chance-constraint rows to its input: solve, check, plan choice
@@ -723,9 +702,11 @@ class SafetyFilter:
         return self._mpc
 
     def _warm_start(
-        self, mean: np.ndarray, cold_input: np.ndarray
+        self, mean: np.ndarray, cold_input: np.ndarray, last_state: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Shifted previous plan (``x_0`` = belief mean) and the Jacobians along it.
+        """Shifted previous plan (``x_0`` = belief mean) and the Jacobians along it;
+        ``last_state`` is the model's step from the previous plan's last state and input
+        (``None`` without a previous plan).
 
         Without a previous plan: the rollout of ``cold_input`` from the mean, or of the model's
         fallback input for a model with state limits (a quadrotor holding a nominal body rate
@@ -740,7 +721,7 @@ class SafetyFilter:
         prev_states, prev_inputs = self._plan_states, self._plan_inputs
         states, inputs = np.empty_like(prev_states), np.empty_like(prev_inputs)
         states[:-1], inputs[:-1], inputs[-1] = prev_states[1:], prev_inputs[1:], prev_inputs[-1]
-        states[-1] = model.step(prev_states[-1], prev_inputs[-1])
+        states[-1] = last_state
         if model.angle_indices:  # keep the plan's angles continuous with the wrapped belief
             idx = list(model.angle_indices)
             delta = mean[idx] - states[0, idx]
@@ -890,6 +871,11 @@ class SafetyFilter:
         return names, np.array(radii), np.stack(means), np.stack(covs)
 
 
+#: One robot's step before checking: belief, neighbours, cost, the input of a cold start,
+#: the nominal input (``None`` for :meth:`SafetyFilter.plan_to_goal`), the destination.
+_StartRequest = tuple[Any, Sequence[Any], CostParameters, np.ndarray, "np.ndarray | None",
+                      "np.ndarray | None"]
+
 #: One robot's :meth:`SafetyFilter.certify_action` arguments: the filter, the belief, the
 #: nominal input, the neighbours and the destination (``None``: none).
 CertifyRequest = tuple["SafetyFilter", Any, Any, Sequence[Any], "np.ndarray | None"]
@@ -908,9 +894,76 @@ def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarra
     ones. An invalid request raises before any robot is solved.
     """
     filters = [request[0] for request in requests]
-    started = [f._prepare_certify(belief, u_nominal, neighbours, destination)
-               for f, belief, u_nominal, neighbours, destination in requests]
+    started = _started_together(filters, [
+        f._certify_request(belief, u_nominal, neighbours, destination)
+        for f, belief, u_nominal, neighbours, destination in requests])
     return _solve_together(filters, _prepared_together(filters, started))
+
+
+def _started_together(filters: Sequence[SafetyFilter], requests: Sequence[_StartRequest]
+                      ) -> list[_Started]:
+    """Every robot's step up to its pairs: its belief and neighbours checked, the warm start
+    (:meth:`SafetyFilter._warm_start`; the previous plans' new last states from one model
+    call per model), the covariances along it (:func:`pcc_envs.ekf.propagate_covariances`,
+    one call per shape) and, with ``risk_allocation="episode"``, this step's budget
+    :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected until the
+    destination, from the belief mean). Every request is checked before any budget is
+    allocated; each step's ``elapsed`` is an even share of the call."""
+    start = time.perf_counter()
+    beliefs = [f._checked_belief(request[0]) for f, request in zip(filters, requests,
+                                                                   strict=True)]
+    neighbours = [f._checked_neighbours(request[1]) for f, request in zip(filters, requests,
+                                                                          strict=True)]
+    mpcs = [f._mpc_for(len(names)) for f, (names, *_) in zip(filters, neighbours, strict=True)]
+    last: list[np.ndarray | None] = [None] * len(filters)
+    shifted: dict[int, list[int]] = {}
+    for i, f in enumerate(filters):
+        if f._plan_states is not None:
+            shifted.setdefault(id(f.model), []).append(i)
+    for members in shifted.values():
+        states = filters[members[0]].model.step_batch(
+            np.array([filters[i]._plan_states[-1] for i in members]),
+            np.array([filters[i]._plan_inputs[-1] for i in members]))
+        for i, state in zip(members, states, strict=True):
+            last[i] = state
+    warm = [f._warm_start(mean, request[3], state) for f, (mean, _), request, state in zip(
+        filters, beliefs, requests, last, strict=True)]
+    robot_covs = _propagated(filters, [cov for _, cov in beliefs], [w[2] for w in warm])
+    budgets: list[float | None] = []
+    for f, (guess_states, *_), request in zip(filters, warm, requests, strict=True):
+        budget = None
+        if f.risk_allocation == "episode":
+            budget = f.budget.allocation(f._arrival(guess_states[0], request[5]))
+            f.step_epsilon = budget
+        budgets.append(budget)
+    share = (time.perf_counter() - start) / max(len(filters), 1)
+    return [_Started(share, request[2], request[4], mean, cov, *checked, mpc, states, inputs,
+                     covs, budget)
+            for request, (mean, cov), checked, mpc, (states, inputs, _), covs, budget in zip(
+                requests, beliefs, neighbours, mpcs, warm, robot_covs, budgets, strict=True)]
+
+
+def _propagated(filters: Sequence[SafetyFilter], covs: Sequence[np.ndarray],
+                jacobians: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Every robot's :meth:`SafetyFilter._propagate`, in one
+    :func:`~pcc_envs.ekf.propagate_covariances` call per (model, horizon, measured
+    components): each robot's numbers are those of its own call."""
+    result: list[np.ndarray] = [np.empty(0)] * len(filters)
+    shapes: dict[tuple, list[int]] = {}
+    for i, f in enumerate(filters):
+        measured = None if f._measurement is None else f._measurement[0]
+        shapes.setdefault((id(f.model), len(jacobians[i]), measured), []).append(i)
+    for members in shapes.values():
+        first = filters[members[0]]
+        measurement = None if first._measurement is None else (
+            first._measurement[0], np.array([filters[i]._measurement[1] for i in members]))
+        out = propagate_covariances(
+            np.array([covs[i] for i in members]), np.array([jacobians[i] for i in members]),
+            np.array([filters[i].process_cov for i in members]), measurement,
+            first.model.jacobian_template)
+        for r, i in enumerate(members):
+            result[i] = out[r]
+    return result
 
 
 def _prepared_together(filters: Sequence[SafetyFilter], started: Sequence[_Started],

@@ -177,3 +177,29 @@ def test_propagation_template_applies_only_to_jacobians_with_its_constants():
     np.testing.assert_allclose(propagate_covariance(cov0, jacobians, q, template=template),
                                np.array(expected), rtol=1e-12)
     assert propagate_covariance(cov0, jacobians[:0], q, template=template).shape == (1, 3, 3)
+
+
+@pytest.mark.parametrize("measured", [False, True])
+def test_propagating_several_robots_gives_each_its_own_numbers(measured):
+    """``propagate_covariances`` of robots with and without the template's constants (a
+    dense and a structured group in one call) is, bit for bit, each robot's own call."""
+    from pcc_envs.ekf import propagate_covariance, propagate_covariances
+
+    model = unicycle()
+    template = model.jacobian_template
+    rng = np.random.default_rng(8)
+    robots, steps = 5, 6
+    jacobians = np.where(np.isnan(template), rng.normal(size=(robots, steps, 3, 3)), template)
+    jacobians[3, 2, 1, 0] = 0.5  # robot 3 breaks a structural zero: the dense function
+    a = rng.normal(size=(robots, 3, 3))
+    covs = 0.01 * a @ np.swapaxes(a, -1, -2) + 1e-3 * np.eye(3)
+    q = np.array([np.diag(rng.uniform(1e-5, 1e-4, 3)) for _ in range(robots)])
+    noise = np.array([np.diag(rng.uniform(1e-4, 1e-3, 3)) for _ in range(robots)])
+    indices = model.measurement_indices
+    together = propagate_covariances(covs, jacobians, q, (indices, noise) if measured else None,
+                                     template)
+    assert together.shape == (robots, steps + 1, 3, 3)
+    for r in range(robots):
+        own = propagate_covariance(covs[r], jacobians[r], q[r],
+                                   (indices, noise[r]) if measured else None, template)
+        np.testing.assert_array_equal(together[r], own)
