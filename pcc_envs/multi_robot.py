@@ -140,6 +140,7 @@ class MultiRobotEnv(ParallelEnv):
         self._clipped_total = np.zeros(n, dtype=int)
         self._step_count = 0
         self._plans: dict[str, Plan] = {}
+        self._predicted: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._record: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._observe = ObservationBuilder(
             self.config.model,
@@ -298,19 +299,14 @@ class MultiRobotEnv(ParallelEnv):
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
             raise ValueError(f"horizon: must be an integer >= 0, got {horizon!r}")
         others = [j for j in range(self.config.n_agents) if j != i]
-        unplanned = np.array(
-            [j for j in others if self.possible_agents[j] not in self._plans], dtype=int
-        )
-        if len(unplanned):  # (once every robot has published a plan, none is needed)
-            cv_means, cv_covs = self._constant_velocity(unplanned, horizon)
-        cv_index = {j: k for k, j in enumerate(unplanned)}
         result = []
         for j in others:
             name = self.possible_agents[j]
             if name in self._plans:
                 means, covs = shifted_plan(self._plans[name], self._step_count, horizon)
             else:
-                means, covs = cv_means[cv_index[j]], cv_covs[cv_index[j]]
+                cv_means, cv_covs = self._constant_velocity(horizon)
+                means, covs = cv_means[j].copy(), cv_covs[j].copy()
             result.append(Neighbour(name, "robot", self.robot_radius, means, covs))
         s = self._scenario
         for k in range(len(s.obstacle_radii)):
@@ -388,6 +384,7 @@ class MultiRobotEnv(ParallelEnv):
         self._mean[live], self._cov[live] = self._ekf.update(mean, cov, z)
         self._speeds[live] = u[:, 0]
         self._step_count += 1
+        self._predicted = {}
 
     def _true_gaps(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth surface gaps (m) ``(n, n + m)`` from each robot to every other robot
@@ -402,17 +399,23 @@ class MultiRobotEnv(ParallelEnv):
         gaps[self._diagonal] = np.inf
         return gaps, distance[self._diagonal[0], -n + self._diagonal[0]]
 
-    def _constant_velocity(self, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-        d = self.model.position_dim
-        means = self._mean[rows]
-        moving = self._active[rows]
-        jac = self.model.kinematics.position_velocity_map(means, self._speeds[rows], moving)
-        jac_t = np.swapaxes(jac, 1, 2)
-        joint_cov = jac @ self._cov[rows] @ jac_t
-        joint_process = jac @ self._process_cov @ jac_t
-        joint_process[~moving] = 0.0
-        vel = self.model.kinematics.velocities(means, self._speeds[rows]) * moving[:, None]
-        return constant_velocity(means[:, :d], vel, joint_cov, joint_process, self.dt, horizon)
+    def _constant_velocity(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every robot's constant-velocity prediction over ``horizon`` steps (means
+        ``(n, horizon + 1, d)``, covariances ``(n, horizon + 1, d, d)``; done robots stay put),
+        computed once per env step and horizon: every robot without a plan is predicted the
+        same way for each robot that asks."""
+        if horizon not in self._predicted:
+            d = self.model.position_dim
+            means, moving = self._mean, self._active
+            jac = self.model.kinematics.position_velocity_map(means, self._speeds, moving)
+            jac_t = np.swapaxes(jac, 1, 2)
+            joint_cov = jac @ self._cov @ jac_t
+            joint_process = jac @ self._process_cov @ jac_t
+            joint_process[~moving] = 0.0
+            vel = self.model.kinematics.velocities(means, self._speeds) * moving[:, None]
+            self._predicted[horizon] = constant_velocity(means[:, :d], vel, joint_cov,
+                                                         joint_process, self.dt, horizon)
+        return self._predicted[horizon]
 
     def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
         obs = self._observe(

@@ -120,6 +120,28 @@ def test_accessor_contract():
     np.testing.assert_allclose(cleared.means[0], env.belief("robot_1").mean[:2])
 
 
+
+def test_constant_velocity_predictions_follow_the_state_and_are_the_callers_own():
+    """Every robot without a plan is predicted once per env step and horizon: each caller
+    gets the same numbers, its own arrays (changing them changes nobody else's), and the
+    predictions after a step are those of the new beliefs."""
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="random")
+    env.reset(seed=4)
+
+    def robot_2(agent: str, horizon: int = 4):
+        return {nb.name: nb for nb in env.neighbour_predictions(agent, horizon)}["robot_2"]
+
+    first, second = robot_2("robot_0"), robot_2("robot_1")
+    np.testing.assert_array_equal(first.means, second.means)
+    first.means[:] = 99.0
+    first.covs[:] = 0.0
+    np.testing.assert_array_equal(robot_2("robot_1").means, second.means)
+    assert robot_2("robot_0", 2).means.shape == (3, 2)  # another horizon, its own prediction
+    env.step({a: np.array([1.0, 0.5]) for a in env.agents})
+    moved = robot_2("robot_0")
+    np.testing.assert_allclose(moved.means[0], env.belief("robot_2").mean[:2])
+    assert not np.allclose(moved.means[0], second.means[0])
+
 def test_observation_layout_goal_and_mask():
     env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", k_nearest=3)
     obs, _ = env.reset(seed=0)
