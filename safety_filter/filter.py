@@ -94,23 +94,8 @@ from safety_filter.risk import (
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
 _OVERSPEND_TOLERANCE = 1e-3  # relative: step risk above budget * (1 + this) is overspent
-_COPIED_STATE = ("budget", "deviation")  # state objects a step mutates (see snapshot)
+_COPIED_STATE = ("budget", "deviation")  # state objects a step updates (see snapshot)
 _LIMIT_TOLERANCE = 0.1  # row units (rad, m, m/s): state-limit violation a fallback may plan
-_IMMUTABLE = (bool, int, float, str, bytes, tuple, frozenset, type(None))
-
-
-def _copied(state: Any) -> Any:
-    """A copy of a state object (:data:`_COPIED_STATE`) that shares nothing a step mutates:
-    its numpy arrays copied, immutable attributes shared, anything else deep-copied (a
-    ``copy.deepcopy`` that skips its generic machinery for the arrays and numbers)."""
-    new = copy.copy(state)
-    for name, value in vars(state).items():
-        if isinstance(value, np.ndarray):
-            setattr(new, name, value.copy())
-        elif not isinstance(value, _IMMUTABLE):
-            setattr(new, name, copy.deepcopy(value))
-    return new
-
 
 @dataclass(frozen=True)
 class SolveInfo:
@@ -410,11 +395,13 @@ class SafetyFilter:
     def snapshot(self) -> dict[str, Any]:
         """The filter's episode state (previous plan, risk budget and what else a step
         updates), for :meth:`restore`; lets a wrapper make a multi-robot step all-or-nothing.
-        State attributes are rebound, never mutated in place, except the budget and the
-        re-planning deviation, which are copied."""
+        A step rebinds state, never mutates it in place: the filter's own attributes, and
+        those of the budget and the re-planning deviation (:class:`~safety_filter.risk.
+        RiskBudget`, :class:`~safety_filter.replanning.PlanDeviation`), of which shallow
+        copies are taken."""
         state = dict(vars(self))
         for name in _COPIED_STATE:
-            state[name] = _copied(state[name])
+            state[name] = copy.copy(state[name])
         return state
 
     def restore(self, snapshot: dict[str, Any]) -> None:
@@ -423,7 +410,7 @@ class SafetyFilter:
         vars(self).clear()
         vars(self).update(snapshot)
         for name in _COPIED_STATE:
-            vars(self)[name] = _copied(snapshot[name])
+            vars(self)[name] = copy.copy(snapshot[name])
         if mpc is not None and (self._mpc is None or self._mpc.max_neighbours < mpc.max_neighbours):
             self._mpc = mpc
 

@@ -66,12 +66,16 @@ class PlanDeviation:
         valid = (lags <= self._count).astype(float)
         # lag l: the plan published l calls ago, at position l
         errors = position[None, :] - self._plans[(self._newest + 1 - lags) % n, lags]  # (N, d)
-        self._moment *= self.forgetting
-        self._weight *= self.forgetting
-        self._moment[1:] += valid[:, None, None] * errors[:, :, None] * errors[:, None, :]
-        self._weight[1:] += valid
+        # new arrays, rebound: the state is never changed in place, so that a shallow copy of
+        # this object is a snapshot of it (SafetyFilter.snapshot)
+        moment = self._moment * self.forgetting
+        weight = self._weight * self.forgetting
+        moment[1:] += valid[:, None, None] * errors[:, :, None] * errors[:, None, :]
+        weight[1:] += valid
+        plans = self._plans.copy()
         self._newest = (self._newest + 1) % n
-        self._plans[self._newest] = plan_means
+        plans[self._newest] = plan_means
+        self._moment, self._weight, self._plans = moment, weight, plans
         self._count = min(self._count + 1, n)
 
     def covariances(self) -> np.ndarray:
