@@ -90,6 +90,7 @@ from safety_filter.risk import (
     split_budget,
     step_risk,
 )
+from safety_filter.validation import vector_norm
 
 _ACTIVE_TOLERANCE = 1e-4  # m: a row within this of its boundary (or with a multiplier) is active
 _MIN_GRADIENT = 1e-3  # floor of the row-scaling gradient norm
@@ -501,7 +502,7 @@ class SafetyFilter:
         """:func:`safety_filter.risk.arrival_steps` from the belief mean to ``destination``."""
         if destination is None:
             return None
-        distance = float(np.linalg.norm(destination - mean[: self.model.position_dim]))
+        distance = vector_norm(destination - mean[: self.model.position_dim])
         return arrival_steps(distance, self.model.kinematics.travel_speed(self.model),
                              self.model.dt)
 
@@ -642,7 +643,7 @@ class SafetyFilter:
         correction = 0.0
         if u_nominal is not None:
             span = self.model.u_high - self.model.u_low
-            correction = float(np.linalg.norm(2.0 * (u_safe - u_nominal) / span))
+            correction = vector_norm(2.0 * (u_safe - u_nominal) / span)
         reason = risk.pop("reason")
         return SolveInfo(
             status="ok" if reason is None else "fallback",
@@ -1089,12 +1090,14 @@ def _risks_together(filters: Sequence[SafetyFilter], prepared: Sequence[_Prepare
     for members in by_model.values():
         model = filters[members[0]].model
         d = model.position_dim
-        means, jacobians = model.step_with_jacobian_batch(
+        means, jac = model.step_with_jacobian_batch(
             np.array([prepared[i].mean for i in members]),
             np.array([solved[i].u_safe for i in members]))
-        for mean, jac, i in zip(means, jacobians, members, strict=True):
-            cov = jac @ prepared[i].cov @ jac.T + filters[i].process_cov
-            next_means[i], next_covs[i] = mean[:d], 0.5 * (cov + cov.T)[:d, :d]
+        cov = jac @ np.array([prepared[i].cov for i in members]) @ np.swapaxes(jac, -1, -2) + (
+            np.array([filters[i].process_cov for i in members]))
+        cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+        for r, i in enumerate(members):
+            next_means[i], next_covs[i] = means[r, :d], cov[r, :d, :d]
     counts = [len(prepared[i].radii) for i in charged]
     joined = step_risk(
         np.repeat(np.array([next_means[i] for i in charged]), counts, axis=0),

@@ -12,6 +12,7 @@ overlap.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -57,6 +58,12 @@ def eigh2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]
         small = np.where(big > 0, (a * c - b * b) / big, 0.5 * (a + c) - half_gap)
     angle = 0.5 * np.arctan2(2.0 * b, a - c)
     return small, big, np.cos(angle), np.sin(angle)
+
+
+def vector_norm(vector: np.ndarray) -> float:
+    """The Euclidean norm of a 1-D float array: ``np.linalg.norm``'s number (it computes
+    ``sqrt(x . x)`` for such an array) without its per-call dispatch."""
+    return math.sqrt(float(vector.dot(vector)))
 
 
 def symmetric_eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

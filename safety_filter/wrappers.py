@@ -56,7 +56,7 @@ from safety_filter.config import FilterConfig
 from safety_filter.coordination import StepPlans
 from safety_filter.filter import SafetyFilter, SolveInfo, certify_together
 from safety_filter.probability import METHODS, collision_probability
-from safety_filter.validation import check_method
+from safety_filter.validation import check_method, vector_norm
 
 TIMING_KEYS = ("solve_time", "solve_cpu_time", "total_time")
 """The wall-clock fields of :class:`~safety_filter.filter.SolveInfo`: moved from
@@ -153,7 +153,7 @@ def _filter_infos(
     """The info entries of one filtered agent-step (module docstring)."""
     values = report.as_dict()
     timing = {key: values.pop(key) for key in TIMING_KEYS}
-    values["correction_norm"] = float(np.linalg.norm(safe - requested))
+    values["correction_norm"] = vector_norm(safe - requested)
     infos = {
         "filter": values,
         "filter_nominal_clipped": clipped,

@@ -493,3 +493,14 @@ def test_robots_certified_together_get_their_own_numbers(monkeypatch):
     with pytest.raises(ValueError, match="u_nominal"):
         certify_together(bad)
     assert untouched[0]._plan_states is None and untouched[0].budget.step == 0
+
+
+def test_vector_norm_is_numpys_norm_bit_for_bit():
+    """The filter's reports (``correction_norm``) and budget (arrival distances) use
+    ``validation.vector_norm``: exactly ``np.linalg.norm``'s numbers."""
+    from safety_filter.validation import vector_norm
+
+    rng = np.random.default_rng(11)
+    for size in (1, 2, 3, 4, 13):
+        for vector in rng.normal(size=(200, size)) * 10.0 ** rng.uniform(-8, 8, size=(200, 1)):
+            assert vector_norm(vector) == float(np.linalg.norm(vector))
