@@ -1120,7 +1120,7 @@ def _table_chunks(members: list[int], prepared: list[_Prepared]) -> list[list[in
     chunks: list[list[int]] = []
     values: set[float] = set()
     for i in members:
-        own = set(np.unique(prepared[i].pairs.epsilon).tolist())
+        own = set(prepared[i].pairs.epsilon.tolist())
         if chunks and len(values | own) <= TABLE_EPSILONS:
             chunks[-1].append(i)
             values |= own

@@ -50,6 +50,8 @@ position does not change during an episode), so the true episode risk is usually
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import special
 
@@ -158,10 +160,10 @@ def arrival_steps(distance: float, speed: float, dt: float) -> int:
     estimate of the control steps a robot ``distance`` (m) from its goal needs until it is
     done, at the typical ``speed`` (m/s, ``Kinematics.travel_speed``) and control period
     ``dt`` (s); the ``L_t`` of :class:`RiskBudget` (module docstring)."""
-    if not (np.isfinite(distance) and distance >= 0 and speed > 0 and dt > 0):
+    if not (math.isfinite(distance) and distance >= 0 and speed > 0 and dt > 0):
         raise ValueError(f"need a finite distance >= 0 and speed, dt > 0; got {distance!r}, "
                          f"{speed!r}, {dt!r}")
-    return max(int(np.ceil(ARRIVAL_SLACK * distance / (speed * dt) + SETTLE_TIME / dt)), 1)
+    return max(math.ceil(ARRIVAL_SLACK * distance / (speed * dt) + SETTLE_TIME / dt), 1)
 
 
 def split_budget(budget: float | np.ndarray, relevance: np.ndarray,
