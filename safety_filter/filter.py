@@ -871,15 +871,19 @@ CertifyRequest = tuple["SafetyFilter", Any, Any, Sequence[Any], "np.ndarray | No
 
 def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarray, SolveInfo]]:
     """:meth:`SafetyFilter.certify_action` of several robots of one step, in order, with the
-    constraint coefficients of all of them in one call per method and their risk charges in
-    one :func:`~safety_filter.risk.step_risk` call.
+    work outside the solves done for all of them at once: the warm starts' model steps and
+    covariance propagations (:func:`_started_together`), the per-pair probabilities and the
+    pairs' validation (:func:`_prepared_together`), the constraint coefficients (one call per
+    method) and their row scaling, and the risk charges (one
+    :func:`~safety_filter.risk.step_risk` call, :func:`_risks_together`).
 
     For robots whose neighbours do not include each other's plans of this step
     (``coordination="simultaneous"``), so that every robot's rows can be formed before any
-    of them solves. Both are computed pair by pair, so every robot gets the numbers of its
-    own call: this only saves the per-call overhead, which on a filter's batches is most of
-    the cost. Each report's ``total_time`` is its own part plus an even share of the shared
-    ones. An invalid request raises before any robot is solved.
+    of them solves. Everything is computed robot by robot or pair by pair inside those calls,
+    so every robot gets the numbers of its own call: this only saves the per-call overhead,
+    which on a filter's small arrays is most of the cost. Each report's ``total_time`` is its
+    own part plus an even share of the shared ones. An invalid request raises before any
+    robot is solved.
     """
     filters = [request[0] for request in requests]
     started = _started_together(filters, [
@@ -895,8 +899,8 @@ def _started_together(filters: Sequence[SafetyFilter], requests: Sequence[_Start
     call per model), the covariances along it (:func:`pcc_envs.ekf.propagate_covariances`,
     one call per shape) and, with ``risk_allocation="episode"``, this step's budget
     :meth:`safety_filter.risk.RiskBudget.allocation` (over the steps expected until the
-    destination, from the belief mean). Every request is checked before any budget is
-    allocated; each step's ``elapsed`` is an even share of the call."""
+    destination, from the belief mean). Every belief and neighbour list is checked before
+    any budget is allocated; each step's ``elapsed`` is an even share of the call."""
     start = time.perf_counter()
     beliefs = [f._checked_belief(request[0]) for f, request in zip(filters, requests,
                                                                    strict=True)]
