@@ -194,40 +194,34 @@ def risk_accounting(model: str, n_agents: int, seed: int = 0, max_steps: int = 6
 
 
 def _propagation_inputs(model: str, n_agents: int, seed: int, max_steps: int) -> list[tuple]:
-    """``propagate_covariance`` arguments of every filter solve of one swap (recorded by
-    wrapping the filter's references to it and to ``propagate_covariances`` for the episode;
-    a call for several robots is recorded as one call per robot)."""
-    import numpy as np
-
+    """``propagate_covariance`` arguments of every filter solve of one swap, one per robot
+    (recorded by wrapping the filter's reference to ``propagate_covariances``, which it calls
+    for several robots at once, for the episode)."""
     import pcc_envs
     import safety_filter.filter as module
     from agents.goal_seeking import GoalSeeking
     from safety_filter.wrappers import SafetyFilterWrapper
 
-    recorded, single, together = [], module.propagate_covariance, module.propagate_covariances
+    recorded, original = [], module.propagate_covariances
 
-    def record_single(*args):
-        recorded.append(tuple(np.copy(a) if isinstance(a, np.ndarray) else a for a in args))
-        return single(*args)
-
-    def record_together(covs, jacobians, process_covs, measurement=None, template=None):
+    def record(covs, jacobians, process_covs, measurement=None, template=None):
         for r in range(len(covs)):
             recorded.append((covs[r].copy(), jacobians[r].copy(), process_covs[r].copy(),
                              None if measurement is None else (measurement[0],
                                                                measurement[1][r].copy()),
                              template))
-        return together(covs, jacobians, process_covs, measurement, template)
+        return original(covs, jacobians, process_covs, measurement, template)
 
     env = SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
                                                     scenario="swap", max_steps=max_steps))
     policy = GoalSeeking(keep_right=0.5)
     observations, _ = env.reset(seed=seed)
-    module.propagate_covariance, module.propagate_covariances = record_single, record_together
+    module.propagate_covariances = record
     try:
         while env.agents:
             observations, *_ = env.step(policy.act(observations, env))
     finally:
-        module.propagate_covariance, module.propagate_covariances = single, together
+        module.propagate_covariances = original
     return recorded
 
 

@@ -57,12 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from pcc_envs.ekf import (
-    check_covariance,
-    propagate_covariance,
-    propagate_covariances,
-    wrap_angle,
-)
+from pcc_envs.ekf import check_covariance, propagate_covariances, wrap_angle
 from pcc_envs.models import RobotModel
 from safety_filter import fallback as recovery
 from safety_filter.config import FilterConfig, make_config
@@ -562,7 +557,7 @@ class SafetyFilter:
         states, inputs = solution.states.copy(), solution.inputs
         states[0] = p.mean
         jacobians = self.model.jacobians_batch(states[:-1], inputs)[0]
-        robot_covs = self._propagate(p.cov, jacobians)
+        robot_covs = _propagated([self], [p.cov], [jacobians])[0]
         pairs = _prepared_together([self], [replace(p, guess_states=states, robot_covs=robot_covs)],
                                    [p.pair_epsilon])[0].pairs
         collision = self._rows(p.mpc, pairs, None if pairs is None else _scaled_rows(
@@ -720,12 +715,6 @@ class SafetyFilter:
         else:
             jacobians = np.concatenate([self._jacobians[1:], self._jacobians[-1:]])
         return states, inputs, jacobians
-
-    def _propagate(self, cov: np.ndarray, jacobians: np.ndarray) -> np.ndarray:
-        """The EKF's predicted covariances over the horizon ``(N + 1, nx, nx)`` (open-loop, or
-        with the expected measurements, see the module docstring)."""
-        return propagate_covariance(cov, jacobians, self.process_cov, self._measurement,
-                                    self.model.jacobian_template)
 
     def _rows(
         self, mpc: ChanceConstrainedMPC, pairs: _Pairs | None,
@@ -937,8 +926,9 @@ def _started_together(filters: Sequence[SafetyFilter], requests: Sequence[_Start
 
 def _propagated(filters: Sequence[SafetyFilter], covs: Sequence[np.ndarray],
                 jacobians: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """Every robot's :meth:`SafetyFilter._propagate`, in one
-    :func:`~pcc_envs.ekf.propagate_covariances` call per (model, horizon, measured
+    """Every robot's EKF-predicted covariances over the horizon ``(N + 1, nx, nx)`` along its
+    Jacobians (open-loop, or with the expected measurements, see the module docstring), in
+    one :func:`~pcc_envs.ekf.propagate_covariances` call per (model, horizon, measured
     components): each robot's numbers are those of its own call."""
     result: list[np.ndarray] = [np.empty(0)] * len(filters)
     shapes: dict[tuple, list[int]] = {}
