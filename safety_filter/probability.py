@@ -342,13 +342,17 @@ def _tanh_sinh(step: float, t_max: float) -> tuple[np.ndarray, np.ndarray]:
     return nodes, weights / weights.sum()  # integrate constants exactly
 
 
-# tanh-sinh rules per dimension (step, t_max), chosen to stay within 1e-8 of a finer rule on
-# random cases with variance ratios up to 1e6, singular S and means near the boundary
-# (tests/test_probability.py holds them to it)
-_EXACT_NODES = {2: _tanh_sinh(0.12, 3.0), 3: _tanh_sinh(0.15, 3.0)}
-# pairs per block: about 2^18 quadrature points (2 MB per temporary, so that temporaries stay
-# cache-friendly; larger blocks were slower)
-_EXACT_BLOCK_POINTS = 2**18
+# tanh-sinh rules per dimension (step, t_max; every level of a dimension uses its rule), chosen
+# with a margin to stay within 1e-8 of a much finer rule, with the axis order of _axis_order, on
+# random cases with variance ratios up to 1e6, singular S, means near the boundary, radii from
+# 0.01 to 100 standard deviations and the mass well inside the ball (the hardest kind for the
+# rule: the closed-form axis steps near the ends of the outer windows); tests/test_probability.py
+# holds them to it
+_EXACT_NODES = {2: _tanh_sinh(0.14, 2.7), 3: _tanh_sinh(0.16, 2.6)}
+# pairs per block: about 2^16 quadrature points (512 kB per temporary, so that a level's few
+# temporaries stay in the processor's caches; larger blocks were slower, and much smaller ones
+# pay numpy's per-call overhead too often)
+_EXACT_BLOCK_POINTS = 2**16
 
 
 def _ball_probability(
@@ -378,7 +382,7 @@ def _ball_probability(
     w0 = m0[..., None] + s0[..., None] * special.ndtri(u)
     chord = _chord(half[..., None], w0)
     inner = _ball_probability(chord, m[..., None, 1:], std[..., None, 1:], nodes)
-    return (inner * w).sum(-1) * width
+    return (inner @ w) * width
 
 
 def _chord(half: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -389,13 +393,15 @@ def _chord(half: np.ndarray, offset: np.ndarray) -> np.ndarray:
 def _axis_order(m: np.ndarray, std: np.ndarray) -> np.ndarray:
     """Per pair, the order of the eigen-axes (outer to inner) for :func:`_ball_probability`.
 
-    Ascending ``std_i (|m_i| + std_i)``: point masses and axes tangent to the boundary near
+    Ascending ``std_i (|m_i| + 3 std_i)``: point masses and axes tangent to the boundary near
     the mass go outside, the axis most normal to it (in standard deviations) is the closed-form
-    innermost one, so no level's integrand has a steep step inside its window. (Measured: on
-    random 3-D cases with variance ratios up to 1e6 this order is within 1e-8 of the best of all
-    six, while ascending variance alone errs by up to 7e-3.)
+    innermost one, so no level's integrand has a steep step inside its window. The closed form
+    of an axis steps where the chord passes ``|m_i|``, over a width of ``std_i``; the weight 3 on
+    ``std_i`` puts the wider of two axes with comparable ``std_i |m_i|`` inside, whose step is
+    the gentler one for the outer levels (ascending variance alone is far less accurate;
+    tests/test_probability.py checks the accuracy this order gives).
     """
-    return np.argsort(std * (np.abs(m) + std), axis=-1, kind="stable")
+    return np.argsort(std * (np.abs(m) + 3.0 * std), axis=-1, kind="stable")
 
 
 def _exact(pairs: Pairs) -> np.ndarray:
@@ -508,7 +514,7 @@ def _exact_single(
         return float(_isotropic(np.array(m), eigval[-1], radius))
     std = [math.sqrt(v) for v in eigval]
     m = [abs(v) for v in m]
-    key = [s * (v + s) for v, s in zip(m, std, strict=True)]  # the order of _axis_order
+    key = [s * (v + 3.0 * s) for v, s in zip(m, std, strict=True)]  # the order of _axis_order
     order = sorted(range(dim), key=key.__getitem__)  # (a stable sort)
     value = _ball_single(radius, np.array([m[i] for i in order]),
                          np.array([std[i] for i in order]), _EXACT_NODES[dim])
@@ -535,7 +541,7 @@ def _ball_single(
         rest = (len(x), len(m) - 1)
         inner = _ball_probability(chord, np.broadcast_to(m[1:], rest),
                                   np.broadcast_to(std[1:], rest), nodes)
-    return float((inner * w).sum()) * float(width)
+    return float(inner @ w) * float(width)
 
 
 def _plainly_psd(cov: np.ndarray) -> np.ndarray | None:

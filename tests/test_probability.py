@@ -143,6 +143,60 @@ def test_exact_is_within_1e8_of_the_adaptive_quadrature_reference(dim):
     np.testing.assert_allclose(probability(mean, cov, radius), expected, atol=1e-8, rtol=0)
 
 
+def hard_cases(rng, n, dim):
+    """The cases hardest for the quadrature rule of ``exact``, ``n`` of each kind: variance
+    ratios up to 1e6 with means near the boundary; singular ``S`` (rank ``d - 1`` and, in 3-D,
+    rank 1); radii from 0.01 to 100 standard deviations; and the mass well inside the ball with
+    standard deviations of 0.15-0.3 radii, where the closed-form axis steps near the ends of
+    the outer windows."""
+    parts = [random_cases(rng, n, dim, max_log_ratio=6)]
+    for rank in range(1, dim):
+        mean, cov, radius = random_cases(rng, n, dim, max_log_ratio=3)
+        eig, vectors = np.linalg.eigh(cov)
+        eig[:, :dim - rank] = 0.0
+        parts.append((mean, np.einsum("bij,bj,bkj->bik", vectors, eig, vectors), radius))
+    mean, cov, _ = random_cases(rng, n, dim, max_log_ratio=3)
+    largest = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+    radius = largest * 10 ** rng.uniform(-2, 2, size=n)
+    distance = np.abs(radius + rng.normal(size=n) * largest * 2)
+    parts.append((mean / np.linalg.norm(mean, axis=1, keepdims=True) * distance[:, None], cov,
+                  radius))
+    parts.append(inside_cases(rng, n, dim))
+    mean, cov, radius = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+    return mean, 0.5 * (cov + cov.transpose(0, 2, 1)), radius
+
+
+def inside_cases(rng, n, dim):
+    """Unit radius, means within 0.5 of the centre per axis, rotated covariances with standard
+    deviations of 0.15-0.3: the kind of :func:`hard_cases` with the largest errors."""
+    rotations = np.linalg.qr(rng.normal(size=(n, dim, dim)))[0]
+    std = rng.uniform(0.15, 0.3, size=(n, dim))
+    cov = np.einsum("bij,bj,bkj->bik", rotations, std**2, rotations)
+    return rng.uniform(-0.5, 0.5, size=(n, dim)), 0.5 * (cov + cov.transpose(0, 2, 1)), np.ones(n)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_exact_is_within_1e8_of_a_much_finer_rule_on_the_hardest_cases(dim, monkeypatch):
+    """The production rule against a rule with about 6x (2-D) and 7x (3-D) the nodes per level
+    on :func:`hard_cases`: within the 1e-8 accuracy claimed by ``exact``."""
+    mean, cov, radius = hard_cases(np.random.default_rng(70 + dim), 3000 if dim == 2 else 200,
+                                   dim)
+    production = probability(mean, cov, radius)
+    monkeypatch.setitem(probability_module._EXACT_NODES, dim,
+                        probability_module._tanh_sinh(0.04, 4.6))
+    np.testing.assert_allclose(production, probability(mean, cov, radius), atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_exact_is_within_1e8_of_the_adaptive_quadrature_reference_where_the_rule_is_hardest(
+        dim):
+    """The accuracy claim (1e-8) against the independent reference on :func:`inside_cases`."""
+    count = 40 if dim == 2 else 2  # (the 3-D reference takes seconds per case)
+    mean, cov, radius = inside_cases(np.random.default_rng(80 + dim), count, dim)
+    expected = [quadrature_reference(m, c, r) for m, c, r in zip(mean, cov, radius, strict=True)]
+    np.testing.assert_allclose(probability(mean, cov, radius), expected, atol=1e-8, rtol=0)
+
+
 def _single_pair_cases(dim):
     rng = np.random.default_rng(50 + dim)
     mean, cov, radius = random_cases(rng, 40, dim, max_log_ratio=4)
