@@ -81,6 +81,11 @@ def constant_velocity(
 
 
 def shifted_plan(plan: Plan, step: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """A plan shifted by the steps elapsed since publication, padded with its last entry."""
-    index = np.minimum(step - plan.step + np.arange(horizon + 1), len(plan.means) - 1)
+    """A plan shifted by the steps elapsed since publication, padded with its last entry
+    (new arrays: the caller's own)."""
+    first, last = step - plan.step, len(plan.means) - 1
+    if 0 <= first and first + horizon <= last:  # no padding needed: a copied slice
+        return (plan.means[first:first + horizon + 1].copy(),
+                plan.covs[first:first + horizon + 1].copy())
+    index = np.minimum(first + np.arange(horizon + 1), last)
     return plan.means[index], plan.covs[index]

@@ -182,7 +182,10 @@ class SolveInfo:
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as a plain dict (arrays not copied), as the wrappers put it in ``infos``."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {name: getattr(self, name) for name in _SOLVE_INFO_FIELDS}
+
+
+_SOLVE_INFO_FIELDS = tuple(f.name for f in fields(SolveInfo))
 
 
 @dataclass(frozen=True)

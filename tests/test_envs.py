@@ -142,6 +142,22 @@ def test_constant_velocity_predictions_follow_the_state_and_are_the_callers_own(
     np.testing.assert_allclose(moved.means[0], env.belief("robot_2").mean[:2])
     assert not np.allclose(moved.means[0], second.means[0])
 
+
+def test_shifted_plans_are_the_callers_own_arrays():
+    """A published plan read back (shifted or padded) is a copy: changing it does not change
+    what the next robot reads."""
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="random")
+    env.reset(seed=2)
+    means = np.arange(12, dtype=float).reshape(6, 2)
+    env.publish_plan("robot_1", means, np.broadcast_to(np.eye(2), (6, 2, 2)))
+    for horizon in (3, 8):  # within the plan, and padded with its last entry
+        first = {nb.name: nb for nb in env.neighbour_predictions("robot_0", horizon)}["robot_1"]
+        first.means[:] = -1.0
+        first.covs[:] = -1.0
+        again = {nb.name: nb for nb in env.neighbour_predictions("robot_2", horizon)}["robot_1"]
+        np.testing.assert_array_equal(again.means, means[np.minimum(np.arange(horizon + 1), 5)])
+        np.testing.assert_array_equal(again.covs[0], np.eye(2))
+
 def test_observation_layout_goal_and_mask():
     env = pcc_envs.parallel_env(model="unicycle", scenario="crossing", k_nearest=3)
     obs, _ = env.reset(seed=0)
