@@ -495,6 +495,42 @@ def test_robots_certified_together_get_their_own_numbers(monkeypatch):
     assert untouched[0]._plan_states is None and untouched[0].budget.step == 0
 
 
+
+def test_mixed_filters_certified_together_over_steps_get_their_own_numbers():
+    """Filters of different horizons, margins, methods, allocations and plan uncertainties
+    certified together for several steps (warm starts shifted from their own plans, budgets
+    spent): every robot gets, bit for bit, what certify_action alone gives it."""
+    from safety_filter.filter import certify_together
+
+    env = pcc_envs.parallel_env(model="unicycle", n_agents=5, scenario="swap")
+    env.reset(seed=6)
+    agents = list(env.agents)
+    base = env.unwrapped
+    options = [{}, {"horizon": 8}, {"margin": 0.05},
+               {"risk_allocation": "step", "epsilon": 0.02, "method": "ncx2_bound"},
+               {"plan_uncertainty": "open_loop", "method": "halfspace_bound"}]
+    alone_filters = [SafetyFilter.for_env(env, **o) for o in options]
+    together_filters = [SafetyFilter.for_env(env, **o) for o in options]
+    for step in range(4):
+        requests = [(base.belief(a), np.array([0.5, 0.2 * k - 0.4]),
+                     base.neighbour_predictions(a, 10), base.goal(a))
+                    for k, a in enumerate(agents)]
+        alone = [f.certify_action(*r) for f, r in zip(alone_filters, requests, strict=True)]
+        together = certify_together([(f, *r) for f, r in zip(together_filters, requests,
+                                                             strict=True)])
+        for (u_a, info_a), (u_t, info_t) in zip(alone, together, strict=True):
+            np.testing.assert_array_equal(u_t, u_a)
+            np.testing.assert_array_equal(info_t.plan_inputs, info_a.plan_inputs)
+            np.testing.assert_array_equal(info_t.publish_covs, info_a.publish_covs)
+            assert ((info_t.step_risk, info_t.episode_risk, info_t.step_budget,
+                     info_t.active_constraints, info_t.fallback_action)
+                    == (info_a.step_risk, info_a.episode_risk, info_a.step_budget,
+                        info_a.active_constraints, info_a.fallback_action)), step
+        for agent, (_, info) in zip(agents, alone, strict=True):
+            base.publish_plan(agent, info.plan_means, info.publish_covs)
+        env.step({a: base.input_to_action(u) for a, (u, _) in zip(agents, alone, strict=True)})
+    assert any(info.step_risk > 0 for _, info in together)
+
 def test_vector_norm_is_numpys_norm_bit_for_bit():
     """The filter's reports (``correction_norm``) and budget (arrival distances) use
     ``validation.vector_norm``: exactly ``np.linalg.norm``'s numbers."""
