@@ -53,7 +53,7 @@ import copy
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -467,7 +467,7 @@ class SafetyFilter:
         cost = filter_cost(self.model, self.horizon, u_nominal)
         if destination is not None:
             destination = self._checked_position("destination", destination)
-        return belief, neighbours, cost, u_nominal, u_nominal, destination
+        return _StartRequest(belief, neighbours, cost, u_nominal, u_nominal, destination)
 
     def plan_to_goal(
         self, belief: Any, goal: np.ndarray, neighbours: Sequence[Any],
@@ -484,8 +484,8 @@ class SafetyFilter:
         destination = goal if destination is None else self._checked_position(
             "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        started = _started_together([self], [(belief, neighbours, cost, self.model.fallback_input,
-                                               None, destination)])
+        started = _started_together([self], [_StartRequest(
+            belief, neighbours, cost, self.model.fallback_input, None, destination)])
         return _solve_together([self], _prepared_together([self], started))[0]
 
     # ------------------------------------------------------------------ internals
@@ -851,10 +851,15 @@ class SafetyFilter:
         return names, np.array(radii), np.stack(means), np.stack(covs)
 
 
-#: One robot's step before checking: belief, neighbours, cost, the input of a cold start,
-#: the nominal input (``None`` for :meth:`SafetyFilter.plan_to_goal`), the destination.
-_StartRequest = tuple[Any, Sequence[Any], CostParameters, np.ndarray, "np.ndarray | None",
-                      "np.ndarray | None"]
+class _StartRequest(NamedTuple):
+    """One robot's step before its belief and neighbours are checked."""
+
+    belief: Any
+    neighbours: Sequence[Any]
+    cost: CostParameters
+    cold_input: np.ndarray  # the input a cold start rolls out (no previous plan)
+    u_nominal: np.ndarray | None  # None for SafetyFilter.plan_to_goal
+    destination: np.ndarray | None
 
 #: One robot's :meth:`SafetyFilter.certify_action` arguments: the filter, the belief, the
 #: nominal input, the neighbours and the destination (``None``: none).
@@ -894,10 +899,9 @@ def _started_together(filters: Sequence[SafetyFilter], requests: Sequence[_Start
     destination, from the belief mean). Every belief and neighbour list is checked before
     any budget is allocated; each step's ``elapsed`` is an even share of the call."""
     start = time.perf_counter()
-    beliefs = [f._checked_belief(request[0]) for f, request in zip(filters, requests,
-                                                                   strict=True)]
-    neighbours = [f._checked_neighbours(request[1]) for f, request in zip(filters, requests,
-                                                                          strict=True)]
+    beliefs = [f._checked_belief(r.belief) for f, r in zip(filters, requests, strict=True)]
+    neighbours = [f._checked_neighbours(r.neighbours)
+                  for f, r in zip(filters, requests, strict=True)]
     mpcs = [f._mpc_for(len(names)) for f, (names, *_) in zip(filters, neighbours, strict=True)]
     last: list[np.ndarray | None] = [None] * len(filters)
     shifted: dict[int, list[int]] = {}
@@ -910,20 +914,20 @@ def _started_together(filters: Sequence[SafetyFilter], requests: Sequence[_Start
             np.array([filters[i]._plan_inputs[-1] for i in members]))
         for i, state in zip(members, states, strict=True):
             last[i] = state
-    warm = [f._warm_start(mean, request[3], state) for f, (mean, _), request, state in zip(
+    warm = [f._warm_start(mean, r.cold_input, state) for f, (mean, _), r, state in zip(
         filters, beliefs, requests, last, strict=True)]
     robot_covs = _propagated(filters, [cov for _, cov in beliefs], [w[2] for w in warm])
     budgets: list[float | None] = []
-    for f, (guess_states, *_), request in zip(filters, warm, requests, strict=True):
+    for f, (guess_states, *_), r in zip(filters, warm, requests, strict=True):
         budget = None
         if f.risk_allocation == "episode":
-            budget = f.budget.allocation(f._arrival(guess_states[0], request[5]))
+            budget = f.budget.allocation(f._arrival(guess_states[0], r.destination))
             f.step_epsilon = budget
         budgets.append(budget)
     share = (time.perf_counter() - start) / max(len(filters), 1)
-    return [_Started(share, request[2], request[4], mean, cov, *checked, mpc, states, inputs,
+    return [_Started(share, r.cost, r.u_nominal, mean, cov, *checked, mpc, states, inputs,
                      covs, budget)
-            for request, (mean, cov), checked, mpc, (states, inputs, _), covs, budget in zip(
+            for r, (mean, cov), checked, mpc, (states, inputs, _), covs, budget in zip(
                 requests, beliefs, neighbours, mpcs, warm, robot_covs, budgets, strict=True)]
 
 
