@@ -99,7 +99,7 @@ def propagate_covariances(
     measured = None if measurement is None else tuple(int(i) for i in measurement[0])
     noise = None if measurement is None else np.asarray(measurement[1], dtype=float)
     fits = np.zeros(count, dtype=bool)
-    if template is not None:  # a constant entry differs: not the template's Jacobians
+    if template is not None:  # a robot whose constant entries differ runs the dense function
         fits = ~((jacobians != template) & ~np.isnan(template)).any(axis=(1, 2, 3))
         template = np.asarray(template, dtype=float).tobytes()
     out = np.empty((count, steps + 1, nx, nx))

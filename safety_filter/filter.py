@@ -1038,13 +1038,11 @@ def _solve_together(filters: Sequence[SafetyFilter], prepared: list[_Prepared]
             arguments = [np.concatenate(parts) for parts in zip(
                 *(prepared[i].pairs.arguments() for i in chunk), strict=True)]
             counts = [len(prepared[i].pairs.radius) for i in chunk]
-            margins = {filters[i].margin for i in chunk}
-            joined = _scaled_rows(pair_coefficients(method, *arguments), arguments[0],
-                                  margins.pop() if len(margins) == 1 else np.repeat(
-                                      [filters[i].margin for i in chunk], counts))
-            bounds = np.cumsum([0] + counts)
-            for i, first, last in zip(chunk, bounds[:-1], bounds[1:], strict=True):
-                scaled[i] = tuple(a[first:last] for a in joined)
+            margins = np.repeat([filters[i].margin for i in chunk], counts)
+            joined = _scaled_rows(pair_coefficients(method, *arguments), arguments[0], margins)
+            ends = np.cumsum(counts)[:-1]
+            for i, *parts in zip(chunk, *(np.split(a, ends) for a in joined), strict=True):
+                scaled[i] = tuple(parts)
     rows = [f._rows(p.mpc, p.pairs, c)
             for f, p, c in zip(filters, prepared, scaled, strict=True)]
     share = (time.perf_counter() - start) / max(len(prepared), 1)
@@ -1107,9 +1105,8 @@ def _risks_together(filters: Sequence[SafetyFilter], prepared: Sequence[_Prepare
         np.concatenate([prepared[i].covs[:, 1] for i in charged]),
         np.repeat([filters[i].robot_radius for i in charged], counts),
         np.concatenate([prepared[i].radii for i in charged]))
-    bounds = np.cumsum([0] + counts)
-    for i, first, last in zip(charged, bounds[:-1], bounds[1:], strict=True):
-        risks[i] = joined[first:last]
+    for i, part in zip(charged, np.split(joined, np.cumsum(counts)[:-1]), strict=True):
+        risks[i] = part
     return risks
 
 
