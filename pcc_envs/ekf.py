@@ -18,11 +18,15 @@ import functools
 import casadi as ca
 import numpy as np
 
+from pcc_envs import codegen
 from pcc_envs.kinematics import wrap_angle
 from pcc_envs.models import BufferedFunction, RobotModel
 
 __all__ = ["ExtendedKalmanFilter", "check_covariance", "joseph_update", "propagate_covariance",
            "propagate_covariances", "wrap_angle"]
+
+# recursions smaller than this stay interpreted: compiling them would not pay back
+_CODEGEN_MIN_INSTRUCTIONS = 1_000
 
 
 def _symmetrise(cov: np.ndarray) -> np.ndarray:
@@ -64,8 +68,9 @@ def propagate_covariance(
     it reaches step ``k``.
 
     The recursion is sequential in ``k``, so it runs as one CasADi function per ``(nx, N,
-    measured indices, template)`` (built once per process, :func:`_riccati`) instead of tens
-    of small numpy operations per step. ``template`` (a model's
+    measured indices, template)`` (built once per process, :func:`_riccati`; compiled to C in
+    the background and cached on disk, :mod:`pcc_envs.codegen`) instead of tens of small
+    numpy operations per step. ``template`` (a model's
     :attr:`~pcc_envs.models.RobotModel.jacobian_template`) lets that function skip the
     arithmetic of the Jacobians' constant entries; it is used only when every ``A_k`` has
     exactly those constants (else the dense function runs).
@@ -118,18 +123,41 @@ def propagate_covariances(
     return out
 
 
-@functools.lru_cache(maxsize=256)
 def _riccati(nx: int, steps: int, measured: tuple[int, ...] | None,
              template: bytes | None, count: int = 1) -> BufferedFunction:
-    """The recursion of :func:`propagate_covariance` as a buffered CasADi function of the
-    row-major flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``,
-    mapped over ``count`` robots (each input and the output: the robots' flattened blocks one
-    after another).
+    """:func:`_recursion` mapped over ``count`` robots as a buffered function (each input
+    and the output: the robots' flattened blocks one after another): the compiled recursion
+    once its library is ready (:mod:`pcc_envs.codegen`, built in the background on first
+    use), the interpreted one until then, with the same numbers. Not re-entrant, like every
+    :class:`~pcc_envs.models.BufferedFunction`."""
+    compiled = _build(nx, steps, measured, template).poll() is not None
+    return _mapped(nx, steps, measured, template, count, compiled)
+
+
+@functools.lru_cache(maxsize=256)
+def _mapped(nx: int, steps: int, measured: tuple[int, ...] | None, template: bytes | None,
+            count: int, compiled: bool) -> BufferedFunction:
+    function = (_build(nx, steps, measured, template).poll() if compiled
+                else _recursion(nx, steps, measured, template))
+    return BufferedFunction(function if count == 1 else function.map(count))
+
+
+@functools.lru_cache(maxsize=64)
+def _build(nx: int, steps: int, measured: tuple[int, ...] | None,
+           template: bytes | None) -> codegen.Build:
+    """The C build of :func:`_recursion` (started on first use, cached on disk)."""
+    return codegen.build(_recursion(nx, steps, measured, template), _CODEGEN_MIN_INSTRUCTIONS)
+
+
+@functools.lru_cache(maxsize=64)
+def _recursion(nx: int, steps: int, measured: tuple[int, ...] | None,
+               template: bytes | None) -> ca.Function:
+    """The recursion of :func:`propagate_covariance` as a CasADi function of the row-major
+    flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``.
 
     Only the lower triangle of every ``P_k`` is computed (``SX`` functions evaluate only what
     their outputs depend on); the gain solves ``S K^T = H P`` by Cholesky (``S = H P H^T + R``
-    is positive definite for a definite ``R``). Not re-entrant, like every
-    :class:`~pcc_envs.models.BufferedFunction`.
+    is positive definite for a definite ``R``).
     """
     p0, a, q = ca.SX.sym("p0", nx * nx), ca.SX.sym("a", steps * nx * nx), ca.SX.sym("q", nx * nx)
     inputs = [p0, a, q]
@@ -161,8 +189,7 @@ def _riccati(nx: int, steps: int, measured: tuple[int, ...] | None,
                                          else constants[i, j])
         prior = _symmetric(ca.mtimes([block, prior, block.T]) + process)
         outputs.append(ca.reshape(prior.T, -1, 1))
-    function = ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)])
-    return BufferedFunction(function if count == 1 else function.map(count))
+    return ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)])
 
 
 def _row_major(flat: ca.SX, rows: int, columns: int) -> ca.SX:

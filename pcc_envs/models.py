@@ -59,7 +59,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from pcc_envs import codegen
 from pcc_envs.kinematics import GRAVITY, Kinematics, PlanarKinematics, RigidBodyKinematics
+
+# model functions smaller than this stay interpreted: compiling them would not pay back
+_CODEGEN_MIN_INSTRUCTIONS = 1_000
 
 
 class _EvaluatorCache(dict):
@@ -114,6 +118,8 @@ class _BatchEvaluator:
     CasADi stores matrices column-major, so the mapped input ``(k, n)`` is exactly the numpy
     array ``(n, k)`` and the mapped output ``(r, n c)`` is ``(n, c, r)``; no ``DM`` conversion.
     """
+
+    interim = False  # whether a compiled library of the function is still being built
 
     def __init__(self, function: ca.Function, n: int):
         self._call = BufferedFunction(
@@ -278,11 +284,22 @@ class RobotModel:
         return self._evaluator(self._transition, len(x))(x, u)
 
     def _evaluator(self, function: ca.Function, n: int) -> _BatchEvaluator:
-        """The cached buffer evaluator of ``function`` over ``n`` points (not thread-safe)."""
+        """The cached buffer evaluator of ``function`` over ``n`` points (not thread-safe):
+        of its compiled library once that is ready (:mod:`pcc_envs.codegen`, built in the
+        background on first use; the same numbers), of the interpreted function until then."""
         key = (function.name(), n)
-        if key not in self._evaluators:
-            self._evaluators[key] = _BatchEvaluator(function, n)
-        return self._evaluators[key]
+        evaluator = self._evaluators.get(key)
+        if evaluator is None or evaluator.interim:
+            build = self._evaluators.get(function.name())
+            if build is None:
+                build = self._evaluators[function.name()] = codegen.build(
+                    function, _CODEGEN_MIN_INSTRUCTIONS)
+            compiled = build.poll()
+            if evaluator is None or compiled is not None:
+                evaluator = self._evaluators[key] = _BatchEvaluator(
+                    function if compiled is None else compiled, n)
+                evaluator.interim = compiled is None and build.reason == "pending"
+        return evaluator
 
     def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States ``(len(inputs) + 1, nx)`` of applying ``inputs (k, nu)`` open loop from

@@ -29,7 +29,7 @@ through its zero-copy buffers (:class:`pcc_envs.models.BufferedFunction`)
 in one call. Batches are evaluated in blocks of at most :data:`BLOCK` pairs; a batch's last
 block is padded to a multiple of 16 pairs, so each dimension needs at most 16 mapped functions,
 built on first use and cached per thread (a buffer serves one call at a time). The pair
-function is compiled to C in the background and cached on disk (:mod:`safety_filter.codegen`,
+function is compiled to C in the background and cached on disk (:mod:`pcc_envs.codegen`,
 which checks that the compiled function returns the interpreted one's numbers); until the
 library is ready, CasADi interprets it.
 """
@@ -42,8 +42,8 @@ import threading
 import casadi as ca
 import numpy as np
 
+from pcc_envs import codegen
 from pcc_envs.models import BufferedFunction
-from safety_filter import codegen
 
 NEWTON_STEPS = 4
 """Newton steps per call of the CasADi function (pairs that have not converged then take

@@ -53,7 +53,7 @@ Measured choice (``pcc bench mpc`` against IPOPT on the same problems; figures a
 ``iter_max = 50`` and ``warm_start = 1`` (fewer QP iterations from the shifted plan). The
 RTI function is called through CasADi's zero-copy buffers. The QP-data function (linearised
 dynamics and rows, the part of the RTI outside the QP solver) is compiled to C once per problem
-size and machine, in the background, and cached on disk (:mod:`safety_filter.codegen`;
+size and machine, in the background, and cached on disk (:mod:`pcc_envs.codegen`;
 ``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
 ready, and wherever there is no C compiler, the interpreted function is used, with the same
 results.
@@ -68,9 +68,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from pcc_envs import codegen
 from pcc_envs.models import BufferedFunction, RobotModel
 from pcc_envs.scripted import level_out_rollout
-from safety_filter import codegen
 from safety_filter.constraints import casadi_constraint
 
 SOLVERS = ("hpipm", "piqp", "ipopt")
@@ -477,7 +477,7 @@ def _named_status(status: object) -> str:
 class _RTI:
     """The RTI function ``rti(w_bar, p, lbx, ubx) -> (w, lam_a, A)`` called through
     :class:`~pcc_envs.models.BufferedFunction`, with the QP data compiled to C
-    (:mod:`safety_filter.codegen`).
+    (:mod:`pcc_envs.codegen`).
 
     Until the compiled library of the QP-data function is ready (built in the background on
     first use, then cached on disk) the interpreted function is used; the switch happens

@@ -1,6 +1,7 @@
 """C code generation of CasADi functions: built once and cached, the interpreted function as
-fallback (disabled, no compiler, compiler error), concurrent builds, and MPC plans that do not
-depend on whether the QP data is compiled."""
+fallback (disabled, no compiler, compiler error), concurrent builds, MPC plans that do not
+depend on whether the QP data is compiled, and covariance propagations that do not depend on
+whether the Riccati recursion is."""
 
 import os
 import subprocess
@@ -13,7 +14,9 @@ import pytest
 
 import pcc_envs
 from agents.goal_seeking import GoalSeeking
-from safety_filter import codegen, mpc
+from pcc_envs import codegen, ekf, models
+from pcc_envs.models import quadrotor, unicycle
+from safety_filter import mpc
 from safety_filter.wrappers import SafetyFilterWrapper
 
 
@@ -86,7 +89,7 @@ def test_concurrent_builds_of_the_same_function(cache):
         sys.path.insert(0, {os.getcwd()!r})
         sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_codegen import _function
-        from safety_filter import codegen
+        from pcc_envs import codegen
         result = codegen.build(_function("pcc_test_concurrent"))
         print(result.reason, result.ready)
     """)
@@ -135,3 +138,73 @@ def test_compiled_qp_data_gives_the_same_plans(cache, monkeypatch, model, n_agen
         for field in ("states", "inputs", "slacks", "multipliers", "jacobians"):
             np.testing.assert_allclose(getattr(compiled, field), getattr(interpreted, field),
                                        rtol=0, atol=1e-9, err_msg=field)
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+@pytest.mark.parametrize("model, steps", [(unicycle(), 10), (quadrotor(), 3)],
+                         ids=["unicycle", "quadrotor"])
+@pytest.mark.parametrize("measured", [False, True])
+def test_compiled_covariance_propagation_gives_the_same_numbers(cache, monkeypatch, model,
+                                                                steps, measured):
+    """``propagate_covariances`` with the Riccati recursion compiled and interpreted, bit for
+    bit: robots on the template's function and on the dense one, open loop and with the
+    measurement updates (a short quadrotor horizon: the compiler's time grows with it)."""
+    monkeypatch.setattr(ekf, "_CODEGEN_MIN_INSTRUCTIONS", 0)
+    nx, template = model.state_dim, model.jacobian_template
+    rng = np.random.default_rng(3)
+    robots = 3
+    jacobians = np.where(np.isnan(template), rng.normal(0.0, 0.3, (robots, steps, nx, nx)),
+                         template)
+    jacobians[2, 0, nx - 1, 0] = 0.25  # robot 2 breaks a constant entry: the dense function
+    a = rng.normal(size=(robots, nx, nx))
+    covs = 0.01 * a @ np.swapaxes(a, -1, -2) + 1e-3 * np.eye(nx)
+    q = np.array([np.diag(rng.uniform(1e-5, 1e-4, nx)) for _ in range(robots)])
+    nz = len(model.measurement_indices)
+    noise = (model.measurement_indices, np.array([np.diag(rng.uniform(1e-4, 1e-3, nz))
+                                                  for _ in range(robots)]))
+    results = {}
+    for how in ("0", "sync"):
+        monkeypatch.setenv("PCC_CODEGEN", how)
+        ekf._build.cache_clear()
+        ekf._mapped.cache_clear()
+        try:
+            results[how] = ekf.propagate_covariances(covs, jacobians, q,
+                                                     noise if measured else None, template)
+            indices = noise[0] if measured else None
+            used = [ekf._riccati(nx, steps, indices, key, count)
+                    is ekf._mapped(nx, steps, indices, key, count, how == "sync")
+                    for key, count in ((template.tobytes(), robots - 1), (None, 1))]
+        finally:
+            ekf._build.cache_clear()
+            ekf._mapped.cache_clear()
+        assert used == [True, True]  # the compiled functions with "sync", else interpreted
+    np.testing.assert_array_equal(results["sync"], results["0"])
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_compiled_model_functions_give_the_same_numbers(cache, monkeypatch):
+    """The quadrotor's batched step, Jacobians and EKF transition evaluated from their
+    compiled libraries and interpreted, bit for bit."""
+    rng = np.random.default_rng(4)
+    level = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # unit quaternion
+    x = level + rng.normal(0.0, 0.1, (5, 10))
+    u = np.array([9.81, 0.0, 0.0, 0.0]) + rng.normal(0.0, 0.3, (5, 4))
+    evaluated: list[str] = []  # the class of every function a batch evaluator is built on
+    built = models._BatchEvaluator.__init__
+
+    def record(self, function, n):
+        evaluated.append(function.class_name())
+        built(self, function, n)
+
+    monkeypatch.setattr(models._BatchEvaluator, "__init__", record)
+    values = {}
+    for how in ("0", "sync"):
+        monkeypatch.setenv("PCC_CODEGEN", how)
+        evaluated.clear()
+        model = quadrotor()  # its evaluators are built at first use, with this setting
+        values[how] = [model.step_batch(x, u), *model.jacobians_batch(x, u),
+                       *model.step_with_jacobian_batch(x, u)]
+        compiled = "External" if how == "sync" else "SXFunction"
+        assert evaluated == ["SXFunction", compiled, compiled]  # the step is too small
+    for compiled, interpreted in zip(values["sync"], values["0"], strict=True):
+        np.testing.assert_array_equal(compiled, interpreted)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from safety_filter import codegen, halfspace, probability
+from pcc_envs import codegen
+from safety_filter import halfspace, probability
 
 
 def _pairs(seed: int, n: int, dim: int, max_log_ratio: float) -> probability.Pairs:
