@@ -170,6 +170,22 @@ class Kinematics:
         runs less believed risk than the others. Default: none."""
         return {}
 
+    def stop_and_escape_law(self, model: Any, mean: np.ndarray
+                            ) -> tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray]]:
+        """The stop (:meth:`level_out_inputs`) and the escape manoeuvres
+        (:meth:`escape_laws`) from belief mean ``mean (nx,)`` as one closed-loop law over
+        rows, so that the fallback rolls them all out in one pass: ``(names, law)``, where
+        ``law`` maps means ``(len(names), nx)`` to inputs ``(len(names), nu)``, row ``0``
+        following the stop (``names[0]`` is ``model.stop_action``) and row ``i`` the escape
+        ``names[i]``, each row the numbers of its own law. Default: every row by its own law."""
+        escapes = self.escape_laws(model, mean)
+        laws = [functools.partial(self.level_out_inputs, model), *escapes.values()]
+
+        def law(means: np.ndarray) -> np.ndarray:
+            return np.concatenate([one(means[i:i + 1]) for i, one in enumerate(laws)])
+
+        return (model.stop_action, *escapes), law
+
     def goal_reference(self, goal: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
         """State reference and weights ``(nx,)`` of the MPC's goal-tracking cost: the goal
         position at ``weight``, plus whatever else the model needs to settle there."""
@@ -326,25 +342,44 @@ class RigidBodyKinematics(Kinematics):
         when two quadrotors meet head-on at one altitude too fast to stop, changing altitude
         is what still separates them. A direction whose target leaves the altitude band of
         the state limits (``z_min``, ``z_max``) is not offered."""
+        return {name: functools.partial(self._recovery_inputs, model, np.array([target]))
+                for name, target in self._escape_targets(model, mean).items()}
+
+    def stop_and_escape_law(self, model: Any, mean: np.ndarray
+                            ) -> tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray]]:
+        """The level-out and the altitude escapes in one vectorised law (the rows' numbers
+        are those of :meth:`level_out_inputs` and of :meth:`escape_laws`' laws)."""
+        targets = self._escape_targets(model, mean)
+        return ((model.stop_action, *targets), functools.partial(
+            self._recovery_inputs, model, np.array([np.nan, *targets.values()])))
+
+    def _escape_targets(self, model: Any, mean: np.ndarray) -> dict[str, float]:
+        """The altitude (m) of each escape offered from ``mean`` (:meth:`escape_laws`)."""
         values = {} if model.state_limits is None else model.state_limits.values
         low, high = values.get("z_min"), values.get("z_max")
-        laws = {}
+        targets = {}
         for name, sign in (("climb", 1.0), ("descend", -1.0)):
             target = float(mean[2]) + sign * _ESCAPE_ALTITUDE
             if (low is not None and target < low) or (high is not None and target > high):
                 continue
-            laws[name] = functools.partial(self._altitude_inputs, model, target)
-        return laws
+            targets[name] = target
+        return targets
 
-    def _altitude_inputs(self, model: Any, target: float, means: np.ndarray) -> np.ndarray:
+    def _recovery_inputs(self, model: Any, targets: np.ndarray, means: np.ndarray) -> np.ndarray:
+        """Per row ``i`` of ``means (n, nx)``: the level-out (``targets[i]`` NaN) or the
+        altitude escape to ``targets[i]`` (m); one target serves every row."""
         accel = -_KD * means[:, 7:10]
-        accel[:, 2] = _ESCAPE_KP * (target - means[:, 2]) - _ESCAPE_KD * means[:, 9]
-        return self._thrust_and_rates(model, means, accel, _ESCAPE_ACCEL_MAX)
+        escape = ~np.isnan(np.broadcast_to(targets, len(means)))
+        targets = np.broadcast_to(targets, len(means))
+        accel[escape, 2] = (_ESCAPE_KP * (targets[escape] - means[escape, 2])
+                            - _ESCAPE_KD * means[escape, 9])
+        accel_max = np.where(escape, _ESCAPE_ACCEL_MAX, _ACCEL_MAX)[:, None]
+        return self._thrust_and_rates(model, means, accel, accel_max)
 
     def _thrust_and_rates(self, model: Any, means: np.ndarray, accel: np.ndarray,
-                          accel_max: float = _ACCEL_MAX) -> np.ndarray:
+                          accel_max: float | np.ndarray = _ACCEL_MAX) -> np.ndarray:
         """Thrust ``|a + g e_z|`` and body rates turning body z towards it (``|a|`` capped at
-        ``accel_max``)."""
+        ``accel_max``, a number or one per row ``(n, 1)``)."""
         norm = np.linalg.norm(accel, axis=1, keepdims=True)
         accel = accel * np.minimum(1.0, accel_max / np.maximum(norm, 1e-9))
         accel[:, 2] += GRAVITY

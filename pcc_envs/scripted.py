@@ -38,10 +38,23 @@ def closed_loop_rollout(
     """States ``(horizon + 1, nx)`` and inputs ``(horizon, nu)`` of the control law
     ``means (1, nx) -> inputs (1, nu)`` applied in closed loop from ``x0`` (re-evaluated
     every step, as the law depends on the state)."""
-    states = np.empty((horizon + 1, model.state_dim))
-    inputs = np.empty((horizon, model.input_dim))
-    states[0] = x0
+    states, inputs = closed_loop_rollouts(model, x0, horizon, law, 1)
+    return states[0], inputs[0]
+
+
+def closed_loop_rollouts(
+    model: RobotModel, x0: np.ndarray, horizon: int, law: Callable[[np.ndarray], np.ndarray],
+    count: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` closed-loop rollouts from the same ``x0 (nx,)`` in one pass: the law maps
+    the rows' states ``(count, nx)`` to their inputs ``(count, nu)`` (row ``i`` may follow a
+    law of its own, e.g. :meth:`~pcc_envs.kinematics.Kinematics.stop_and_escape_law`), and
+    one batched model step per step advances them all. States ``(count, horizon + 1, nx)``,
+    inputs ``(count, horizon, nu)``; each row has the numbers of its own rollout."""
+    states = np.empty((count, horizon + 1, model.state_dim))
+    inputs = np.empty((count, horizon, model.input_dim))
+    states[:, 0] = x0
     for k in range(horizon):
-        inputs[k] = law(states[k : k + 1])[0]
-        states[k + 1] = model.step(states[k], inputs[k])
+        inputs[:, k] = law(states[:, k])
+        states[:, k + 1] = model.step_batch(states[:, k], inputs[:, k])
     return states, inputs

@@ -16,8 +16,9 @@ of the plan's rollout from the belief mean, with the covariances of the solve. C
 * ``"turn_away"`` (unicycle, :func:`turn_away`) -- stand still and turn away from the
   neighbours the robot is inside the constraint of; it runs the same risk as braking and
   lets the next plan drive away (a ``v >= 0`` unicycle at rest cannot see that at first order).
-* the model's escape manoeuvres (:func:`escape_plans`; quadrotor ``"climb"`` / ``"descend"``:
-  brake horizontally while moving to another altitude, level). Thrust changes a quadrotor's
+* the model's escape manoeuvres (rolled out with the stop, :func:`stop_and_escape_plans`;
+  quadrotor ``"climb"`` / ``"descend"``: brake horizontally while moving to another altitude,
+  level). Thrust changes a quadrotor's
   vertical acceleration at once, while braking horizontally must first tilt the body, so two
   quadrotors meeting head-on too fast to stop still separate vertically.
 
@@ -35,7 +36,7 @@ import numpy as np
 
 from pcc_envs.ekf import wrap_angle
 from pcc_envs.models import RobotModel
-from pcc_envs.scripted import closed_loop_rollout, level_out_rollout
+from pcc_envs.scripted import closed_loop_rollouts
 from safety_filter.mpc import CollisionParameters
 
 # tie order; a model's escape manoeuvres come after these, in the order the model lists them
@@ -45,18 +46,17 @@ ESCAPE_CONE = np.deg2rad(60.0)  # rad: turn until heading is this close to "away
 _TIE = 1e-6  # relative tolerance of equal risks
 
 
-def stop_plan(model: RobotModel, mean: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """The stop (brake / level out) from ``mean``: states ``(N + 1, nx)``, inputs ``(N, nu)``."""
-    return level_out_rollout(model, mean, horizon)
-
-
-def escape_plans(
+def stop_and_escape_plans(
     model: RobotModel, mean: np.ndarray, horizon: int
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The model's escape manoeuvres (:meth:`pcc_envs.kinematics.Kinematics.escape_laws`,
-    quadrotor: ``"climb"`` / ``"descend"``) rolled out in closed loop from ``mean``, by name."""
-    return {name: closed_loop_rollout(model, mean, horizon, law)
-            for name, law in model.kinematics.escape_laws(model, mean).items()}
+    """The stop (brake / level out, first) and the model's escape manoeuvres
+    (:meth:`pcc_envs.kinematics.Kinematics.escape_laws`, quadrotor: ``"climb"`` /
+    ``"descend"``) rolled out in closed loop from ``mean`` in one pass
+    (:meth:`~pcc_envs.kinematics.Kinematics.stop_and_escape_law`), by name: states
+    ``(N + 1, nx)``, inputs ``(N, nu)``."""
+    names, law = model.kinematics.stop_and_escape_law(model, mean)
+    states, inputs = closed_loop_rollouts(model, mean, horizon, law, len(names))
+    return {name: (states[i], inputs[i]) for i, name in enumerate(names)}
 
 
 def shifted_plan(

@@ -759,12 +759,13 @@ class SafetyFilter:
         shifted = recovery.shifted_plan(model, mean, self._plan_inputs)
         if shifted is not None:
             candidates["shifted_plan"] = shifted
-        stop_states, stop_inputs = recovery.stop_plan(model, mean, n)
-        candidates[model.stop_action] = (stop_states, stop_inputs)
+        stop_and_escapes = recovery.stop_and_escape_plans(model, mean, n)
+        stop_states, stop_inputs = candidates[model.stop_action] = stop_and_escapes.pop(
+            model.stop_action)
         escape = recovery.turn_away(model, mean, stop_states, stop_inputs, collision)
         if escape is not None:
             candidates["turn_away"] = escape
-        candidates.update(recovery.escape_plans(model, mean, n))
+        candidates.update(stop_and_escapes)
         limits = model.state_limits
         if limits is not None:  # no recovery that leaves the operating limits (tilt, speed, z)
             allowed = max(float(limits.violation(stop_states[1:]).max()), _LIMIT_TOLERANCE)

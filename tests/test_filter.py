@@ -235,7 +235,7 @@ def test_turn_away_stops_at_the_edge_of_the_escape_cone(safety_filter):
     safety_filter.certify_action(_belief(theta=-np.pi / 2), np.array([0.5, 0.0]), [neighbour])
     problem = safety_filter.last_problem
     mean = problem.x_init
-    states, inputs = fallback.stop_plan(safety_filter.model, mean, N)
+    states, inputs = fallback.stop_and_escape_plans(safety_filter.model, mean, N)["brake"]
     escape = fallback.turn_away(safety_filter.model, mean, states, inputs, problem.collision)
     assert escape is not None
     headings = escape[0][:, 2]

@@ -242,6 +242,32 @@ def test_escape_laws_stay_in_the_altitude_band():
     assert unicycle().kinematics.escape_laws(unicycle(), np.zeros(3)) == {}
 
 
+@pytest.mark.parametrize("z", [1.5, 0.4])  # both escapes offered; only the climb (z_min)
+def test_stop_and_escapes_in_one_pass_are_each_their_own_rollout(z):
+    """The fallback's one-pass rollout of the level-out and the escapes
+    (``Kinematics.stop_and_escape_law``, vectorised for the quadrotor) gives, bit for bit,
+    each manoeuvre's own closed-loop rollout with its own law; the unicycle's one row is the
+    brake."""
+    from pcc_envs.scripted import closed_loop_rollout, level_out_inputs
+    from safety_filter.fallback import stop_and_escape_plans
+
+    model = quadrotor()
+    x0 = _state(z=z, tilt=0.3, axis=(0.6, -0.8), velocity=(1.2, -0.4, 0.3))
+    plans = stop_and_escape_plans(model, x0, 20)
+    laws = {"level_out": lambda means: level_out_inputs(model, means),
+            **model.kinematics.escape_laws(model, x0)}
+    assert list(plans) == list(laws) == ["level_out", "climb", "descend"][:3 if z > 1 else 2]
+    for name, law in laws.items():
+        for got, want in zip(plans[name], closed_loop_rollout(model, x0, 20, law), strict=True):
+            np.testing.assert_array_equal(got, want)
+    car = unicycle()
+    start = np.array([0.3, -0.2, 0.7])
+    plans = stop_and_escape_plans(car, start, 10)
+    assert list(plans) == ["brake"]
+    np.testing.assert_array_equal(plans["brake"][0], np.tile(start, (11, 1)))
+    np.testing.assert_array_equal(plans["brake"][1], 0.0)
+
+
 def test_goal_seeking_quadrotor_far_field_and_near_goal_gains():
     model = quadrotor()
     level = np.array([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
