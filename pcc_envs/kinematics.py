@@ -331,7 +331,7 @@ class RigidBodyKinematics(Kinematics):
         """The attitude and thrust law of :meth:`goal_seeking_inputs` with the position term
         switched off, ``a = -1.8 v``: levels the body, cancels the velocity, holds altitude
         (plain hover would keep the tilt and velocity it has)."""
-        return self._thrust_and_rates(model, means, -_KD * means[:, 7:10])
+        return self._recovery_inputs(model, np.array([np.nan]), means)
 
     def escape_laws(self, model: Any, mean: np.ndarray) -> dict[str, Callable[[np.ndarray],
                                                                            np.ndarray]]:
@@ -369,8 +369,8 @@ class RigidBodyKinematics(Kinematics):
         """Per row ``i`` of ``means (n, nx)``: the level-out (``targets[i]`` NaN) or the
         altitude escape to ``targets[i]`` (m); one target serves every row."""
         accel = -_KD * means[:, 7:10]
-        escape = ~np.isnan(np.broadcast_to(targets, len(means)))
         targets = np.broadcast_to(targets, len(means))
+        escape = ~np.isnan(targets)
         accel[escape, 2] = (_ESCAPE_KP * (targets[escape] - means[escape, 2])
                             - _ESCAPE_KD * means[escape, 9])
         accel_max = np.where(escape, _ESCAPE_ACCEL_MAX, _ACCEL_MAX)[:, None]

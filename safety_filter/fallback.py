@@ -18,9 +18,9 @@ of the plan's rollout from the belief mean, with the covariances of the solve. C
   lets the next plan drive away (a ``v >= 0`` unicycle at rest cannot see that at first order).
 * the model's escape manoeuvres (rolled out with the stop, :func:`stop_and_escape_plans`;
   quadrotor ``"climb"`` / ``"descend"``: brake horizontally while moving to another altitude,
-  level). Thrust changes a quadrotor's
-  vertical acceleration at once, while braking horizontally must first tilt the body, so two
-  quadrotors meeting head-on too fast to stop still separate vertically.
+  level). Thrust changes a quadrotor's vertical acceleration at once, while braking
+  horizontally must first tilt the body, so two quadrotors meeting head-on too fast to stop
+  still separate vertically.
 
 Ties (within a relative ``1e-6``) go, in this order, to ``turn_away``, ``recovery``,
 ``shifted_plan``, the stop, then the model's escapes in its order (``climb``, ``descend``).
