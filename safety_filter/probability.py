@@ -411,10 +411,13 @@ def _exact(pairs: Pairs) -> np.ndarray:
     eigenbasis of ``S`` by nested tanh-sinh quadrature over the probability-integral
     transformed axes with a closed-form innermost axis (see :func:`_ball_probability`; axis
     order from :func:`_axis_order`); for isotropic ``S = l I`` by its closed form, the
-    non-central chi-square CDF ``F(r^2 / l; d, ||mu||^2 / l)``. Handles anisotropic, singular
-    and zero covariances and coincident means. The reference value, counted as a valid upper
-    bound (it is the truth to 1e-8). (The paper's "numerical integral" gives 0.1728 on
-    Table 1; the truth is 0.4325.)
+    non-central chi-square CDF ``F(r^2 / l; d, ||mu||^2 / l)``; in 3-D, for positive definite
+    ``S``, by Ruben's series of central chi-square CDFs (:func:`_ruben`) wherever its
+    computable truncation bound reaches ``_RUBEN_TOL`` within ``_RUBEN_MAX_TERMS`` terms (the
+    quadrature keeps the rest: singular ``S``, large variance ratios, radii or
+    non-centralities). Handles anisotropic, singular and zero covariances and coincident
+    means. The reference value, counted as a valid upper bound (it is the truth to 1e-8).
+    (The paper's "numerical integral" gives 0.1728 on Table 1; the truth is 0.4325.)
     """
     eigval = pairs.eigval
     isotropic = (eigval[:, 0] > 0) & (
@@ -422,12 +425,24 @@ def _exact(pairs: Pairs) -> np.ndarray:
     if isotropic.all():
         return _isotropic(pairs.m, eigval[:, -1], pairs.radius)
     if not isotropic.any():
-        return _quadrature(pairs.m, eigval, pairs.radius)
+        return _series_or_quadrature(pairs.m, eigval, pairs.radius)
     values = np.empty(len(eigval))
     values[isotropic] = _isotropic(pairs.m[isotropic], eigval[isotropic, -1],
                                    pairs.radius[isotropic])
     rest = ~isotropic
-    values[rest] = _quadrature(pairs.m[rest], eigval[rest], pairs.radius[rest])
+    values[rest] = _series_or_quadrature(pairs.m[rest], eigval[rest], pairs.radius[rest])
+    return values
+
+
+def _series_or_quadrature(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """In 3-D Ruben's series (:func:`_ruben`) where it reaches its bound within the cap,
+    the nested quadrature (:func:`_quadrature`) for the rest and in 2-D."""
+    if m.shape[-1] != 3:
+        return _quadrature(m, eigval, radius)
+    values = _ruben(m, eigval, radius)
+    rest = np.isnan(values)
+    if rest.any():
+        values[rest] = _quadrature(m[rest], eigval[rest], radius[rest])
     return values
 
 
@@ -457,6 +472,162 @@ def _quadrature(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.nda
             radius[part], np.take_along_axis(m[part], order, -1),
             np.take_along_axis(std[part], order, -1), nodes))
     return np.clip(np.concatenate(values), 0.0, 1.0) if values else np.zeros(0)
+
+
+# Ruben's series (Ruben 1962, "Probability content of regions under spherical normal
+# distributions, IV", Ann. Math. Statist. 33(2); also Kotz, Johnson, Boyd 1967): the CDF of
+# Q = sum_j l_j (z_j + m_j / sqrt(l_j))^2 as a mixture of central chi-square CDFs. Constants:
+# the truncation bound a pair's series must reach (a probability; half of it is the largest
+# error of the returned midpoint), the term cap, how often the bound is checked (terms; both
+# paths stop at the same term, so a single pair gives the batched number), and the smallest
+# log of the first coefficient (below it c_0 would lose precision to underflow)
+_RUBEN_TOL = 1e-10
+_RUBEN_MAX_TERMS = 256
+_RUBEN_CHECK_EVERY = 4
+_RUBEN_MIN_LOG_C0 = -600.0
+# log Gamma(d/2 + 1), the normalisation of the chi-square recursion's first density term
+_RUBEN_LOG_GAMMA = {dim: math.lgamma(0.5 * dim + 1.0) for dim in (2, 3)}
+
+
+def _ruben_terms_estimate(half_x: Any, mean_terms: Any, ratio: Any) -> Any:
+    """A rough, optimistic estimate of the terms Ruben's series needs (a count; elementwise on
+    floats or arrays): the central chi-square factor ``G_{d+2K}(2 half_x)`` is only small
+    once ``K`` passes ``half_x`` by a few of its square roots, and the coefficients' tail only
+    once ``K`` passes their mean ``mean_terms`` and the geometric decay ``(1 - 1/ratio)^K``
+    has set in. Pairs whose estimate is past the term cap go to the quadrature without
+    trying the series (it would only spend the cap and fail); the estimate only decides
+    where time is spent, the accuracy comes from the bound checked in the loop."""
+    return np.minimum(half_x + 4.0 * np.sqrt(half_x),
+                      np.maximum(mean_terms + 4.0 * np.sqrt(mean_terms), 10.0 * (ratio - 1.0)))
+
+
+def _ruben(m: np.ndarray, eigval: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """``P(||w||^2 <= r^2)`` by Ruben's series where it converges within the cap, else NaN.
+
+    ``m``, ``eigval`` are ``(B, d)`` in the eigenbasis (eigenvalues ascending, m^2 and m),
+    ``radius`` ``(B,)`` in m. With ``beta = l_min`` (m^2), ``gamma_j = 1 - beta / l_j`` and
+    ``delta_j = m_j^2 / l_j``, ``P(Q <= t) = sum_k c_k G_{d+2k}(t / beta)`` (``G_v`` the
+    central chi-square CDF with ``v`` degrees of freedom, ``t = r^2``) with
+    ``c_0 = prod_j (beta / l_j)^(1/2) exp(-sum_j delta_j / 2)`` and
+    ``c_k = (1 / 2k) sum_{i<k} g_{k-i} c_i``, ``g_n = sum_j (gamma_j^n + n delta_j (1 -
+    gamma_j) gamma_j^(n-1))``. Every ``c_k >= 0`` and ``sum_k c_k = 1`` because
+    ``0 <= gamma_j < 1``, and ``G_v`` falls with ``v``, so after ``K`` terms the rest lies in
+    ``[0, (1 - sum_{k<K} c_k) G_{d+2K}(t / beta)]``: a computable bound; the returned value is
+    the partial sum plus half of it. The convolution is carried by two running sums per axis
+    (``A_j(k) = sum_{i<k} gamma_j^(k-i) c_i``, ``B_j(k) = sum_{i<k} (k-i) gamma_j^(k-i-1) c_i``,
+    all non-negative, so no cancellation; the smallest axis has ``gamma = 0`` and contributes
+    ``delta_0 c_{k-1}``), and ``G_{v+2} = G_v - p_v``, ``p_{v+2} = p_v (t / 2 beta) / (v/2 + 1)``,
+    so each term costs a few multiply-adds per pair and no special function.
+
+    A pair gets NaN (the caller uses the quadrature) where ``S`` is singular (``beta = 0``),
+    where the series would need more than the cap (:func:`_ruben_terms_estimate`: large
+    variance ratios, radii or non-centralities in units of ``sqrt(beta)``), where ``c_0``
+    would underflow, or where the bound has not reached the tolerance within the cap. The
+    bound is checked every few terms and a pair stops at the first check it passes.
+    """
+    count, dim = eigval.shape
+    values = np.full(count, np.nan)
+    beta = eigval[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        scale = beta[:, None] / eigval  # beta / l_j in (0, 1]
+        m2 = m * m
+        delta = m2 / eigval
+        half_x = 0.5 * radius * radius / beta
+        mean_terms = 0.5 * (_row_sum((1.0 / scale - 1.0).T) + _row_sum(m2.T) / beta)
+        log_c0 = 0.5 * (_row_sum(np.log(scale).T) - _row_sum(delta.T))
+        estimate = _ruben_terms_estimate(half_x, mean_terms, eigval[:, -1] / beta)
+    index = np.flatnonzero((beta > 0) & (estimate < _RUBEN_MAX_TERMS)
+                           & (log_c0 > _RUBEN_MIN_LOG_C0))
+    if not len(index):
+        return values
+    half_x, scale, delta = half_x[index], scale[index], delta[index]
+    gamma = [1.0 - scale[:, j] for j in range(1, dim)]
+    weight = [scale[:, j] * delta[:, j] for j in range(1, dim)]  # (1 - gamma_j) delta_j
+    delta0 = delta[:, 0]
+    c = np.exp(log_c0[index])
+    with np.errstate(divide="ignore"):
+        p = np.exp(0.5 * dim * np.log(half_x) - half_x - _RUBEN_LOG_GAMMA[dim])
+    cdf = special.gammainc(0.5 * dim, half_x)
+    total, mass = c * cdf, c.copy()
+    a_sum = [np.zeros(len(index)) for _ in gamma]
+    b_sum = [np.zeros(len(index)) for _ in gamma]
+    for k in range(1, _RUBEN_MAX_TERMS):
+        new = delta0 * c
+        for j, (g, wt) in enumerate(zip(gamma, weight, strict=True)):
+            s = a_sum[j] + c
+            b_sum[j] = g * b_sum[j] + s
+            a_sum[j] = g * s
+            new = new + (a_sum[j] + wt * b_sum[j])
+        c = new * (0.5 / k)
+        cdf = cdf - p
+        p = p * half_x / (0.5 * dim + k)
+        total = total + c * cdf
+        mass = mass + c
+        if k % _RUBEN_CHECK_EVERY:
+            continue
+        bound = (1.0 - mass) * (cdf - p)  # (1 - sum_{i<=k} c_i) G_{d+2(k+1)}
+        done = bound < _RUBEN_TOL
+        if done.any():
+            values[index[done]] = total[done] + 0.5 * bound[done]
+            keep = ~done
+            if not keep.any():
+                break
+            index, half_x, delta0, c, p, cdf, total, mass = (
+                v[keep] for v in (index, half_x, delta0, c, p, cdf, total, mass))
+            gamma, weight, a_sum, b_sum = ([v[keep] for v in group]
+                                           for group in (gamma, weight, a_sum, b_sum))
+    return np.clip(values, 0.0, 1.0)
+
+
+def _ruben_single(m: list[float], eigval: list[float], radius: float) -> float | None:
+    """:func:`_ruben` of one 3-D pair in Python floats (the same operations in the same order),
+    or ``None`` where :func:`_ruben` gives NaN (the caller then uses the quadrature).
+    ``m``, ``eigval`` in the eigenbasis, eigenvalues ascending (m, m^2); ``radius`` in m."""
+    dim = len(eigval)
+    beta = eigval[0]
+    if not beta > 0:
+        return None
+    scale = [beta / v for v in eigval]
+    m2 = [v * v for v in m]
+    delta = [a / v for a, v in zip(m2, eigval, strict=True)]
+    half_x = 0.5 * radius * radius / beta
+    inverse = 0.0
+    for v in scale:
+        inverse = inverse + (1.0 / v - 1.0)
+    mean_terms = 0.5 * (inverse + functools.reduce(float.__add__, m2) / beta)
+    log_c0 = 0.5 * (functools.reduce(float.__add__, [math.log(v) for v in scale])
+                    - functools.reduce(float.__add__, delta))
+    if not (_ruben_terms_estimate(half_x, mean_terms, eigval[-1] / beta) < _RUBEN_MAX_TERMS
+            and log_c0 > _RUBEN_MIN_LOG_C0):
+        return None
+    g1, g2 = 1.0 - scale[1], 1.0 - scale[2]
+    w1, w2 = scale[1] * delta[1], scale[2] * delta[2]
+    delta0 = delta[0]
+    c = math.exp(log_c0)
+    p = (math.exp(0.5 * dim * math.log(half_x) - half_x - _RUBEN_LOG_GAMMA[dim])
+         if half_x > 0 else 0.0)
+    cdf = float(special.gammainc(0.5 * dim, half_x))
+    total, mass = c * cdf, c
+    a1 = a2 = b1 = b2 = 0.0
+    half_dim = 0.5 * dim
+    for k in range(1, _RUBEN_MAX_TERMS):
+        s = a1 + c
+        b1 = g1 * b1 + s
+        a1 = g1 * s
+        new = delta0 * c + (a1 + w1 * b1)
+        s = a2 + c
+        b2 = g2 * b2 + s
+        a2 = g2 * s
+        c = (new + (a2 + w2 * b2)) * (0.5 / k)
+        cdf = cdf - p
+        p = p * half_x / (half_dim + k)
+        total = total + c * cdf
+        mass = mass + c
+        if k % _RUBEN_CHECK_EVERY == 0:
+            bound = (1.0 - mass) * (cdf - p)
+            if bound < _RUBEN_TOL:
+                return min(max(total + 0.5 * bound, 0.0), 1.0)
+    return None
 
 
 def _exact_single(
@@ -512,6 +683,10 @@ def _exact_single(
     eigval = [v if v > _ZERO_EIGENVALUE_RTOL * scale else 0.0 for v in eigval]
     if eigval[0] > 0 and eigval[-1] - eigval[0] <= _ISOTROPIC_RTOL * eigval[-1]:
         return float(_isotropic(np.array(m), eigval[-1], radius))
+    if dim == 3:
+        value = _ruben_single(m, eigval, radius)
+        if value is not None:
+            return value
     std = [math.sqrt(v) for v in eigval]
     m = [abs(v) for v in m]
     key = [s * (v + 3.0 * s) for v, s in zip(m, std, strict=True)]  # the order of _axis_order

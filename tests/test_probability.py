@@ -119,16 +119,26 @@ def test_exact_matches_adaptive_quadrature_for_anisotropic_covariance(dim):
     np.testing.assert_allclose(probability(mean, cov, radius), expected, atol=1e-7, rtol=0)
 
 
+def fine_quadrature_everywhere(monkeypatch, dim):
+    """Make ``exact`` the nested quadrature with a much finer rule for every pair (Ruben's
+    series off): the reference the production numbers (series or rule) are held to."""
+    monkeypatch.setitem(probability_module._EXACT_NODES, dim,
+                        probability_module._tanh_sinh(0.04, 4.6))
+    monkeypatch.setattr(probability_module, "_ruben",
+                        lambda m, eigval, radius: np.full(len(m), np.nan))
+    monkeypatch.setattr(probability_module, "_ruben_single", lambda m, eigval, radius: None)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_exact_quadrature_rule_is_converged(dim, monkeypatch):
-    """The production rule against a rule with 5x the nodes on hard cases (means near the
-    boundary, variance ratios up to 1e4, radii from 0.01 to 100 standard deviations): within
-    the 1e-8 accuracy claimed by ``exact``."""
+    """The production numbers (the rule; in 3-D Ruben's series where it applies) against a
+    rule with 5x the nodes on hard cases (means near the boundary, variance ratios up to 1e4,
+    radii from 0.01 to 100 standard deviations): within the 1e-8 accuracy claimed by
+    ``exact``."""
     mean, cov, radius = random_cases(np.random.default_rng(15 + dim), 2000 if dim == 2 else 120,
                                      dim, max_log_ratio=4)
     production = probability(mean, cov, radius)
-    monkeypatch.setitem(probability_module._EXACT_NODES, dim,
-                        probability_module._tanh_sinh(0.04, 4.6))
+    fine_quadrature_everywhere(monkeypatch, dim)
     np.testing.assert_allclose(production, probability(mean, cov, radius), atol=1e-8, rtol=0)
 
 
@@ -177,13 +187,13 @@ def inside_cases(rng, n, dim):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_exact_is_within_1e8_of_a_much_finer_rule_on_the_hardest_cases(dim, monkeypatch):
-    """The production rule against a rule with about 6x (2-D) and 7x (3-D) the nodes per level
-    on :func:`hard_cases`: within the 1e-8 accuracy claimed by ``exact``."""
+    """The production numbers (the rule; in 3-D Ruben's series where it applies) against a
+    rule with about 6x (2-D) and 7x (3-D) the nodes per level on :func:`hard_cases`: within
+    the 1e-8 accuracy claimed by ``exact``."""
     mean, cov, radius = hard_cases(np.random.default_rng(70 + dim), 3000 if dim == 2 else 200,
                                    dim)
     production = probability(mean, cov, radius)
-    monkeypatch.setitem(probability_module._EXACT_NODES, dim,
-                        probability_module._tanh_sinh(0.04, 4.6))
+    fine_quadrature_everywhere(monkeypatch, dim)
     np.testing.assert_allclose(production, probability(mean, cov, radius), atol=1e-8, rtol=0)
 
 
@@ -195,6 +205,120 @@ def test_exact_is_within_1e8_of_the_adaptive_quadrature_reference_where_the_rule
     mean, cov, radius = inside_cases(np.random.default_rng(80 + dim), count, dim)
     expected = [quadrature_reference(m, c, r) for m, c, r in zip(mean, cov, radius, strict=True)]
     np.testing.assert_allclose(probability(mean, cov, radius), expected, atol=1e-8, rtol=0)
+
+
+# --- Ruben's series (3-D) -----------------------------------------------------------------
+
+def mpc_cases(rng, n):
+    """3-D pairs of the kind a planner sees: robot and obstacle uncertain (S = 1.5 x a rotated
+    covariance with standard deviations 0.063-0.2 m), combined radius 0.4 m, means 0.2-1.2 m
+    apart (the regime of ``pcc bench probability``)."""
+    rotations = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    eig = 1.5 * 0.2**2 / 10 ** rng.uniform(0, 1, size=(n, 3))
+    cov = np.einsum("bij,bj,bkj->bik", rotations, eig, rotations)
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    mean = direction * rng.uniform(0.2, 1.2, size=(n, 1))
+    return mean, 0.5 * (cov + cov.transpose(0, 2, 1)), np.full(n, 0.4)
+
+
+def series_case_sets(rng):
+    """Named 3-D case sets for the series: the planner's regime, rotated anisotropic cases
+    near the boundary (variance ratios up to 1e2 and 1e4), and :func:`hard_cases`."""
+    return {"mpc": mpc_cases(rng, 400), "ratio 1e2": random_cases(rng, 400, 3, 2),
+            "ratio 1e4": random_cases(rng, 400, 3, 4), "hard": hard_cases(rng, 80, 3)}
+
+
+def eigenbasis(mean, cov, radius):
+    pairs = probability_module.make_pairs(mean, cov, np.zeros(3), None, radius, 0.0)
+    return pairs.m, pairs.eigval, pairs.radius
+
+
+def fine_quadrature(monkeypatch, m, eigval, radius):
+    """The nested quadrature with the much finer rule of :func:`fine_quadrature_everywhere`."""
+    with monkeypatch.context() as patch:
+        patch.setitem(probability_module._EXACT_NODES, 3, probability_module._tanh_sinh(0.04, 4.6))
+        return probability_module._quadrature(m, eigval, radius)
+
+
+def test_ruben_series_is_within_1e9_of_the_fine_quadrature(monkeypatch):
+    """Wherever the series is used (its truncation bound reached 1e-10 within the cap) it is
+    within 1e-9 of the nested quadrature with a much finer rule, on every case set; and it is
+    used on every pair of the planner's regime and on a good share of the others."""
+    for name, case in series_case_sets(np.random.default_rng(90)).items():
+        m, eigval, radius = eigenbasis(*case)
+        series = probability_module._ruben(m, eigval, radius)
+        used = ~np.isnan(series)
+        assert used.mean() >= (1.0 if name == "mpc" else 0.1), name
+        np.testing.assert_allclose(series[used], fine_quadrature(monkeypatch, m[used],
+                                   eigval[used], radius[used]), atol=1e-9, rtol=0, err_msg=name)
+
+
+def test_ruben_series_is_within_1e9_of_the_adaptive_quadrature_reference():
+    """The series against the independent nested adaptive quadrature (requested accuracy
+    1e-10) on two planner-regime pairs."""
+    mean, cov, radius = mpc_cases(np.random.default_rng(91), 2)
+    m, eigval, radius = eigenbasis(mean, cov, radius)
+    series = probability_module._ruben(m, eigval, radius)
+    expected = [quadrature_reference(a, c, r) for a, c, r in zip(mean, cov, radius, strict=True)]
+    np.testing.assert_allclose(series, expected, atol=1e-9, rtol=0)
+
+
+def test_ruben_series_leaves_singular_and_slowly_converging_pairs_to_the_quadrature():
+    """Singular S, variance ratio 1e6 and a radius of 100 standard deviations are not taken by
+    the series (NaN: the quadrature's), and ``exact`` is the quadrature's number bit for bit
+    wherever the series gives NaN and the series' number wherever it does not."""
+    m = np.array([[0.1, 0.2, 0.3]] * 4)
+    eigval = np.array([[0.0, 0.01, 0.04], [0.0, 0.0, 0.04], [1e-8, 0.01, 0.01],
+                       [1e-4, 2e-4, 3e-4]])
+    radius = np.array([0.4, 0.4, 0.4, 1.0])  # (the last: 100 sigma_min)
+    assert np.isnan(probability_module._ruben(m, eigval, radius)).all()
+    mean, cov, radius = hard_cases(np.random.default_rng(92), 80, 3)
+    m, eigval, radius = eigenbasis(mean, cov, radius)
+    series = probability_module._ruben(m, eigval, radius)
+    fallback = np.isnan(series)
+    assert 0.1 < fallback.mean() < 0.9
+    assert np.isnan(series[eigval[:, 0] == 0]).all()
+    exact = probability(mean, cov, radius)
+    np.testing.assert_array_equal(exact[~fallback], series[~fallback])
+    np.testing.assert_array_equal(exact[fallback], probability_module._quadrature(
+        m[fallback], eigval[fallback], radius[fallback]))
+
+
+def test_the_truncation_bound_not_the_estimate_keeps_the_series_accurate(monkeypatch):
+    """With the a-priori term estimate switched off (every positive definite pair tries the
+    series) ``exact`` stays within 1e-8 of the fine quadrature on :func:`hard_cases`: the bound
+    alone decides accuracy. With the bound switched off too (every series stops at its first
+    check) the error is far above 1e-8: a routing that sent the hard cases to the series
+    would fail the accuracy tests."""
+    mean, cov, radius = hard_cases(np.random.default_rng(93), 60, 3)
+    m, eigval, radius_ = eigenbasis(mean, cov, radius)
+    reference = fine_quadrature(monkeypatch, m, eigval, radius_)
+    monkeypatch.setattr(probability_module, "_ruben_terms_estimate",
+                        lambda half_x, mean_terms, ratio: np.zeros_like(half_x))
+    np.testing.assert_allclose(probability(mean, cov, radius), reference, atol=1e-8, rtol=0)
+    monkeypatch.setattr(probability_module, "_RUBEN_TOL", np.inf)
+    assert np.abs(probability(mean, cov, radius) - reference).max() > 1e-4
+
+
+def test_single_pair_series_gives_the_batched_numbers():
+    """The single-pair series (Python floats) gives the batched series' numbers and routes
+    like it, on the planner's regime and on :func:`hard_cases`."""
+    rng = np.random.default_rng(94)
+    for mean, cov, radius in (mpc_cases(rng, 60), hard_cases(rng, 12, 3)):
+        batched = probability(mean, cov, radius)
+        m, eigval, radius_ = eigenbasis(mean, cov, radius)
+        series = probability_module._ruben(m, eigval, radius_)
+        assert (~np.isnan(series)).sum() >= 15
+        for i in range(len(radius)):
+            single = collision_probability(mean[i], cov[i], np.zeros(3), None, radius[i], 0.0)
+            assert isinstance(single, float)
+            assert abs(single - batched[i]) <= 1e-14
+            values, vectors = np.linalg.eigh(cov[i])
+            routed = probability_module._ruben_single(
+                (vectors.T @ mean[i]).tolist(), np.where(eigval[i] > 0, values, 0.0).tolist(),
+                float(radius[i]))
+            assert (routed is None) == bool(np.isnan(series[i]))
 
 
 def _single_pair_cases(dim):
