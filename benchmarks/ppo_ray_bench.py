@@ -107,12 +107,10 @@ def measure(workers: int = 2, ray_address: str | None = None, copies: int = 4, a
     if started:  # one Ray instance for all repeats, workers at normal priority (RayVecEnv)
         import os
 
+        from experiments.parallel import init_ray
+
         os.environ.setdefault("RAY_worker_niceness", "0")
-        if ray_address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR",
-                     configure_logging=True)
-        else:
-            ray.init(address=ray_address, logging_level="ERROR")
+        init_ray(ray, workers, ray_address)
     samples: dict[str, list[dict[str, float]]] = {"in_process": [], "ray": []}
     parameters: dict[str, Any] = {}
     try:

@@ -15,13 +15,21 @@ A task whose worker process dies (killed, out of memory, node lost) is retried `
 times by Ray; an episode still failing then is *lost* and counted in :attr:`Mapped.lost`, never
 silently dropped. An exception raised by ``function`` itself is raised here. Ray is optional
 (``pip install -e '.[distributed]'``).
+
+An interrupt (Ctrl-C, ``SIGINT``) while the local Ray starts is held back until ``ray.init``
+returns, then Ray is shut down and the interrupt raised: interrupted half-way, ``ray.init``
+would leave agent processes behind that nothing stops. An interrupt during :meth:`Executor.map`
+raises at once and the executor's exit shuts Ray down.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,9 +75,10 @@ class Executor:
 
     def __enter__(self) -> Executor:
         if self.parallel and self._ray is None:
-            self._ray = _import_ray()
-            if not self._ray.is_initialized():
-                self._init()
+            ray = _import_ray()
+            if not ray.is_initialized():
+                self._init(ray)
+            self._ray = ray
         self._depth += 1
         return self
 
@@ -81,14 +90,8 @@ class Executor:
                 self._started = False
             self._ray = None
 
-    def _init(self) -> None:
-        ray = self._ray
-        os.environ.setdefault("RAY_raylet_start_wait_time_s", "180")  # a loaded machine
-        if self.ray_address is None:
-            ray.init(num_cpus=self.workers, include_dashboard=False, logging_level="ERROR",
-                     configure_logging=True)
-        else:
-            ray.init(address=self.ray_address, logging_level="ERROR")
+    def _init(self, ray: Any) -> None:
+        init_ray(ray, self.workers, self.ray_address)
         self._started = True
 
     def map(self, function: Callable[[Any], Any], items: Sequence[Any],
@@ -144,6 +147,46 @@ def map_seeded(function: Callable[[Any], Any], seeds: Sequence[Any], workers: in
     """``function(seed)`` for every seed, in seed order, on an :class:`Executor` of its own."""
     with Executor(workers, ray_address, progress) as executor:
         return executor.map(function, seeds, desc)
+
+
+def init_ray(ray: Any, num_cpus: int, address: str | None = None) -> None:
+    """``ray.init`` for this package's commands: join the running cluster at ``address``, or
+    start a local Ray with ``num_cpus`` CPUs (no dashboard, Ray's errors only). An interrupt
+    during the start is held back until ``ray.init`` returns; Ray is then shut down and the
+    interrupt raised (interrupted half-way, ``ray.init`` leaves agent processes behind that
+    nothing stops). Also :class:`train.ray_vec_env.RayVecEnv`'s start of Ray."""
+    os.environ.setdefault("RAY_raylet_start_wait_time_s", "180")  # a loaded machine
+    with interrupt_deferred() as interrupted:
+        if address is None:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="ERROR",
+                     configure_logging=True)
+        else:
+            ray.init(address=address, logging_level="ERROR")
+        if interrupted:
+            ray.shutdown()
+
+
+@contextlib.contextmanager
+def interrupt_deferred() -> Iterator[list[int]]:
+    """Hold back ``SIGINT`` while the body runs: the yielded list records the signals that
+    arrived, and on exit (after the body, e.g. its clean-up of what an interrupt would have
+    left half-started) the previous handler gets them, so Python's default raises
+    ``KeyboardInterrupt`` there. Outside the main thread (where Python cannot set handlers)
+    nothing is held back."""
+    if threading.current_thread() is not threading.main_thread():
+        yield []
+        return
+    arrived: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: arrived.append(signum))
+    try:
+        yield arrived
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if arrived:
+        if callable(previous):
+            previous(signal.SIGINT, None)
+        elif previous == signal.SIG_DFL:
+            raise KeyboardInterrupt
 
 
 def _call(function: Callable[[Any], Any], item: Any) -> Any:

@@ -4,7 +4,8 @@ Each module in :mod:`pcc.commands` (commands) and :mod:`benchmarks` (``pcc bench
 contributes sub-commands through a function ``register(subparsers, bench_subparsers)``; this file
 only discovers and dispatches them. A ``ValueError`` raised by a command (bad input found by the
 library), a missing input file and a usage error found by argparse are printed as one line
-``pcc: <message>`` with exit status 2.
+``pcc: <message>`` with exit status 2; an interrupt (Ctrl-C) as ``pcc: interrupted`` with exit
+status 130 (the shell's 128 + SIGINT), after the command has shut down what it started.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as error:
         print(f"pcc: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("pcc: interrupted", file=sys.stderr)
+        return 130
     return int(result or 0)
 
 

@@ -4,14 +4,17 @@ episodes counted; everything without Ray when it is not installed."""
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from dataclasses import replace
 
 import pytest
 
 from agents.run import RunSpec
+from experiments import parallel
 from experiments.evaluation import run_episodes
-from experiments.parallel import Executor, map_seeded
+from experiments.parallel import Executor, interrupt_deferred, map_seeded
 from experiments.runner import run_specs
 from pcc.cli import main
 from safety_filter.config import FilterConfig
@@ -42,6 +45,63 @@ def test_commands_work_without_ray(monkeypatch, capsys):
     assert main(["evaluate", "--policy", "goal_seeking", "--episodes", "1", "--workers", "2",
                  "--no-progress"]) == 2
     assert "needs Ray" in capsys.readouterr().err
+
+
+class _InterruptedRay:
+    """A stand-in for the ``ray`` module whose ``init`` is interrupted (SIGINT) half-way."""
+
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def is_initialized(self) -> bool:
+        return False
+
+    def init(self, **options) -> None:
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while Ray starts
+        self.calls.append("init returned")
+
+    def shutdown(self) -> None:
+        self.calls.append("shutdown")
+
+
+def test_an_interrupt_while_ray_starts_lets_the_start_finish_then_shuts_ray_down(monkeypatch):
+    fake = _InterruptedRay()
+    monkeypatch.setattr(parallel, "_import_ray", lambda: fake)
+    handler = signal.getsignal(signal.SIGINT)
+    executor = Executor(2, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        executor.__enter__()
+    assert fake.calls == ["init returned", "shutdown"]
+    assert signal.getsignal(signal.SIGINT) is handler  # Python's handler is back
+    with pytest.raises(KeyboardInterrupt):  # nothing half-entered is kept: a retry starts again
+        executor.__enter__()
+    assert fake.calls == ["init returned", "shutdown"] * 2
+
+
+def test_interrupts_are_held_back_only_in_the_main_thread():
+    held = []
+    with pytest.raises(KeyboardInterrupt), interrupt_deferred() as arrived:
+        os.kill(os.getpid(), signal.SIGINT)
+        held.append(list(arrived))  # still running: the interrupt waits for the block's end
+    assert held == [[signal.SIGINT]]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    outside: list = []
+    thread = threading.Thread(target=lambda: outside.append(
+        interrupt_deferred().__enter__() == [] and signal.getsignal(signal.SIGINT)))
+    thread.start()
+    thread.join()
+    assert outside == [signal.default_int_handler]
+
+
+def test_an_interrupted_command_says_so_in_one_line_with_status_130(monkeypatch, capsys):
+    import experiments.evaluation
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiments.evaluation, "evaluate", interrupted)
+    assert main(["evaluate", "--policy", "goal_seeking", "--episodes", "1", "--no-progress"]) == 130
+    assert capsys.readouterr().err == "pcc: interrupted\n"
 
 
 @pytest.mark.ray

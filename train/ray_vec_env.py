@@ -47,6 +47,7 @@ from collections.abc import Sequence
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from typing import Any
 
+from experiments.parallel import init_ray
 from train.agent_slots import SlotsHost, reply_value
 from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv
 
@@ -165,12 +166,8 @@ class RayVecEnv(ParallelVecEnv):
             # Ray lowers its workers' priority (nice 15) by default; here the actors do the bulk
             # of the work while this process waits, so they run at normal priority
             os.environ.setdefault("RAY_worker_niceness", "0")
-            if ray_address is None:
-                self._ray.init(num_cpus=max(math.ceil(self.workers * self._cpus_per_worker), 1),
-                               include_dashboard=False, logging_level="ERROR",
-                               configure_logging=True)
-            else:
-                self._ray.init(address=ray_address, logging_level="ERROR")
+            init_ray(self._ray, max(math.ceil(self.workers * self._cpus_per_worker), 1),
+                     ray_address)
             self.started_ray = True
         try:
             cpus = self._ray.cluster_resources().get("CPU", 0.0)
