@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -36,6 +37,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 MAX_RETRIES = 3
+CONNECT_TIMEOUT_S = 5.0  # for an address given as host:port, before Ray's minutes of retries
 
 
 @dataclass
@@ -156,14 +158,40 @@ def init_ray(ray: Any, num_cpus: int, address: str | None = None) -> None:
     interrupt raised (interrupted half-way, ``ray.init`` leaves agent processes behind that
     nothing stops). Also :class:`train.ray_vec_env.RayVecEnv`'s start of Ray."""
     os.environ.setdefault("RAY_raylet_start_wait_time_s", "180")  # a loaded machine
+    if address is not None:
+        check_reachable(address)
     with interrupt_deferred() as interrupted:
         if address is None:
             ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="ERROR",
                      configure_logging=True)
         else:
-            ray.init(address=address, logging_level="ERROR")
+            try:
+                ray.init(address=address, logging_level="ERROR")
+            except ConnectionError as error:  # e.g. "auto" with no cluster on this machine
+                raise ValueError(f"ray_address: cannot join a Ray cluster at {address!r}: "
+                                 f"{error}") from None
         if interrupted:
             ray.shutdown()
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """A ``ValueError`` unless something accepts a TCP connection at ``address``
+    (``"host:port"``, or ``"ray://host:port"`` for Ray Client) within ``timeout`` seconds;
+    ``"auto"`` and ``"local"`` (Ray looks the address up itself) pass. Without this check
+    ``ray.init`` retries an unreachable address for minutes."""
+    if address in ("auto", "local"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"ray_address: expected 'auto', 'host:port' or 'ray://host:port', "
+                         f"got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as error:
+        raise ValueError(
+            f"ray_address: nothing answers at {host}:{port} ({error.strerror or error}); start a "
+            "cluster with 'ray start --head' and pass the address it prints, or 'auto' on one "
+            "of its machines") from None
 
 
 @contextlib.contextmanager

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import sys
 import threading
 from dataclasses import replace
@@ -47,25 +48,37 @@ def test_commands_work_without_ray(monkeypatch, capsys):
     assert "needs Ray" in capsys.readouterr().err
 
 
-class _InterruptedRay:
-    """A stand-in for the ``ray`` module whose ``init`` is interrupted (SIGINT) half-way."""
+class _FakeRay:
+    """A stand-in for the ``ray`` module, not initialised; ``init`` runs ``on_init``."""
 
-    def __init__(self) -> None:
+    def __init__(self, on_init=None) -> None:
         self.calls: list[str] = []
+        self._on_init = on_init
 
     def is_initialized(self) -> bool:
         return False
 
     def init(self, **options) -> None:
-        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while Ray starts
+        if self._on_init is not None:
+            self._on_init()
         self.calls.append("init returned")
 
     def shutdown(self) -> None:
         self.calls.append("shutdown")
 
 
+def _interrupt() -> None:
+    os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while Ray starts
+
+
+def _closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def test_an_interrupt_while_ray_starts_lets_the_start_finish_then_shuts_ray_down(monkeypatch):
-    fake = _InterruptedRay()
+    fake = _FakeRay(_interrupt)
     monkeypatch.setattr(parallel, "_import_ray", lambda: fake)
     handler = signal.getsignal(signal.SIGINT)
     executor = Executor(2, progress=False)
@@ -91,6 +104,36 @@ def test_interrupts_are_held_back_only_in_the_main_thread():
     thread.start()
     thread.join()
     assert outside == [signal.default_int_handler]
+
+
+def test_an_address_where_nothing_answers_is_refused_at_once_without_calling_ray(monkeypatch,
+                                                                              capsys):
+    fake = _FakeRay()
+    monkeypatch.setattr(parallel, "_import_ray", lambda: fake)
+    port = _closed_port()
+    with pytest.raises(ValueError, match=f"nothing answers at 127.0.0.1:{port}"):
+        Executor(2, ray_address=f"127.0.0.1:{port}").__enter__()
+    with pytest.raises(ValueError, match="expected 'auto', 'host:port'"):
+        Executor(2, ray_address="headnode").__enter__()
+    assert main(["evaluate", "--policy", "goal_seeking", "--episodes", "1", "--no-progress",
+                 "--ray-address", f"ray://127.0.0.1:{port}"]) == 2
+    message = f"pcc: ray_address: nothing answers at 127.0.0.1:{port}"
+    assert capsys.readouterr().err.startswith(message)
+    assert fake.calls == []
+    with socket.socket() as listening:  # something answers: the address is handed to Ray
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        with Executor(2, ray_address=f"127.0.0.1:{listening.getsockname()[1]}"):
+            assert fake.calls == ["init returned"]
+
+
+def test_no_cluster_to_join_is_a_value_error(monkeypatch):
+    def no_cluster() -> None:
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(parallel, "_import_ray", lambda: _FakeRay(no_cluster))
+    with pytest.raises(ValueError, match="cannot join a Ray cluster at 'auto': Could not find"):
+        Executor(2, ray_address="auto").__enter__()
 
 
 def test_an_interrupted_command_says_so_in_one_line_with_status_130(monkeypatch, capsys):
