@@ -36,6 +36,7 @@ import numpy as np
 from agents.episode import EpisodeRecord, run_episode
 from agents.run import BASELINES, RunSpec
 from experiments.parallel import Executor
+from pcc_envs.config import check_seed
 from safety_filter.config import FilterConfig
 
 __all__ = ["BASELINES", "COMPARISON", "evaluate", "plot_comparison", "run_episodes"]
@@ -105,6 +106,7 @@ def run_episodes(spec: RunSpec, episodes: int, seed: int = 0, progress: bool = T
     (``seed + i``), on ``executor`` (default: in this process)."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    check_seed(seed)
     executor = executor or Executor(progress=progress)
     tally = _Tally()
     start = time.perf_counter()

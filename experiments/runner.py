@@ -48,6 +48,7 @@ import numpy as np
 from agents.episode import EpisodeRecord, run_episode
 from agents.run import RunSpec
 from experiments.parallel import Executor
+from pcc_envs.config import check_seed
 from pcc_envs.history import EpisodeHistory
 from safety_filter.config import FilterConfig
 
@@ -153,6 +154,7 @@ def run_specs(specs: list[RunSpec], runs: int, seed: int = 0, progress: bool = T
     """:func:`run` of every spec with the same seeds, all episodes in one parallel map."""
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"runs: must be an integer >= 1, got {runs!r}")
+    check_seed(seed)
     executor = executor or Executor(progress=progress)
     items = [(k, seed + i) for k in range(len(specs)) for i in range(runs)]
     start = time.perf_counter()

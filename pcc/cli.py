@@ -3,8 +3,9 @@
 Each module in :mod:`pcc.commands` (commands) and :mod:`benchmarks` (``pcc bench`` targets)
 contributes sub-commands through a function ``register(subparsers, bench_subparsers)``; this file
 only discovers and dispatches them. A ``ValueError`` raised by a command (bad input found by the
-library), a missing input file and a usage error found by argparse are printed as one line
-``pcc: <message>`` with exit status 2; an interrupt (Ctrl-C) as ``pcc: interrupted`` with exit
+library), an ``OSError`` (a file that cannot be read or written, a cluster that cannot be
+reached) and a usage error found by argparse are printed as one line ``pcc: <message>`` with
+exit status 2; an interrupt (Ctrl-C) as ``pcc: interrupted`` with exit
 status 130 (the shell's 128 + SIGINT), after the command has shut down what it started.
 """
 
@@ -27,7 +28,8 @@ class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is raised (and reported in one line by :func:`main`)."""
 
     def error(self, message: str):
-        raise UsageError(f"{self.prog.removeprefix('pcc ')}: {message}")
+        command = self.prog.removeprefix("pcc").strip()  # "" for pcc itself
+        raise UsageError(f"{command}: {message}" if command else message)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         result = args.func(args)
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, OSError) as error:
         print(f"pcc: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

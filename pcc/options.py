@@ -10,6 +10,9 @@
   :func:`env_options` reads it.
 * :func:`add_parallel_options` adds ``--workers`` and ``--ray-address``; :func:`executor` builds
   the :class:`experiments.parallel.Executor` from them.
+* :func:`output_file` and :func:`output_directory` are the argparse types of the paths a
+  command writes: a path that cannot be written is a usage error before the command runs,
+  not a failure at the end of a long run.
 * :func:`print_json` prints strict JSON (``null`` for non-finite numbers).
 """
 
@@ -18,8 +21,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 from agents.run import dumps
@@ -30,6 +35,33 @@ MODELS = ("unicycle", "quadrotor")
 (``tests/test_cli_errors.py`` checks they agree)."""
 SCENARIOS = ("random", "swap", "crossing")
 """``pcc_envs.config.SCENARIO_NAMES`` (same reason)."""
+
+
+def output_file(text: str) -> Path:
+    """A file the command writes (created with its missing parent directories)."""
+    return _writable(text, directory=False)
+
+
+def output_directory(text: str) -> Path:
+    """A directory the command writes into (created with its missing parents)."""
+    return _writable(text, directory=True)
+
+
+def _writable(text: str, directory: bool) -> Path:
+    """``Path(text)`` if it can be written: it is not of the other kind (a directory where a
+    file is meant, or the reverse) and its nearest existing ancestor is a writable directory;
+    else argparse's error (``pcc: <command>: argument --out: ...``)."""
+    path = Path(text)
+    if path.exists() and path.is_dir() != directory:
+        raise argparse.ArgumentTypeError(
+            f"{text} is {'not ' if directory else ''}a directory")
+    existing = next(p for p in (path.absolute(), *path.absolute().parents) if p.exists())
+    if existing != path.absolute() and not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot create {text}: {existing} is a file")
+    where = existing if existing.is_dir() else existing.parent
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"cannot write {text}: {where} is not writable")
+    return path
 
 
 def _option_type(annotation: Any) -> Any:

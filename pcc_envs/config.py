@@ -214,6 +214,12 @@ def make_config(**config) -> EnvConfig:
     return EnvConfig(**config)
 
 
+def check_seed(seed: object) -> None:
+    """A ``ValueError`` unless ``seed`` is an integer >= 0 (``numpy.random.default_rng``'s
+    seeds; a bool is not one), the rule of every ``reset(seed=...)`` of these envs."""
+    _integer("seed", seed, 0)
+
+
 def _choice(name: str, value: object, valid: tuple) -> None:
     if value not in valid:
         raise ValueError(f"{name}: unknown value {value!r}; valid: {valid}")

@@ -26,7 +26,7 @@ from gymnasium.logger import warn
 from pettingzoo import ParallelEnv
 
 from pcc_envs.actions import stack_actions
-from pcc_envs.config import EnvConfig
+from pcc_envs.config import EnvConfig, check_seed
 from pcc_envs.ekf import ExtendedKalmanFilter
 from pcc_envs.history import EpisodeHistory
 from pcc_envs.models import RobotModel, make_model
@@ -117,8 +117,10 @@ class MultiRobotEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        """Start an episode; every random draw comes from ``numpy.random.default_rng(seed)``."""
+        """Start an episode; every random draw comes from ``numpy.random.default_rng(seed)``
+        (``seed`` an integer >= 0, or ``None``: continue the current stream)."""
         if seed is not None:
+            check_seed(seed)
             self._rng = np.random.default_rng(seed)
         rng, n = self._rng, self.config.n_agents
         scenario = make_scenario(self.config, rng)

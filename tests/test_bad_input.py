@@ -89,6 +89,15 @@ def test_malformed_action_of_the_gym_robot_is_rejected(target, case, action, mes
 
 
 @pytest.mark.parametrize("target", list(PARALLEL_TARGETS))
+@pytest.mark.parametrize("seed", [-1, True, 1.5, "7", np.float64(7.0)], ids=repr)
+def test_a_seed_that_is_not_an_integer_from_0_is_rejected(target, seed):
+    env = PARALLEL_TARGETS[target]()
+    with pytest.raises(ValueError, match=r"seed: must be an integer >= 0, got"):
+        env.reset(seed=seed)
+    env.reset(seed=np.int64(SEED))  # numpy integers are seeds too
+
+
+@pytest.mark.parametrize("target", list(PARALLEL_TARGETS))
 @pytest.mark.parametrize(
     ("actions", "message"),
     [

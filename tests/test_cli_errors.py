@@ -39,9 +39,37 @@ def _refuses(capsys, *argv: str, match: str) -> None:
     (["train", "--timesteps", "0"], "timesteps"),
     (["train", "--timesteps", "-5"], "timesteps"),
     (["bench", "mpc", "--solver", "cplex"], "--solver"),
+    (["evaluate", "--policy", "goal_seeking", "--seed", "-1"], "seed: must be an integer >= 0"),
+    (["swap", "--seed", "-1"], "seed: must be an integer >= 0"),
+    (["train", "--timesteps", "64", "--seed", "-1"], "seed: must be an integer in [0, 2**32)"),
+    (["train", "--timesteps", "64", "--seed", str(2**32)], "seed: must be an integer in [0"),
+    (["validity", "--samples", "0"], "unrecognized arguments"),
 ])
 def test_invalid_values_exit_2_with_one_line(capsys, argv, match):
     _refuses(capsys, *argv, match=match)
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    (["evaluate", "--policy", "goal_seeking", "--out", "{file}/x.json"], "{file} is a file"),
+    (["evaluate", "--policy", "goal_seeking", "--out", "{dir}"], "{dir} is a directory"),
+    (["swap", "--plot", "{file}/sub/x.png"], "cannot create {file}/sub/x.png"),
+    (["validity", "--plot", "{dir}"], "is a directory"),
+    (["train", "--timesteps", "64", "--out", "{file}"], "{file} is not a directory"),
+    (["calibrate", "--out", "{file}"], "is not a directory"),
+    (["report", "--out", "{file}"], "is not a directory"),
+])
+def test_an_output_path_that_cannot_be_written_is_refused_before_the_run(capsys, tmp_path,
+                                                                         argv, match):
+    file = tmp_path / "a_file"
+    file.write_text("")
+    paths = {"file": str(file), "dir": str(tmp_path)}
+    _refuses(capsys, *(a.format(**paths) for a in argv), match=match.format(**paths))
+
+
+def test_the_top_level_parser_names_no_command_twice(capsys):
+    _refuses(capsys, "no-such-command", match="argument COMMAND: invalid choice")
+    assert main(["validity", "--samples", "0"]) == 2
+    assert capsys.readouterr().err.startswith("pcc: unrecognized arguments: --samples 0")
 
 
 def test_train_never_overwrites_a_model_without_force(capsys, tmp_path):

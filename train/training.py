@@ -75,6 +75,9 @@ class TrainOptions:
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) \
                 or self.workers < 1:
             raise ValueError(f"workers: must be an integer >= 1, got {self.workers!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) \
+                or not 0 <= self.seed < 2**32:  # SB3 seeds numpy's legacy generator with it
+            raise ValueError(f"seed: must be an integer in [0, 2**32), got {self.seed!r}")
         if self.env.policy == "mpc_only":
             raise ValueError("env: the training spec's policy must not be mpc_only")
         varied = {key for variant in self.config.env_variants for key in variant}

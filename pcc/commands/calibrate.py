@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from pcc import options
 
@@ -35,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction,
     parser.add_argument("--episodes", type=int, default=100, help="episodes per budget")
     parser.add_argument("--seed", type=int, default=5000,
                         help="episode i uses seed + i, the same for every budget (default 5000)")
-    parser.add_argument("--out", type=Path, help="write calibration.json and reliability.png here")
+    parser.add_argument("--out", type=options.output_directory,
+                        help="write calibration.json and reliability.png here")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--nominal", action=argparse.BooleanOptionalAction, default=True,

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 from experiments import RISK_SAMPLES
@@ -73,8 +72,8 @@ def register(subparsers: argparse._SubParsersAction,
         "(unicycle 8/16, quadrotor 10), Table 2 and the epsilon sweep with fixed seeds and "
         "writes OUT/results.md, OUT/results.json and OUT/figures/*.png. Takes a while: run it "
         "niced in the background.")
-    report.add_argument("--out", type=Path, default=Path("docs"), help="output directory "
-                        "(default docs)")
+    report.add_argument("--out", type=options.output_directory, default="docs",
+                        help="output directory (default docs)")
     report.add_argument("--runs", type=int, default=20, help="runs per swap (default 20)")
     report.add_argument("--scale-runs", type=int, default=5,
                         help="runs per scaling swap (default 5)")
@@ -119,7 +118,8 @@ def _add_spec_arguments(parser: argparse.ArgumentParser, agents: bool = False,
 def _add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="run i uses seed + i (default 0)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument("--plot", type=Path, metavar="FILE", help="write the figure (PNG)")
+    parser.add_argument("--plot", type=options.output_file, metavar="FILE",
+                        help="write the figure (PNG)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 

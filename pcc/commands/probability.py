@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.run import dumps
-from pcc.options import positive, progress
+from pcc.options import output_file, positive, progress
 
 # Table 1 of the paper: robot (0.38, 0) m, radius 0.2 m, covariance diag(0.04, 0.04) m^2;
 # obstacle at the origin, radius 0.2 m, deterministic. Paper values per method (None: no row).
@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction,
         "per method the fraction of cases where it under-estimates the truth and the median "
         "bound/true ratio where it does not.")
     validity.add_argument("--json", action="store_true", help="print a JSON list of rows")
-    validity.add_argument("--plot", type=Path, metavar="FILE",
+    validity.add_argument("--plot", type=output_file, metavar="FILE",
                           help="write a PNG of bound/true against distance")
     validity.set_defaults(func=_validity)
 
@@ -242,6 +242,7 @@ def _plot_validity(results: dict[int, dict[str, Any]], path: Path) -> None:
     axes[0].set_ylabel("bound / exact (clipped to [1e-3, 1e3])")
     axes[1].legend(fontsize=7, ncol=2)
     figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
     plt.close(figure)
 

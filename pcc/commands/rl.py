@@ -27,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction,
     train.add_argument("--timesteps", type=int, default=2_000_000,
                        help="total SB3 timesteps (agent slot-steps; default 2000000)")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--out", type=Path, default=Path("runs/ppo"),
+    train.add_argument("--out", type=options.output_directory, default="runs/ppo",
                        help="run directory (default runs/ppo)")
     train.add_argument("--config", type=Path, help="JSON file overriding train/configs/"
                        "ppo_default.json keys, or the name of a packaged one (ppo_imitation: "
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction,
                           help="episode i uses seed + i (default 1000, unlike training's 0)")
     evaluate.add_argument("--compare", action="store_true",
                           help="also run PPO +/- filter, goal-seeking + filter and MPC-only")
-    evaluate.add_argument("--out", type=Path,
+    evaluate.add_argument("--out", type=options.output_file,
                           help="write the JSON here (and, with --compare, a PNG beside it)")
     evaluate.add_argument("--keep-right", type=float, default=None,
                           help="lateral aim offset of goal_seeking (m, default 0)")
