@@ -179,6 +179,8 @@ def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
     (``"host:port"``, or ``"ray://host:port"`` for Ray Client) within ``timeout`` seconds;
     ``"auto"`` and ``"local"`` (Ray looks the address up itself) pass. Without this check
     ``ray.init`` retries an unreachable address for minutes."""
+    if not isinstance(address, str):
+        raise ValueError(f"ray_address: expected a string, got {address!r}")
     if address in ("auto", "local"):
         return
     host, _, port = address.removeprefix("ray://").rpartition(":")

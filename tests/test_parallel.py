@@ -115,6 +115,8 @@ def test_an_address_where_nothing_answers_is_refused_at_once_without_calling_ray
         Executor(2, ray_address=f"127.0.0.1:{port}").__enter__()
     with pytest.raises(ValueError, match="expected 'auto', 'host:port'"):
         Executor(2, ray_address="headnode").__enter__()
+    with pytest.raises(ValueError, match="expected a string, got 6379"):
+        Executor(2, ray_address=6379).__enter__()
     assert main(["evaluate", "--policy", "goal_seeking", "--episodes", "1", "--no-progress",
                  "--ray-address", f"ray://127.0.0.1:{port}"]) == 2
     message = f"pcc: ray_address: nothing answers at 127.0.0.1:{port}"
