@@ -37,7 +37,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 from typing import Any
+
+from pcc.options import output_file
 
 SETUPS = (("unicycle", 4), ("quadrotor", 6), ("unicycle", 16), ("quadrotor", 10))
 SCALING = {"unicycle": (2, 4, 8, 12, 16), "quadrotor": (2, 4, 6, 8, 10)}
@@ -52,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
     parser.add_argument("--max-steps", type=int, default=150,
                         help="steps per swap (default 150 = 15 s)")
-    parser.add_argument("--plot", metavar="FILE", help="also run the scaling sweep, write a PNG")
+    parser.add_argument("--plot", type=output_file, metavar="FILE",
+                        help="also run the scaling sweep, write a PNG")
     parser.add_argument("--risk", action="store_true",
                         help="also time the risk accounting against its baseline")
     parser.add_argument("--propagation", action="store_true",
@@ -287,6 +291,7 @@ def plot_scaling(rows: list[dict[str, Any]], path: str) -> None:
     axes.set_xlabel("neighbours per robot")
     axes.set_ylabel("median per robot-step (ms)")
     axes.legend(fontsize=8)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
 
 
