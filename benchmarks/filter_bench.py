@@ -5,12 +5,17 @@ through :class:`safety_filter.wrappers.SafetyFilterWrapper` at the filter defaul
 robot-step it reads the filter's own timings: the whole certification (belief checks,
 covariance propagation, constraint coefficients, the MPC call, fallback, risk charge and
 report; for robots certified together, :func:`safety_filter.filter.certify_together`, an
-even share of the calls they share) and the MPC solve inside it (QP data and QP). Per setup
+even share of the calls they share) and the MPC solves inside it (QP data and QP; the first
+solve and every RTI refinement, ``SolveInfo.solves_time``). Per setup
 (``unicycle-4-swap``, ``quadrotor-6-swap``, ``unicycle-16-swap``, ``quadrotor-10-swap``):
 
-* ``whole_median_ms`` / ``whole_p95_ms`` -- the whole call; ``qp_median_ms`` -- the solve;
-* ``outside_qp_share`` -- ``1 - sum(solve) / sum(whole)``: the share of the call spent outside
-  the MPC solve;
+* ``whole_median_ms`` / ``whole_p95_ms`` -- the whole call; ``qp_median_ms`` -- its solves;
+* ``outside_qp_share`` -- ``1 - sum(solves) / sum(whole)``: the share of the call spent outside
+  the MPC solves;
+* ``refined_share`` / ``fallback_share`` -- robot-steps that solved at least one RTI
+  refinement / that fell back (the slow tail: each refinement is another solve with its
+  covariances and coefficients); ``whole_p95_ms_plain`` -- the whole call's p95 over the other
+  robot-steps;
 * the baseline in the same process: ``env_step_ms_per_agent``, the bare env's step per agent
   (same setup, same nominal, no filter), and ``filter_over_env``, the ratio of the two medians.
 
@@ -65,14 +70,15 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
 
 
 def _timings(info: dict[str, Any]) -> tuple[float, float]:
-    """(whole call, MPC solve) in seconds from one agent's step info."""
+    """(whole call, its MPC solves) in seconds from one agent's step info."""
     timing = info["filter_timing"]
-    return float(timing["total_time"]), float(timing["solve_time"])
+    return float(timing["total_time"]), float(timing["solves_time"])
 
 
 def _episode(model: str, n_agents: int, seed: int, max_steps: int,
-             filtered: bool) -> tuple[list[float], list[float], float, int]:
-    """Per robot-step whole/solve times (s), env wall time (s) and agent-steps of one swap."""
+             filtered: bool) -> tuple[list[tuple[float, float, bool, bool]], float, int]:
+    """Per robot-step (whole, solves) times (s) with (refined, fell back), env wall time (s)
+    and agent-steps of one swap."""
     import pcc_envs
     from agents.goal_seeking import GoalSeeking
     from safety_filter.wrappers import SafetyFilterWrapper
@@ -83,7 +89,7 @@ def _episode(model: str, n_agents: int, seed: int, max_steps: int,
         env = SafetyFilterWrapper(env, timings=True)
     policy = GoalSeeking(keep_right=0.5)
     observations, _ = env.reset(seed=seed)
-    whole, solve, env_time, agent_steps = [], [], 0.0, 0
+    steps, env_time, agent_steps = [], 0.0, 0
     while env.agents:
         actions = policy.act(observations, env)
         start = time.perf_counter()
@@ -91,29 +97,32 @@ def _episode(model: str, n_agents: int, seed: int, max_steps: int,
         env_time += time.perf_counter() - start
         agent_steps += len(actions)
         if filtered:
-            for info in infos.values():
-                total, qp = _timings(info)
-                whole.append(total)
-                solve.append(qp)
-    return whole, solve, env_time, agent_steps
+            steps += [(*_timings(info), info["filter"]["refinements"] > 0,
+                       info["filter"]["fallback"]) for info in infos.values()]
+    return steps, env_time, agent_steps
 
 
 def bench_setup(model: str, n_agents: int, seed: int = 0, max_steps: int = 150) -> dict[str, Any]:
     """One row of ``pcc bench filter --json``."""
     import numpy as np
 
-    whole, solve, _, _ = _episode(model, n_agents, seed, max_steps, filtered=True)
-    _, _, env_time, agent_steps = _episode(model, n_agents, seed, max_steps, filtered=False)
-    whole_ms, solve_ms = 1e3 * np.array(whole), 1e3 * np.array(solve)
+    steps, _, _ = _episode(model, n_agents, seed, max_steps, filtered=True)
+    _, env_time, agent_steps = _episode(model, n_agents, seed, max_steps, filtered=False)
+    whole_ms, solve_ms = (1e3 * np.array([step[k] for step in steps]) for k in (0, 1))
+    refined, fell_back = (np.array([step[k] for step in steps], dtype=bool) for k in (2, 3))
+    plain = whole_ms[~(refined | fell_back)]
     env_ms = 1e3 * env_time / max(agent_steps, 1)
     return {
         "setup": f"{model}-{n_agents}-swap", "model": model, "robots": n_agents,
-        "neighbours": n_agents - 1, "robot_steps": len(whole),
+        "neighbours": n_agents - 1, "robot_steps": len(steps),
         "whole_median_ms": float(np.median(whole_ms)),
         "whole_p95_ms": float(np.percentile(whole_ms, 95)),
         "qp_median_ms": float(np.median(solve_ms)),
         "qp_p95_ms": float(np.percentile(solve_ms, 95)),
         "outside_qp_share": float(1.0 - solve_ms.sum() / whole_ms.sum()),
+        "refined_share": float(refined.mean()),
+        "fallback_share": float(fell_back.mean()),
+        "whole_p95_ms_plain": float(np.percentile(plain, 95)) if len(plain) else None,
         "env_step_ms_per_agent": float(env_ms),
         "filter_over_env": float(np.median(whole_ms) / env_ms),
     }
@@ -269,10 +278,10 @@ def scaling(seed: int = 0, max_steps: int = 60) -> list[dict[str, Any]]:
     rows = []
     for model, counts in SCALING.items():
         for n in counts:
-            whole, solve, _, _ = _episode(model, n, seed, max_steps, filtered=True)
+            steps, _, _ = _episode(model, n, seed, max_steps, filtered=True)
             rows.append({"model": model, "robots": n, "neighbours": n - 1,
-                         "whole_median_ms": float(1e3 * np.median(whole)),
-                         "qp_median_ms": float(1e3 * np.median(solve))})
+                         "whole_median_ms": float(1e3 * np.median([s[0] for s in steps])),
+                         "qp_median_ms": float(1e3 * np.median([s[1] for s in steps]))})
     return rows
 
 

@@ -100,8 +100,11 @@ class SolveInfo:
     Attributes:
         status: ``"ok"`` (the MPC plan is applied) or ``"fallback"``.
         solver_status: the solver's own return status (HPIPM: ``0`` = success).
-        solve_time: wall time of the MPC solve, QP data and QP (s).
+        solve_time: wall time of the MPC solve, QP data and QP (s); with refinements, of the
+            solve whose plan is kept (that of ``SafetyFilter.last_problem``).
         solve_cpu_time: its process CPU time (s), insensitive to other processes' load.
+        solves_time: wall time of every MPC solve of the call, the first and each refinement
+            (kept or not) (s): the call's time in the solver, against ``total_time``.
         total_time: wall time of the whole call, covariances and coefficients included (s; for
             robots certified together, :func:`certify_together`, with an even share of the
             calls they share).
@@ -155,6 +158,7 @@ class SolveInfo:
     solver_status: str
     solve_time: float
     solve_cpu_time: float
+    solves_time: float
     total_time: float
     iterations: int
     max_slack: float
@@ -270,6 +274,7 @@ class _Solved:
     applied_slack: float
     reason: str | None
     refinements: int
+    solves_time: float
 
 
 class SafetyFilter:
@@ -513,6 +518,7 @@ class SafetyFilter:
         problem = MPCProblem(mean, p.guess_states, p.guess_inputs, p.cost, collision)
         self.last_problem = problem
         solution = mpc.solve(problem)
+        solves_time = solution.solve_time
         values, max_slack, reason = self._check(solution, collision)
         refinements = 0
         for _ in range(self.refinements if reason is not None and solution.success else 0):
@@ -520,6 +526,7 @@ class SafetyFilter:
             refined, refined_rows, refined_covs, refined_problem = self._refine(p, solution)
             check = self._check(refined, refined_rows)
             refinements += 1
+            solves_time += refined.solve_time
             if not refined.success or check[1] >= max_slack:
                 break
             solution, collision, robot_covs = refined, refined_rows, refined_covs
@@ -535,7 +542,7 @@ class SafetyFilter:
         u_safe = plan.inputs[0].copy()
         step_budget = float(pair_epsilon[0].sum()) if len(p.names) else 0.0
         return _Solved(u_safe, step_budget, solution, plan, p.names, values, robot_covs,
-                       p.u_nominal, max_slack, applied_slack, reason, refinements)
+                       p.u_nominal, max_slack, applied_slack, reason, refinements, solves_time)
 
     def _accounted(self, solved: _Solved, risks: np.ndarray | None, start: float
                    ) -> tuple[np.ndarray, SolveInfo]:
@@ -548,6 +555,7 @@ class SafetyFilter:
             start, s.solution, s.plan, s.names, s.values, s.robot_covs, s.u_safe, s.u_nominal,
             max_slack=s.max_slack, applied_slack=s.applied_slack, reason=s.reason,
             step_risk=consumed, step_budget=s.step_budget, refinements=s.refinements,
+            solves_time=s.solves_time,
             overspent=excess > s.step_budget * _OVERSPEND_TOLERANCE,
         )
 

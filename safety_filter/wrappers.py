@@ -31,7 +31,7 @@ checkers compare is deterministic: same seed and actions, same infos):
   action and the env receives in-box actions only, so the env's own ``action_clipped`` stays 0
   under the filter; these keys are where a policy asking for out-of-range actions shows.
 * ``"filter_timing"`` (only with ``timings=True``): ``{"solve_time", "solve_cpu_time",
-  "total_time"}`` of the SolveInfo (s).
+  "solves_time", "total_time"}`` of the SolveInfo (s).
 * ``"collision_probability"`` (only with ``risk_readout=True``): the readout above.
 
 Actions are validated with the bare env's rules and messages
@@ -58,7 +58,7 @@ from safety_filter.filter import SafetyFilter, SolveInfo, certify_together
 from safety_filter.probability import METHODS, collision_probability
 from safety_filter.validation import check_method, vector_norm
 
-TIMING_KEYS = ("solve_time", "solve_cpu_time", "total_time")
+TIMING_KEYS = ("solve_time", "solve_cpu_time", "solves_time", "total_time")
 """The wall-clock fields of :class:`~safety_filter.filter.SolveInfo`: moved from
 ``info["filter"]`` to ``info["filter_timing"]`` (with ``timings=True``), since they differ
 between two otherwise identical runs."""

@@ -249,7 +249,7 @@ def test_filter_info_is_deterministic_and_timings_are_opt_in():
     assert data_equivalence(first, second)
     timed = run(timings=True)
     timing = timed[0]["robot_0"]["filter_timing"]
-    assert set(timing) == {"solve_time", "solve_cpu_time", "total_time"}
+    assert set(timing) == {"solve_time", "solve_cpu_time", "solves_time", "total_time"}
     assert all(t > 0 for t in timing.values())
 
 

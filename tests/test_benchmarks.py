@@ -14,6 +14,8 @@ def test_bench_filter_row_is_consistent():
     assert 0 < row["qp_median_ms"] <= row["whole_median_ms"] <= row["whole_p95_ms"]
     assert 0.0 < row["outside_qp_share"] < 1.0
     assert row["filter_over_env"] > 0
+    assert row["refined_share"] == 0.0 and row["fallback_share"] == 0.0  # a clear 2-robot start
+    assert row["whole_p95_ms_plain"] == row["whole_p95_ms"]
 
 
 def test_bench_filter_risk_row_matches_its_baseline():

@@ -449,6 +449,39 @@ def test_rti_refinements_keep_the_solve_with_the_least_slack():
     assert np.all(used[held] == 0) and np.all(refined[held] == single[held])
 
 
+def test_solves_time_is_the_time_of_every_solve_of_the_call(monkeypatch):
+    """``solves_time`` adds the first solve and every refinement's; ``solve_time`` is the one
+    of the solve kept: checked against each MPC solve's own time on every robot-step of a seeded
+    4-quadrotor swap with refinements (the default 2 for the quadrotor)."""
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    times: list[float] = []
+    solve = ChanceConstrainedMPC.solve
+
+    def timed(self, problem):
+        solution = solve(self, problem)
+        times.append(solution.solve_time)
+        return solution
+
+    monkeypatch.setattr(ChanceConstrainedMPC, "solve", timed)
+    env = SafetyFilterWrapper(pcc_envs.parallel_env(
+        model="quadrotor", n_agents=4, scenario="swap", max_steps=20), timings=True)
+    observations, _ = env.reset(seed=0)
+    refined = 0
+    while env.agents:
+        times.clear()
+        observations, _, _, _, infos = env.step(GoalSeeking(keep_right=0.5).act(
+            observations, env))
+        for info in infos.values():  # robots plan in turn, in the env's agent order
+            report, timing = info["filter"], info["filter_timing"]
+            mine, times[:] = times[:1 + report["refinements"]], times[1 + report["refinements"]:]
+            assert timing["solves_time"] == sum(mine) and timing["solve_time"] in mine
+            assert timing["solves_time"] <= timing["total_time"]
+            refined += report["refinements"] > 0
+        assert times == []
+    assert refined > 0
+
+
 def test_robots_certified_together_get_their_own_numbers(monkeypatch):
     """certify_together forms the rows of several robots in one coefficient call and charges
     their risks in one step_risk call; every robot gets what certify_action alone gives it,

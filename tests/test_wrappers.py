@@ -27,8 +27,9 @@ def test_filter_infos_and_published_plans():
     actions = {a: env.action_space(a).sample() * 0 + 1.0 for a in env.agents}  # full speed
     observations, _, _, _, infos = env.step(actions)
     report = infos["robot_0"]["filter"]
-    assert not set(report) & {"solve_time", "solve_cpu_time", "total_time"}
-    assert set(infos["robot_0"]["filter_timing"]) == {"solve_time", "solve_cpu_time", "total_time"}
+    assert not set(report) & {"solve_time", "solve_cpu_time", "solves_time", "total_time"}
+    assert set(infos["robot_0"]["filter_timing"]) == {"solve_time", "solve_cpu_time", "solves_time",
+                                                      "total_time"}
     assert infos["robot_0"]["filter_nominal_clipped"] == 0
     for key in (
         "status",
