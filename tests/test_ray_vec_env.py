@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 import subprocess
@@ -19,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from agents.run import RunSpec  # noqa: E402
 from safety_filter.config import FilterConfig  # noqa: E402
 from train.masked_ppo import MaskedPPO  # noqa: E402
-from train.ray_vec_env import RayVecEnv  # noqa: E402
+from train.ray_vec_env import ActorLost, RayVecEnv  # noqa: E402
 from train.training import training_env  # noqa: E402
 from train.vec_env import ParallelVecEnv  # noqa: E402
 
@@ -94,8 +93,9 @@ def _running(pid: int) -> bool:
     return True
 
 
-def test_a_dead_actor_raises_rays_actor_error_on_the_socket_transport(ray_instance):
-    venv = RayVecEnv([PLAIN.make_env] * 2, workers=2, cpus_per_worker=CPUS, transport="socket")
+@pytest.mark.parametrize("transport", ["socket", "ray"])
+def test_a_dead_actor_raises_actor_lost(ray_instance, transport):
+    venv = RayVecEnv([PLAIN.make_env] * 2, workers=2, cpus_per_worker=CPUS, transport=transport)
     try:
         venv.reset()
         pid = venv.worker_pids()[1]
@@ -103,11 +103,12 @@ def test_a_dead_actor_raises_rays_actor_error_on_the_socket_transport(ray_instan
         deadline = time.monotonic() + 30
         while _running(pid) and time.monotonic() < deadline:
             time.sleep(0.1)
-        with pytest.raises(ray.exceptions.RayActorError):
+        with pytest.raises(ActorLost, match="the Ray actor of env copy 1 died") as lost:
             venv.step(np.zeros((venv.num_envs, *venv.action_space.shape)))
+        assert isinstance(lost.value.__cause__, ray.exceptions.RayActorError)
     finally:
-        with contextlib.suppress(ray.exceptions.RayActorError):  # closing the dead copy
-            venv.close()
+        venv.close()  # closes the live copy; the dead one is gone already
+    assert venv._actors == []
 
 
 def test_factory_error_is_raised_and_actors_are_released(ray_instance):

@@ -33,6 +33,10 @@ is started — and shut down again by :meth:`RayVecEnv.close`; its workers then 
 priority (``RAY_worker_niceness=0`` unless set; Ray's default is nice 15, which starves the
 actors when other processes load the machine). Ray is optional: this module
 imports it only when a :class:`RayVecEnv` is built.
+
+A dead actor is not replaced (its copies' env state lived in it): the next call of one of its
+copies raises :class:`ActorLost` (Ray's error as its cause), and :meth:`RayVecEnv.close`
+still releases the other actors.
 """
 
 from __future__ import annotations
@@ -43,13 +47,28 @@ import pickle
 import secrets
 import socket
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from typing import Any
 
 from experiments.parallel import init_ray
 from train.agent_slots import SlotsHost, reply_value
 from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv
+
+
+class ActorLost(RuntimeError):
+    """The Ray actor holding an env copy died (killed, out of memory, node lost): the
+    copy's env state lived in it, so the run cannot go on. Ray's error is the ``__cause__``."""
+
+
+def _lost(ray: Any, index: int, call: Callable[[], Any]) -> Any:
+    """``call()``, with Ray's error for a dead actor raised as :class:`ActorLost`."""
+    try:
+        return call()
+    except ray.exceptions.RayActorError as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ActorLost(f"the Ray actor of env copy {index} died ({reason}); its env state is "
+                        "lost: pcc train --resume continues from the last checkpoint") from error
 
 
 class _RayCopy:
@@ -69,8 +88,8 @@ class _RayCopy:
 
     def result(self) -> Any:
         pending, self._pending = self._pending, None
-        # an error of the call is re-raised as its own type
-        return pickle.loads(self._ray.get(pending))
+        # an error of the call is re-raised as its own type, a dead actor as ActorLost
+        return pickle.loads(_lost(self._ray, self._index, lambda: self._ray.get(pending)))
 
     def close(self) -> None:
         self.request("close")
@@ -106,9 +125,9 @@ class _SocketCopy:
         self.result()
 
     def _actor_error(self) -> None:
-        """Raise Ray's error for the actor (e.g. ``RayActorError`` when it died) if it has
-        one; the connection's own error is raised otherwise."""
-        self._ray.get(self._actor.pid.remote())
+        """Raise :class:`ActorLost` if the actor died; the connection's own error is raised
+        otherwise."""
+        _lost(self._ray, self._index, lambda: self._ray.get(self._actor.pid.remote()))
 
 
 class RayVecEnv(ParallelVecEnv):
@@ -235,6 +254,8 @@ class RayVecEnv(ParallelVecEnv):
             return
         try:
             super().close()
+        except ActorLost:  # a dead actor's copies are gone already; the others are closed
+            pass
         finally:
             self._stop()
 

@@ -119,7 +119,13 @@ def _train(args: argparse.Namespace) -> int:
                        seed=args.seed, out=args.out, config=load_config(args.config, **overrides),
                        resume=args.resume, progress=not args.no_progress, force=args.force,
                        workers=args.workers, ray_address=args.ray_address)
-    summary = train(run)
+    from train.ray_vec_env import ActorLost
+
+    try:
+        summary = train(run)
+    except ActorLost as error:  # not bad input: a worker died mid-run
+        print(f"pcc: {error}", file=sys.stderr)
+        return 1
     if args.json:
         options.print_json(summary)
     else:
