@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 import subprocess
 import sys
@@ -227,6 +228,21 @@ def test_actors_on_another_node_step_over_the_socket_as_in_process(tmp_path):
                             timeout=600, env=env, cwd=os.getcwd())
     assert result.returncode == 0, result.stderr[-3000:]
     assert "transports ['socket', 'socket'] other node True same True" in result.stdout
+
+
+def test_bench_ppo_adds_the_ray_row_with_workers(ray_instance, capsys):
+    from pcc.cli import main
+
+    assert main(["bench", "ppo", "--agents", "2", "--timesteps", "64", "--workers", "2",
+                 "--env", "max_steps=10", "--json", "--no-progress"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert set(rows) == {"no_filter", "filter", "filter_ray", "slowdown", "filtered_share",
+                         "ray_speedup", "filtered_ray_share"}
+    assert rows["filter_ray"]["workers"] == 2
+    assert rows["filter_ray"]["timesteps"] == rows["filter"]["timesteps"]  # one rollout at least
+    assert rows["ray_speedup"] == pytest.approx(
+        rows["filter_ray"]["env_steps_per_s"] / rows["filter"]["env_steps_per_s"])
+    assert ray.is_initialized()  # the session's Ray, used and left running
 
 
 def test_importing_train_does_not_import_ray():

@@ -69,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction,
     bench.add_argument("--timesteps", type=int, default=8192,
                        help="SB3 timesteps per measured run (default 8192)")
     bench.add_argument("--config", type=Path)
+    options.add_parallel_options(bench, what="env copies (Ray actors) of an extra filtered row")
     _add_output_arguments(bench)
     bench.set_defaults(func=_bench)
 
@@ -196,26 +197,41 @@ def _bench(args: argparse.Namespace) -> int:
     from train.training import TrainOptions, train
 
     config = load_config(args.config)
-    rows = {}
+    runs = [("no_filter", False, 1, None), ("filter", True, 1, None)]
+    if args.workers > 1 or args.ray_address is not None:
+        runs.append(("filter_ray", True, args.workers, args.ray_address))
+    rows: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for filtered in (False, True):
+        for name, filtered, workers, address in runs:
             spec = _run_spec(args, RunSpec())
             spec = replace(spec, filter=options.filter_config(args) if filtered else None)
             summary = train(TrainOptions(env=spec, timesteps=args.timesteps, seed=0,
-                                         out=Path(tmp) / str(filtered), config=config,
-                                         progress=not args.no_progress))
-            rows["filter" if filtered else "no_filter"] = {
-                k: summary[k] for k in ("timesteps", "wall_time_s", "env_steps_per_s",
-                                        "agent_steps_per_s")}
-    rows["slowdown"] = rows["no_filter"]["agent_steps_per_s"] / rows["filter"]["agent_steps_per_s"]
+                                         out=Path(tmp) / name, config=config,
+                                         progress=not args.no_progress, workers=workers,
+                                         ray_address=address))
+            rows[name] = {k: summary[k] for k in ("timesteps", "wall_time_s", "env_steps_per_s",
+                                                  "agent_steps_per_s")}
+    unfiltered = rows["no_filter"]["agent_steps_per_s"]
+    rows["slowdown"] = unfiltered / rows["filter"]["agent_steps_per_s"]
+    rows["filtered_share"] = rows["filter"]["agent_steps_per_s"] / unfiltered
+    if "filter_ray" in rows:
+        rows["filter_ray"]["workers"] = args.workers
+        rows["ray_speedup"] = (rows["filter_ray"]["env_steps_per_s"]
+                               / rows["filter"]["env_steps_per_s"])
+        rows["filtered_ray_share"] = rows["filter_ray"]["agent_steps_per_s"] / unfiltered
     if args.json:
         options.print_json(rows)
     else:
-        for name in ("no_filter", "filter"):
+        for name, *_ in runs:
             row = rows[name]
-            print(f"{name:>9}: {row['env_steps_per_s']:8.0f} env-steps/s "
+            print(f"{name:>10}: {row['env_steps_per_s']:8.0f} env-steps/s "
                   f"{row['agent_steps_per_s']:8.0f} agent-steps/s ({row['wall_time_s']:.1f} s)")
-        print(f"the filter slows training {rows['slowdown']:.1f}x")
+        print(f"the filter slows training {rows['slowdown']:.1f}x "
+              f"({100 * rows['filtered_share']:.0f} % of the unfiltered agent-steps/s)")
+        if "filter_ray" in rows:
+            print(f"{args.workers} Ray workers: {rows['ray_speedup']:.2f}x the filtered "
+                  f"env-steps/s, {100 * rows['filtered_ray_share']:.0f} % of the unfiltered "
+                  "agent-steps/s")
     return 0
 
 
