@@ -201,9 +201,11 @@ def interrupt_deferred() -> Iterator[list[int]]:
     """Hold back ``SIGINT`` while the body runs: the yielded list records the signals that
     arrived, and on exit (after the body, e.g. its clean-up of what an interrupt would have
     left half-started) the previous handler gets them, so Python's default raises
-    ``KeyboardInterrupt`` there. Outside the main thread (where Python cannot set handlers)
-    nothing is held back."""
-    if threading.current_thread() is not threading.main_thread():
+    ``KeyboardInterrupt`` there. Outside the main thread (where Python cannot set handlers),
+    and where the handler was not set from Python (it could not be put back), nothing is held
+    back."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is None):
         yield []
         return
     arrived: list[int] = []
