@@ -46,3 +46,15 @@ def test_bench_filter_propagation_row_matches_its_numpy_baseline(model):
 def test_bench_bad_arguments_exit_2(argv, message, capsys):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_bench_cores_measures_alone_and_together():
+    """One episode per worker and phase: the ratios are those of the measured CPU times."""
+    from benchmarks.cores_bench import measure
+
+    result = measure(1)
+    assert result["episodes"] == 1 and len(result["together_cpu_s"]) == 2
+    assert result["alone_cpu_s"] > 0 and all(t > 0 for t in result["together_cpu_s"])
+    assert result["slowdown"] == pytest.approx(
+        sum(result["together_cpu_s"]) / 2 / result["alone_cpu_s"])
+    assert result["ceiling_speedup"] == pytest.approx(2 / result["slowdown"])
