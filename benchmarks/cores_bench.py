@@ -24,7 +24,7 @@ import multiprocessing
 import time
 from typing import Any
 
-from pcc.options import positive, print_json
+from pcc.options import positive, print_json, progress
 
 
 def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
@@ -54,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
 def measure(episodes: int, seed: int = 1000) -> dict[str, Any]:
     """The module docstring's figures over ``episodes`` episodes (seeds ``seed ...``)."""
     context = multiprocessing.get_context("spawn")
-    before = _phase(context, 1, episodes, seed)[0]
-    together = _phase(context, 2, episodes, seed)
-    after = _phase(context, 1, episodes, seed)[0]
+    phases = progress((1, 2, 1), 3, "bench cores")  # alone, two at once, alone again
+    before, together, after = (_phase(context, workers, episodes, seed) for workers in phases)
+    before, after = before[0], after[0]
     alone = (before + after) / 2
     slowdown = sum(together) / len(together) / alone
     return {"episodes": episodes, "alone_cpu_s": alone,
