@@ -246,16 +246,18 @@ class Build:
         return compiled
 
 
-def build(function: ca.Function, min_instructions: int = 0) -> Build:
+def build(function: ca.Function, min_instructions: int = 0,
+          instructions: int | None = None) -> Build:
     """Start compiling ``function`` (see the module docstring); :meth:`Build.poll` gives the
     compiled function when it is ready. With ``PCC_CODEGEN=sync`` it is ready (or failed) on
     return; with ``PCC_CODEGEN=0``, without a compiler, or for a function of fewer than
     ``min_instructions`` instructions (where interpreting costs less than compiling is worth)
-    it never is."""
+    it never is. ``instructions``: the function's work, where ``n_instructions()`` does not
+    count it (an MX function calling others in a loop counts one node per call)."""
     how = mode()
     if how == "off":
         return Build(function, None, "off")
-    if function.n_instructions() < min_instructions:
+    if (function.n_instructions() if instructions is None else instructions) < min_instructions:
         return Build(function, None, "small")
     cc = compiler()
     if cc is None:

@@ -146,7 +146,9 @@ def _mapped(nx: int, steps: int, measured: tuple[int, ...] | None, template: byt
 def _build(nx: int, steps: int, measured: tuple[int, ...] | None,
            template: bytes | None) -> codegen.Build:
     """The C build of :func:`_recursion` (started on first use, cached on disk)."""
-    return codegen.build(_recursion(nx, steps, measured, template), _CODEGEN_MIN_INSTRUCTIONS)
+    work = steps * _step(nx, measured, template).n_instructions()
+    return codegen.build(_recursion(nx, steps, measured, template), _CODEGEN_MIN_INSTRUCTIONS,
+                         work)
 
 
 @functools.lru_cache(maxsize=64)
@@ -155,15 +157,38 @@ def _recursion(nx: int, steps: int, measured: tuple[int, ...] | None,
     """The recursion of :func:`propagate_covariance` as a CasADi function of the row-major
     flattened ``(P_0, A_0..A_{N-1}, Q[, R])`` to the flattened ``(P_0..P_N)``.
 
-    Only the lower triangle of every ``P_k`` is computed (``SX`` functions evaluate only what
-    their outputs depend on); the gain solves ``S K^T = H P`` by Cholesky (``S = H P H^T + R``
-    is positive definite for a definite ``R``).
+    The first prediction, then one step (update and prediction, :func:`_step`) accumulated
+    over the other ``N - 1`` (``mapaccum``): compiled, that is the code of one step in a loop.
+    The recursion unrolled into one expression is the same arithmetic, but its compiled code
+    grows with ``N`` to megabytes, which the rest of a filter step evicts from the caches
+    between two calls, and then runs no faster than interpreted.
     """
-    p0, a, q = ca.SX.sym("p0", nx * nx), ca.SX.sym("a", steps * nx * nx), ca.SX.sym("q", nx * nx)
+    p0, a, q = ca.MX.sym("p0", nx * nx), ca.MX.sym("a", steps * nx * nx), ca.MX.sym("q", nx * nx)
     inputs = [p0, a, q]
-    constants = None if template is None else np.frombuffer(template).reshape(nx, nx)
-    prior, process = _row_major(p0, nx, nx), _row_major(q, nx, nx)
-    outputs = [ca.reshape(prior.T, -1, 1)]
+    blocks = ca.reshape(a, nx * nx, steps)  # column k: A_k, row-major flattened
+    outputs = [p0]
+    if steps > 0:
+        outputs.append(_step(nx, None, template)(p0, blocks[:, 0], q))
+    if measured is not None:
+        inputs.append(ca.MX.sym("r", len(measured) ** 2))
+    if steps > 1:
+        later = _step(nx, measured, template).mapaccum("pcc_riccati_steps", steps - 1)
+        constants = [ca.repmat(x, 1, steps - 1) for x in inputs[2:]]  # Q (and R) every step
+        outputs.append(ca.reshape(later(outputs[1], blocks[:, 1:], *constants), -1, 1))
+    return ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)])
+
+
+@functools.lru_cache(maxsize=64)
+def _step(nx: int, measured: tuple[int, ...] | None, template: bytes | None) -> ca.Function:
+    """One step of the recursion, an SX function of the row-major flattened ``(P_k, A_k, Q[,
+    R])`` to ``P_{k+1}``: with ``measured``, the Joseph-form update of ``P_k`` by the gain of
+    the measured components (Cholesky solve of ``S K^T = H P``), then the prediction
+    ``A_k P A_k^T + Q``; only the lower triangles are computed (``SX`` functions evaluate
+    only what their outputs depend on). ``template``'s constant entries of ``A_k`` are folded
+    in (structural zeros and constants; NaN marks a varying entry)."""
+    p, a, q = ca.SX.sym("p", nx * nx), ca.SX.sym("a", nx * nx), ca.SX.sym("q", nx * nx)
+    inputs = [p, a, q]
+    prior, process = _row_major(p, nx, nx), _row_major(q, nx, nx)
     if measured is not None:
         nz = len(measured)
         r = ca.SX.sym("r", nz * nz)
@@ -172,24 +197,19 @@ def _recursion(nx: int, steps: int, measured: tuple[int, ...] | None,
         select = ca.DM.zeros(nz, nx)
         for row, column in enumerate(measured):
             select[row, column] = 1.0
-        identity = ca.DM.eye(nx)
-    for k in range(steps):
-        if measured is not None and k > 0:
-            innovation = _symmetric(ca.mtimes([select, prior, select.T]) + noise)
-            gain = _cholesky_solve(innovation, ca.mtimes(select, prior)).T
-            i_kh = identity - ca.mtimes(gain, select)
-            prior = _symmetric(ca.mtimes([i_kh, prior, i_kh.T])
-                               + ca.mtimes([gain, noise, gain.T]))
-        block = _row_major(a[k * nx * nx:(k + 1) * nx * nx], nx, nx)
-        if constants is not None:  # structural zeros, constants and the varying entries
-            entries = block
-            block = ca.SX(nx, nx)
-            for i, j in zip(*np.nonzero(constants != 0.0), strict=True):
-                block[int(i), int(j)] = (entries[int(i), int(j)] if np.isnan(constants[i, j])
-                                         else constants[i, j])
-        prior = _symmetric(ca.mtimes([block, prior, block.T]) + process)
-        outputs.append(ca.reshape(prior.T, -1, 1))
-    return ca.Function("pcc_riccati", inputs, [ca.vertcat(*outputs)])
+        innovation = _symmetric(ca.mtimes([select, prior, select.T]) + noise)
+        gain = _cholesky_solve(innovation, ca.mtimes(select, prior)).T
+        i_kh = ca.DM.eye(nx) - ca.mtimes(gain, select)
+        prior = _symmetric(ca.mtimes([i_kh, prior, i_kh.T]) + ca.mtimes([gain, noise, gain.T]))
+    block = _row_major(a, nx, nx)
+    if template is not None:  # structural zeros, constants and the varying entries
+        constants, entries = np.frombuffer(template).reshape(nx, nx), block
+        block = ca.SX(nx, nx)
+        for i, j in zip(*np.nonzero(constants != 0.0), strict=True):
+            block[int(i), int(j)] = (entries[int(i), int(j)] if np.isnan(constants[i, j])
+                                     else constants[i, j])
+    prior = _symmetric(ca.mtimes([block, prior, block.T]) + process)
+    return ca.Function("pcc_riccati_step", inputs, [ca.reshape(prior.T, -1, 1)])
 
 
 def _row_major(flat: ca.SX, rows: int, columns: int) -> ca.SX:
