@@ -485,9 +485,10 @@ class _RTI:
     the numbers.
     """
 
-    def __init__(self, make: Callable[[ca.Function], ca.Function], qp_data: ca.Function):
+    def __init__(self, make: Callable[[ca.Function], ca.Function], qp_data: ca.Function,
+                 work: int):
         self._make = make
-        self.build = codegen.build(qp_data, _CODEGEN_MIN_INSTRUCTIONS)
+        self.build = codegen.build(qp_data, _CODEGEN_MIN_INSTRUCTIONS, work)
         compiled = self.build.poll()
         self._call = BufferedFunction(make(compiled if compiled is not None else qp_data))
         self._pending = compiled is None and self.build.reason == "pending"
@@ -684,22 +685,28 @@ def _rows(model: RobotModel, sym: _Symbols, n: int, m: int) -> _Rows:
     return _Rows(ca.vertcat(*w_parts), ca.vertcat(*g_parts), lbg, ubg, layout)
 
 
-def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX, blocks: ca.SX,
+def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX,
          n: int, m: int, solver: str) -> _RTI:
     """The RTI function: a QP in ``w`` itself (not in a step), with the dynamics and collision
     rows linearised at ``w_bar``, solved in the same CasADi call as its data."""
-    w, g, layout = rows.w, rows.g, rows.layout
+    w, layout = rows.w, rows.layout
     n_w = layout.n_w
-    w_bar = ca.SX.sym("w_bar", n_w)
     hess, grad = ca.hessian(cost, w)  # constant in w: the cost is quadratic
-    a = ca.substitute(jac, w, w_bar)
-    shift = ca.mtimes(a, w_bar) - ca.substitute(g, w, w_bar)
     q = ca.substitute(grad - ca.mtimes(hess, w), w, ca.DM.zeros(n_w))
+    cost_data = ca.Function("pcc_mpc_cost_data", [p], [hess, q])
+    stage, stage_w, stage_p, order = _stage_data(model, rows, p, jac.sparsity(), n, m)
+    w_bar, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
+    nonzeros, shift, blocks = stage.map(n)(
+        ca.reshape(w_bar[stage_w.ravel(order="F").tolist()], stage_w.shape[0], n),
+        ca.reshape(p_in[stage_p.ravel(order="F").tolist()], stage_p.shape[0], n))
+    a = ca.MX(jac.sparsity(), ca.vec(nonzeros)[order])  # the stages' entries, in A's order
+    shift = ca.vec(shift)  # rows are stage-ordered
     qp_data = ca.Function(
         "pcc_mpc_qp_data",
-        [w_bar, p],
-        [hess, q, a, rows.lbg + shift, rows.ubg + shift, ca.substitute(blocks, w, w_bar)],
+        [w_bar, p_in],
+        [*cost_data(p_in), a, ca.DM(rows.lbg) + shift, ca.DM(rows.ubg) + shift, blocks],
     )
+    work = n * stage.n_instructions() + cost_data.n_instructions()
     options = {**_QP_OPTIONS[solver], "error_on_fail": False}
     if solver == "hpipm":
         n_l = 0 if layout.limit_rows is None else layout.limit_rows.shape[1]
@@ -719,7 +726,47 @@ def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX, bloc
             [ca.densify(sol["x"]), ca.densify(sol["lam_a"]), ca.densify(blocks_)],
         )
 
-    return _RTI(rti_function, qp_data)
+    return _RTI(rti_function, qp_data, work)
+
+
+def _stage_data(model: RobotModel, rows: _Rows, p: ca.SX, sparsity: ca.Sparsity, n: int,
+                m: int) -> tuple[ca.Function, np.ndarray, np.ndarray, list[int]]:
+    """The linearised rows of one stage, the same function for every stage: ``stage(w_k,
+    p_k) -> (the nonzeros of d g_k / d w_k, d g_k / d w_k w_k - g_k, A_k)`` on the stage's
+    variables ``w_k = (x_k, u_k, s_{k+1}[, sigma_{k+1}], x_{k+1})`` and the collision
+    parameters of step ``k + 1``; with the indices of every stage's ``w_k`` in ``w`` and
+    ``p_k`` in ``p`` (columns ``k``), and where each nonzero of the whole Jacobian ``d g / d
+    w`` (of ``sparsity``) is among the stages' nonzeros (stage ``k``'s after stage
+    ``k - 1``'s).
+
+    Mapped over the horizon this is the arithmetic of the whole problem's Jacobian, entry by
+    entry (the same expressions, so the same numbers), but compiled it is one stage's code in
+    a loop: the whole expression's straight-line code grows with the horizon to megabytes,
+    which the rest of a filter step evicts from the caches between two calls.
+    """
+    w, g, layout = rows.w, rows.g, rows.layout
+    nx, d = model.state_dim, model.position_dim
+    n_l = 0 if layout.limit_rows is None else layout.limit_rows.shape[1]
+    limit_slacks = [] if layout.limit_slacks is None else [layout.limit_slacks]
+    stage_w = np.vstack([layout.states[:-1].T, layout.inputs.T, layout.slacks[None],
+                         *[s[None] for s in limit_slacks], layout.states[1:].T])  # (n_wk, N)
+    stage_rows = layout.collision_rows[:, :1].T - nx + np.arange(nx + m + n_l)[:, None]
+    slices = _parameter_slices(parameter_sizes(model, n, m))
+    per_step = {"centres": m * d, "quadratic": m * d * d, "linear": m * d, "offset": m}
+    stage_p = np.vstack([slices[name].start + k0 + np.arange(n)[None] * size
+                         for name, size in per_step.items() for k0 in range(size)])
+    rows_0 = g[stage_rows[:, 0].tolist()]
+    w_0 = ca.vertcat(*[w[int(i)] for i in stage_w[:, 0]])
+    jacobian = ca.jacobian(rows_0, w_0)
+    stage = ca.Function("pcc_mpc_stage", [w_0, ca.vertcat(*[p[int(i)] for i in stage_p[:, 0]])],
+                        [ca.vertcat(*jacobian.nonzeros()), ca.mtimes(jacobian, w_0) - rows_0,
+                         ca.densify(jacobian[:nx, :nx])])
+    entry_rows, entry_columns = jacobian.sparsity().get_triplet()
+    position = {(int(stage_rows[r, k]), int(stage_w[c, k])): k * len(entry_rows) + e
+                for k in range(n)
+                for e, (r, c) in enumerate(zip(entry_rows, entry_columns, strict=True))}
+    order = [position[int(r), int(c)] for r, c in zip(*sparsity.get_triplet(), strict=True)]
+    return stage, stage_w, stage_p, order
 
 
 def _model_key(model: RobotModel) -> tuple:
@@ -765,5 +812,5 @@ def _build(model: RobotModel, horizon: int, max_neighbours: int, solver: str) ->
             "pcc_mpc_ipopt", "ipopt", {"x": w, "p": sym.p, "f": cost, "g": g}, _IPOPT_OPTIONS
         )
         return _Problem(layout, None, nlp, dynamics_jacobian, rows.lbg, rows.ubg)
-    rti = _rti(model, rows, cost, sym.p, jac, blocks, n, m, solver)
+    rti = _rti(model, rows, cost, sym.p, jac, n, m, solver)
     return _Problem(layout, rti, None, dynamics_jacobian, rows.lbg, rows.ubg)
