@@ -688,7 +688,10 @@ def _rows(model: RobotModel, sym: _Symbols, n: int, m: int) -> _Rows:
 def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX,
          n: int, m: int, solver: str) -> _RTI:
     """The RTI function: a QP in ``w`` itself (not in a step), with the dynamics and collision
-    rows linearised at ``w_bar``, solved in the same CasADi call as its data."""
+    rows linearised at ``w_bar``, solved in the same CasADi call as its data (the QP-data
+    function: :func:`_stage_data` mapped over the stages, and the cost's Hessian and gradient,
+    which depend on the parameters only; ``jac`` is the whole Jacobian of the rows, for its
+    sparsity)."""
     w, layout = rows.w, rows.layout
     n_w = layout.n_w
     hess, grad = ca.hessian(cost, w)  # constant in w: the cost is quadratic
