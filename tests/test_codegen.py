@@ -208,3 +208,23 @@ def test_compiled_model_functions_give_the_same_numbers(cache, monkeypatch):
         assert evaluated == ["SXFunction", compiled, compiled]  # the step is too small
     for compiled, interpreted in zip(values["sync"], values["0"], strict=True):
         np.testing.assert_array_equal(compiled, interpreted)
+
+
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_compiled_code_does_not_grow_like_the_horizon(cache):
+    """The Riccati recursion and the MPC's QP data are built as one step's function in a
+    CasADi loop (``mapaccum``, ``map``), so four times the horizon gives far less than four
+    times the library (unrolled over the horizon, the quadrotor's were megabytes, which the
+    rest of a filter step evicts from the caches between two calls)."""
+    model = quadrotor()
+    nx, template = model.state_dim, model.jacobian_template.tobytes()
+    measured = tuple(model.measurement_indices)
+    ekf._build.cache_clear()
+    try:
+        recursion = [ekf._build(nx, steps, measured, template) for steps in (5, 20)]
+    finally:
+        ekf._build.cache_clear()
+    qp_data = [mpc._build(model, horizon, 2, "hpipm").rti.build for horizon in (5, 20)]
+    for short, long in (recursion, qp_data):
+        assert short.reason == long.reason == "built"
+        assert long.library.stat().st_size < 2.5 * short.library.stat().st_size
