@@ -37,7 +37,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 MAX_RETRIES = 3
-CONNECT_TIMEOUT_S = 5.0  # for an address given as host:port, before Ray's minutes of retries
+CONNECT_TIMEOUT_S = 5.0  # for an address given as host:port (Ray itself keeps retrying)
 
 
 @dataclass
@@ -178,7 +178,7 @@ def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
     """A ``ValueError`` unless something accepts a TCP connection at ``address``
     (``"host:port"``, or ``"ray://host:port"`` for Ray Client) within ``timeout`` seconds;
     ``"auto"`` and ``"local"`` (Ray looks the address up itself) pass. Without this check
-    ``ray.init`` retries an unreachable address for minutes."""
+    ``ray.init`` keeps retrying an unreachable address."""
     if not isinstance(address, str):
         raise ValueError(f"ray_address: expected a string, got {address!r}")
     if address in ("auto", "local"):

@@ -160,7 +160,7 @@ def _recursion(nx: int, steps: int, measured: tuple[int, ...] | None,
     The first prediction, then one step (update and prediction, :func:`_step`) accumulated
     over the other ``N - 1`` (``mapaccum``): compiled, that is the code of one step in a loop.
     The recursion unrolled into one expression is the same arithmetic, but its compiled code
-    grows with ``N`` to megabytes, which the rest of a filter step evicts from the caches
+    grows with ``N`` until the rest of a filter step evicts it from the caches
     between two calls, and then runs no faster than interpreted.
     """
     p0, a, q = ca.MX.sym("p0", nx * nx), ca.MX.sym("a", steps * nx * nx), ca.MX.sym("q", nx * nx)

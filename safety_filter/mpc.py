@@ -744,8 +744,8 @@ def _stage_data(model: RobotModel, rows: _Rows, p: ca.SX, sparsity: ca.Sparsity,
 
     Mapped over the horizon this is the arithmetic of the whole problem's Jacobian, entry by
     entry (the same expressions, so the same numbers), but compiled it is one stage's code in
-    a loop: the whole expression's straight-line code grows with the horizon to megabytes,
-    which the rest of a filter step evicts from the caches between two calls.
+    a loop: the whole expression's straight-line code grows with the horizon until the rest
+    of a filter step evicts it from the caches between two calls.
     """
     w, g, layout = rows.w, rows.g, rows.layout
     nx, d = model.state_dim, model.position_dim

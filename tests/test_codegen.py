@@ -214,8 +214,8 @@ def test_compiled_model_functions_give_the_same_numbers(cache, monkeypatch):
 def test_compiled_code_does_not_grow_like_the_horizon(cache):
     """The Riccati recursion and the MPC's QP data are built as one step's function in a
     CasADi loop (``mapaccum``, ``map``), so four times the horizon gives far less than four
-    times the library (unrolled over the horizon, the quadrotor's were megabytes, which the
-    rest of a filter step evicts from the caches between two calls)."""
+    times the library (unrolled over the horizon, the quadrotor's grew with it until the rest
+    of a filter step evicted them from the caches between two calls)."""
     model = quadrotor()
     nx, template = model.state_dim, model.jacobian_template.tobytes()
     measured = tuple(model.measurement_indices)
