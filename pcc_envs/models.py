@@ -564,9 +564,24 @@ def _entry(name: str) -> tuple[Callable[..., RobotModel], Kinematics]:
     return _MODELS[name]
 
 
+_BUILT: dict[tuple, RobotModel] = {}
+
+
 def make_model(name: str, **options) -> RobotModel:
-    """Build a model by name (``"unicycle"`` or ``"quadrotor"``) with keyword options."""
-    return _entry(name)[0](**options)
+    """The model of a name (``"unicycle"`` or ``"quadrotor"``) with keyword options.
+
+    Models are immutable, so the envs of one process that ask for the same model with the same
+    (hashable) options share one object: the safety filter then batches the model calls of
+    their robots (:func:`safety_filter.filter.certify_together` groups robots by model)."""
+    factory = _entry(name)[0]
+    try:
+        key = (name, tuple(sorted(options.items())))
+        hash(key)
+    except TypeError:  # an unhashable option value: a model of its own
+        return factory(**options)
+    if key not in _BUILT:
+        _BUILT[key] = factory(**options)
+    return _BUILT[key]
 
 
 def kinematics(name: str) -> Kinematics:

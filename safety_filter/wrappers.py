@@ -16,7 +16,10 @@
   published (``env.publish_plan``) so the others see it at the next step, then the env steps
   with the safe actions. A ``step`` that raises before the env steps
   leaves the env and every filter as they were, so retrying it gives the trajectory of a clean
-  run.
+  run. Both are :class:`~safety_filter.lockstep.LockstepWrapper` s: the steps of several such
+  envs (env copies, episodes) can be taken together,
+  :func:`safety_filter.lockstep.step_together`, with all their robots certified in one call
+  per round and every env's step the same as its own.
 * :class:`SafetyFilterGymWrapper` does the same for the single-agent Gymnasium envs
   (``pcc_envs/UnicycleNav-v0``, ``pcc_envs/QuadrotorNav-v0``).
 
@@ -49,12 +52,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from pettingzoo import ParallelEnv
-from pettingzoo.utils import BaseParallelWrapper
 
 from pcc_envs.actions import check_action, stack_actions
 from safety_filter.config import FilterConfig
 from safety_filter.coordination import StepPlans
-from safety_filter.filter import SafetyFilter, SolveInfo, certify_together
+from safety_filter.filter import SafetyFilter, SolveInfo
+from safety_filter.lockstep import LockstepWrapper, Stepping, stepping
 from safety_filter.probability import METHODS, collision_probability
 from safety_filter.validation import check_method, vector_norm
 
@@ -169,7 +172,7 @@ def _action(base: Any, u_safe: np.ndarray) -> np.ndarray:
     return np.clip(base.input_to_action(u_safe), -1.0, 1.0)
 
 
-class CollisionRiskWrapper(BaseParallelWrapper):
+class CollisionRiskWrapper(LockstepWrapper):
     """Adds ``infos[agent]["collision_probability"]`` (see the module docstring).
 
     Args:
@@ -193,8 +196,9 @@ class CollisionRiskWrapper(BaseParallelWrapper):
         observations, infos = self.env.reset(seed=seed, options=options)
         return observations, self._with_risk(infos)
 
-    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
-        observations, rewards, terminations, truncations, infos = self.env.step(actions)
+    def stepping(self, actions: dict[str, np.ndarray]) -> Stepping:
+        observations, rewards, terminations, truncations, infos = yield from stepping(
+            self.env, actions)
         return observations, rewards, terminations, truncations, self._with_risk(infos)
 
     def _with_risk(self, infos: dict[str, dict]) -> dict[str, dict]:
@@ -248,11 +252,15 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         self._clipped_total = dict.fromkeys(self._clipped_total, 0)
         return super().reset(seed=seed, options=options)
 
-    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
+    def stepping(self, actions: dict[str, np.ndarray]) -> Stepping:
+        """The step of the module docstring as a generator
+        (:class:`~safety_filter.lockstep.LockstepWrapper`): it yields the certification
+        requests (all robots at once, or robot by robot with ``coordination="sequential"``)
+        and is sent their results."""
         base = self.env.unwrapped
         live = list(base.agents)
         if not live:  # before reset (the env raises) or after the episode (empty dicts)
-            return super().step(actions)
+            return (yield from super().stepping(actions))
         requested = stack_actions(actions, live, base.possible_agents, base.model.input_dim)
         nominal = np.clip(requested, -1.0, 1.0)
         clipped = np.count_nonzero(nominal != requested, axis=1).tolist()
@@ -264,10 +272,10 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
             # simultaneous robots have their chance-constraint rows formed together
             together = all(f.coordination == "simultaneous" for f in filters)
             for group in [range(len(live))] if together else [[i] for i in range(len(live))]:
-                results = certify_together([
+                results = yield [
                     (filters[i], base.belief(live[i]), base.action_to_input(nominal[i]),
                      plans.neighbours(base, live[i], filters[i].horizon), base.goal(live[i]))
-                    for i in group])
+                    for i in group]
                 for i, (u_safe, report) in zip(group, results, strict=True):
                     safe[i] = _action(base, u_safe)
                     reports.append(report)
@@ -279,7 +287,8 @@ class SafetyFilterWrapper(CollisionRiskWrapper):
         for agent, report in zip(live, reports, strict=True):  # then publish every plan
             base.publish_plan(agent, report.plan_means, report.publish_covs)
         safe_actions = dict(zip(live, safe, strict=True))
-        observations, rewards, terminations, truncations, infos = super().step(safe_actions)
+        observations, rewards, terminations, truncations, infos = yield from super().stepping(
+            safe_actions)
         for i, agent in enumerate(live):
             self._clipped_total[agent] += clipped[i]
             infos[agent].update(

@@ -38,7 +38,7 @@ def test_coordination_defaults_to_the_model_and_is_validated():
 
 def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
     """One step of a 3-unicycle swap; what each robot planned against, and its plan."""
-    from safety_filter import wrappers
+    from safety_filter import lockstep
 
     seen = {}
     original = SafetyFilter.plan_to_goal  # MPCOnly's
@@ -48,7 +48,7 @@ def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
         seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
         return u, info
 
-    together = wrappers.certify_together  # the wrapper's
+    together = lockstep.certify_together  # what the wrapper's step is certified by
 
     def record_together(requests):
         results = together(requests)
@@ -57,7 +57,7 @@ def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
         return results
 
     monkeypatch.setattr(SafetyFilter, "plan_to_goal", record)
-    monkeypatch.setattr(wrappers, "certify_together", record_together)
+    monkeypatch.setattr(lockstep, "certify_together", record_together)
     env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="swap", max_steps=5)
     config = FilterConfig(coordination=coordination)
     if policy_kind == "wrapper":

@@ -157,3 +157,14 @@ def test_rollout_is_repeated_step(make):
     for u in inputs:
         expected.append(model.step(expected[-1], u))
     np.testing.assert_array_equal(states, np.array(expected))
+
+
+def test_envs_asking_for_the_same_model_share_one():
+    # certify_together batches the model calls of robots with one model object, so env
+    # copies of one process share their model; other options give another model
+    import pcc_envs
+
+    first, second = (pcc_envs.parallel_env(model="unicycle", n_agents=2) for _ in range(2))
+    assert first.model is second.model is make_model("unicycle", dt=first.model.dt)
+    assert make_model("unicycle", dt=0.2) is not first.model
+    assert make_model("unicycle", dt=0.2).dt == 0.2

@@ -144,7 +144,7 @@ def test_termination_is_not_truncation_and_dead_slots_are_padded():
     venv = make_vec(n_copies=1, n_agents=2, max_steps=50)
     venv.seed(0)
     venv.reset()
-    venv.unwrapped._copies[0]._slots.env._pos.update(robot_0=1.0, robot_1=-3.0)
+    venv.unwrapped._copies[0].slots.env._pos.update(robot_0=1.0, robot_1=-3.0)
     # robot_0 reaches 0 in one step; robot_1 needs three steps of +1
     obs, rewards, dones, infos = venv.step(np.array([[-1.0], [1.0]]))
     assert dones.tolist() == [True, False]

@@ -22,6 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from safety_filter import lockstep
 from train import copy_rollout
 
 CopyStep = tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], np.ndarray]
@@ -75,11 +76,16 @@ class AgentSlots:
         Returns ``(observations, rewards, dones, infos, acted)`` per slot; ``acted`` marks the
         slots whose agent was alive, i.e. whose transition is real (not padding).
         """
+        return lockstep.run(self.stepping(actions))
+
+    def stepping(self, actions: np.ndarray) -> lockstep.Stepping:
+        """:meth:`step` as a generator of the env's certification requests, for
+        :func:`safety_filter.lockstep.drive_together` (the copies of one process step
+        together, :func:`train.copy_rollout.collect_together`)."""
         acted = self.alive.copy()
         index = {agent: i for i, agent in enumerate(self.agents)}
-        observations, rewards, terminations, truncations, infos = self.env.step(
-            {agent: actions[index[agent]] for agent in self.env.agents}
-        )
+        observations, rewards, terminations, truncations, infos = yield from lockstep.stepping(
+            self.env, {agent: actions[index[agent]] for agent in self.env.agents})
         n = len(self.agents)
         obs = np.zeros((n, *self.observation_space.shape), dtype=self.observation_space.dtype)
         reward = np.zeros(n, dtype=np.float32)
@@ -116,7 +122,8 @@ class AgentSlots:
                 seed: int | None) -> copy_rollout.CopyRollout:
         """``n_steps`` transitions with actions sampled from the pickled SB3 ``policy`` in this
         process (:func:`train.copy_rollout.collect`)."""
-        return copy_rollout.collect(self, pickle.loads(policy), n_steps, observation, gamma, seed)
+        return copy_rollout.collect_together([self], pickle.loads(policy), n_steps, [observation],
+                                             gamma, [seed])[0]
 
     def get_attr(self, name: str) -> Any:
         return getattr(self.env, name)

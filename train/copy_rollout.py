@@ -1,11 +1,14 @@
 """One env copy's share of a PPO rollout, collected where the copy lives with a copy of the policy.
 
 :class:`train.masked_ppo.MaskedPPO` on a :class:`train.vec_env.ParallelVecEnv` does not step the
-copies together one step at a time: each copy runs all ``n_steps`` of the rollout on its own
-(:func:`collect`), choosing its robots' actions with the policy it was sent, and the learner
-assembles the rollout buffer from the copies' parts. With copies in worker processes or Ray
-actors the learner then exchanges one message per copy per rollout instead of one per step, and
-the policy's forward passes run in the workers, beside the env steps, instead of between them.
+copies one step at a time from the learner: the copies run all ``n_steps`` of the rollout
+where they live (:func:`collect_together`), choosing their robots' actions with the policy
+they were sent, and the learner assembles the rollout buffer from the copies' parts. With
+copies in worker processes or Ray actors the learner then exchanges one message per copy per
+rollout instead of one per step, and the policy's forward passes run in the workers, beside the
+env steps, instead of between them. The copies of one process step in lockstep, so that the
+safety filter certifies all their robots in one call per step
+(:mod:`safety_filter.lockstep`).
 
 Sampling is per copy: copy ``k`` draws its actions from a torch random stream of its own
 (``AgentSlots.sampling_state``, seeded by ``ParallelVecEnv.seed``), so a copy's rollout
@@ -19,6 +22,7 @@ clipping are SB3's.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +32,8 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.utils import obs_as_tensor
+
+from safety_filter.lockstep import drive_together
 
 if TYPE_CHECKING:
     from train.agent_slots import AgentSlots
@@ -82,20 +88,41 @@ def env_actions(policy: BasePolicy, actions: np.ndarray) -> np.ndarray:
     return np.clip(actions, space.low, space.high)
 
 
-def collect(slots: AgentSlots, policy: BasePolicy, n_steps: int, observation: np.ndarray,
-            gamma: float, seed: int | None) -> CopyRollout:
-    """Step ``slots`` ``n_steps`` times from ``observation`` with actions sampled from
-    ``policy`` (module docstring). ``seed`` restarts the copy's sampling stream (else it goes
-    on from the copy's last rollout; a copy never seeded starts from fresh entropy)."""
-    if seed is not None or slots.sampling_state is None:
-        slots.sampling_state = sampling_state(seed)
+def collect_together(copies: Sequence[AgentSlots], policy: BasePolicy, n_steps: int,
+                     observations: Sequence[np.ndarray], gamma: float,
+                     seeds: Sequence[int | None]) -> list[CopyRollout]:
+    """Step every copy of ``copies`` (one process's) ``n_steps`` times from its observation
+    with actions sampled from ``policy`` (module docstring), the copies in lockstep: at every
+    step each copy samples its actions in turn, then all copies step together
+    (:func:`safety_filter.lockstep.drive_together`: their robots' certifications are joined
+    into one call, each copy's numbers its own), so every copy's rollout is the one it would
+    collect alone. ``seeds[k]`` restarts copy ``k``'s sampling stream (else it goes on from
+    the copy's last rollout; a copy never seeded starts from fresh entropy). An error of one
+    copy's step is raised once every copy has taken that step."""
+    for slots, seed in zip(copies, seeds, strict=True):
+        if seed is not None or slots.sampling_state is None:
+            slots.sampling_state = sampling_state(seed)
     policy.set_training_mode(False)
-    space = policy.action_space
-    n = len(observation)
-    shape = (n_steps, n)
-    part = CopyRollout(
+    parts = [_empty_rollout(policy, n_steps, observation) for observation in observations]
+    current = list(observations)
+    for t in range(n_steps):
+        actions = [_sample(slots, policy, part, t, observation)
+                   for slots, part, observation in zip(copies, parts, current, strict=True)]
+        steps = drive_together([slots.stepping(env_actions(policy, a))
+                                for slots, a in zip(copies, actions, strict=True)])
+        for part, a, step in zip(parts, actions, steps, strict=True):
+            _record(policy, part, t, a, step, gamma)
+        current = [step[0] for step in steps]
+    for part, observation in zip(parts, current, strict=True):
+        part.last_observation = observation
+    return parts
+
+
+def _empty_rollout(policy: BasePolicy, n_steps: int, observation: np.ndarray) -> CopyRollout:
+    shape = (n_steps, len(observation))
+    return CopyRollout(
         observations=np.zeros((*shape, *observation.shape[1:]), dtype=observation.dtype),
-        actions=np.zeros((*shape, get_action_dim(space)), dtype=np.float32),
+        actions=np.zeros((*shape, get_action_dim(policy.action_space)), dtype=np.float32),
         rewards=np.zeros(shape, dtype=np.float32),
         dones=np.zeros(shape, dtype=bool),
         acted=np.zeros(shape, dtype=bool),
@@ -104,25 +131,34 @@ def collect(slots: AgentSlots, policy: BasePolicy, n_steps: int, observation: np
         infos=[],
         last_observation=observation,
     )
-    for t in range(n_steps):
-        part.observations[t] = observation
-        with torch.no_grad(), torch.random.fork_rng(devices=[]):
-            torch.set_rng_state(slots.sampling_state)
-            actions, values, log_probs = policy(obs_as_tensor(observation, policy.device))
-            slots.sampling_state = torch.get_rng_state()
-        actions = actions.cpu().numpy()
-        observation, rewards, dones, infos, acted = slots.step(env_actions(policy, actions))
-        for i in np.flatnonzero(dones):
-            info = infos[i]
-            if (info.get("terminal_observation") is not None
-                    and info.get("TimeLimit.truncated", False)):
-                terminal = policy.obs_to_tensor(info["terminal_observation"])[0]
-                with torch.no_grad():
-                    rewards[i] += gamma * policy.predict_values(terminal)[0]
-        part.actions[t] = actions.reshape(n, -1)
-        part.rewards[t], part.dones[t], part.acted[t] = rewards, dones, acted
-        part.values[t] = values.cpu().numpy().reshape(n)
-        part.log_probs[t] = log_probs.cpu().numpy().reshape(n)
-        part.infos.append(infos)
-    part.last_observation = observation
-    return part
+
+
+def _sample(slots: AgentSlots, policy: BasePolicy, part: CopyRollout, t: int,
+            observation: np.ndarray) -> np.ndarray:
+    """The copy's actions at step ``t`` from its own sampling stream (values and log
+    probabilities recorded in ``part``)."""
+    part.observations[t] = observation
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.set_rng_state(slots.sampling_state)
+        actions, values, log_probs = policy(obs_as_tensor(observation, policy.device))
+        slots.sampling_state = torch.get_rng_state()
+    n = len(observation)
+    part.values[t] = values.cpu().numpy().reshape(n)
+    part.log_probs[t] = log_probs.cpu().numpy().reshape(n)
+    return actions.cpu().numpy()
+
+
+def _record(policy: BasePolicy, part: CopyRollout, t: int, actions: np.ndarray,
+            step: tuple, gamma: float) -> None:
+    """Step ``t``'s transition of one copy, truncated episodes bootstrapped."""
+    _, rewards, dones, infos, acted = step
+    for i in np.flatnonzero(dones):
+        info = infos[i]
+        if (info.get("terminal_observation") is not None
+                and info.get("TimeLimit.truncated", False)):
+            terminal = policy.obs_to_tensor(info["terminal_observation"])[0]
+            with torch.no_grad():
+                rewards[i] += gamma * policy.predict_values(terminal)[0]
+    part.actions[t] = actions.reshape(len(actions), -1)
+    part.rewards[t], part.dones[t], part.acted[t] = rewards, dones, acted
+    part.infos.append(infos)

@@ -14,10 +14,11 @@ from 0 at ``distance`` to ``weight`` at contact. Evaluation uses the env's rewar
 from __future__ import annotations
 
 import numpy as np
-from pettingzoo.utils import BaseParallelWrapper
+
+from safety_filter.lockstep import LockstepWrapper, Stepping, stepping
 
 
-class ProximityPenalty(BaseParallelWrapper):
+class ProximityPenalty(LockstepWrapper):
     """Subtract the proximity penalty above from every agent's reward.
 
     Args:
@@ -33,8 +34,9 @@ class ProximityPenalty(BaseParallelWrapper):
         self.weight = float(weight)
         self.distance = float(distance)
 
-    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
-        observations, rewards, terminations, truncations, infos = self.env.step(actions)
+    def stepping(self, actions: dict[str, np.ndarray]) -> Stepping:
+        observations, rewards, terminations, truncations, infos = yield from stepping(
+            self.env, actions)
         shaped = {
             agent: reward - self.weight * max(
                 0.0, 1.0 - infos[agent]["min_clearance"] / self.distance)

@@ -36,6 +36,9 @@ Rollouts
     with a copy of the policy and a sampling stream of its own (:mod:`train.copy_rollout`);
     :class:`train.masked_ppo.MaskedPPO` collects its rollouts that way, so worker processes and
     Ray actors exchange one message per copy per rollout and run the policy themselves.
+    In-process copies step in lockstep, in ``step_wait`` and in rollouts alike: their robots'
+    safety-filter certifications are one call per step (:mod:`safety_filter.lockstep`), and
+    every copy's transitions are those it would collect alone.
 
 Attributes (``get_attr``/``set_attr``/``env_method``/``env_is_wrapped``)
     address the ParallelEnv of a slot's copy; a call for several slots of one copy is made once
@@ -47,7 +50,7 @@ from __future__ import annotations
 import multiprocessing
 import pickle
 from collections.abc import Callable, Iterable, Sequence
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from pettingzoo import ParallelEnv
@@ -58,10 +61,9 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
+from safety_filter.lockstep import drive_together
 from train.agent_slots import AgentSlots, CopyStep, call_reply, reply_value
-
-if TYPE_CHECKING:
-    from train.copy_rollout import CopyRollout
+from train.copy_rollout import CopyRollout, collect_together
 
 EnvFactory = Callable[[], ParallelEnv]
 __all__ = ["AgentSlots", "CopyStep", "EnvCopy", "EnvFactory", "ParallelVecEnv"]
@@ -84,13 +86,13 @@ class _LocalCopy:
     """An in-process :class:`AgentSlots` behind the request/result interface of a worker."""
 
     def __init__(self, factory: EnvFactory, success_key: str | None) -> None:
-        self._slots = AgentSlots(factory(), success_key)
+        self.slots = AgentSlots(factory(), success_key)
         self._result: Any = None
         self._error: Exception | None = None
 
     def request(self, method: str, *args: Any) -> None:
         try:
-            self._result, self._error = getattr(self._slots, method)(*args), None
+            self._result, self._error = getattr(self.slots, method)(*args), None
         except Exception as error:  # raised by result(), like a worker's
             self._result, self._error = None, error
 
@@ -100,7 +102,7 @@ class _LocalCopy:
         return self._result
 
     def close(self) -> None:
-        self._slots.close()
+        self.slots.close()
 
 
 def _worker(remote: Any, parent_remote: Any, factory: CloudpickleWrapper,
@@ -226,19 +228,27 @@ class ParallelVecEnv(VecEnv):
                       gamma: float) -> list[CopyRollout]:
         """Every copy's next ``n_steps`` transitions from ``observations`` (the last ones this
         VecEnv returned), actions sampled from ``policy`` where the copy lives (in-process, in
-        its worker process or its Ray actor), in copy order. Every copy acts with a copy of
-        ``policy`` unpickled from one ``pickle.dumps`` of it, in-process too.
+        its worker process or its Ray actor), in copy order. The copies act with a copy of
+        ``policy`` unpickled from one ``pickle.dumps`` of it (one for all in-process copies,
+        which step in lockstep: :func:`train.copy_rollout.collect_together`).
 
         Counts the steps in :attr:`env_steps`/:attr:`agent_steps` and leaves :attr:`acting_mask`
         at the last step's, as that many ``step`` calls would.
         """
         n = self.n_agents
         observations = np.asarray(observations)
-        # plain pickle for every backend: each copy acts with its own copy of the policy
+        # plain pickle for every backend: the copies act with a copy of the policy
         policy_bytes = pickle.dumps(policy, protocol=pickle.HIGHEST_PROTOCOL)
-        parts: list[CopyRollout] = self._call_all(
-            "rollout", per_copy=[(policy_bytes, n_steps, observations[k * n:(k + 1) * n], gamma,
-                                  self._sampling_seeds[k]) for k in range(len(self._copies))])
+        per_copy = [observations[k * n:(k + 1) * n] for k in range(len(self._copies))]
+        local = self._local_slots()
+        parts: list[CopyRollout]
+        if local is not None:
+            parts = collect_together(local, pickle.loads(policy_bytes), n_steps, per_copy, gamma,
+                                     self._sampling_seeds)
+        else:
+            parts = self._call_all("rollout", per_copy=[
+                (policy_bytes, n_steps, observation, gamma, seed)
+                for observation, seed in zip(per_copy, self._sampling_seeds, strict=True)])
         self._sampling_seeds = [None] * len(self._copies)
         acted = np.concatenate([part.acted for part in parts], axis=1)
         self.acting_mask = acted[-1].copy()
@@ -252,9 +262,14 @@ class ParallelVecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         assert self._actions is not None, "step_async must be called before step_wait"
         n = self.n_agents
-        results: list[CopyStep] = self._call_all(
-            "step", per_copy=[(self._actions[k * n:(k + 1) * n],)
-                              for k in range(len(self._copies))])
+        actions = [self._actions[k * n:(k + 1) * n] for k in range(len(self._copies))]
+        local = self._local_slots()
+        results: list[CopyStep]
+        if local is not None:
+            results = drive_together([slots.stepping(a)
+                                      for slots, a in zip(local, actions, strict=True)])
+        else:
+            results = self._call_all("step", per_copy=[(a,) for a in actions])
         self._actions = None
         obs, rewards, dones, infos, acted = zip(*results, strict=True)
         self.acting_mask = np.concatenate(acted)
@@ -286,6 +301,13 @@ class ParallelVecEnv(VecEnv):
     def get_images(self) -> Sequence[np.ndarray | None]:
         """One rendered frame per env copy (not per slot)."""
         return self._call_all("render")
+
+    def _local_slots(self) -> list[AgentSlots] | None:
+        """Every copy's :class:`AgentSlots` if all of them are in this process (they then
+        step in lockstep, their robots certified together), else ``None``."""
+        if not all(isinstance(copy, _LocalCopy) for copy in self._copies):
+            return None
+        return [copy.slots for copy in self._copies if isinstance(copy, _LocalCopy)]
 
     def _call_all(self, method: str, per_copy: Sequence[tuple] | None = None) -> list[Any]:
         """Call ``method`` on every copy (concurrently for workers) and collect the results."""
