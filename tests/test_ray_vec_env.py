@@ -161,13 +161,14 @@ def _learn(venv) -> tuple[_Recorder, np.ndarray, list]:
 
 
 def test_same_seed_same_masked_ppo_learning_curve_with_the_filter(ray_instance):
-    """Three rollouts of 2 copies x 2 filtered unicycles: buffers, episodes and the final
-    parameters of the Ray run equal the in-process run's bit for bit."""
+    """Three rollouts of 3 copies x 2 filtered unicycles (on 2 actors: copies 0 and 2 step in
+    lockstep on one): buffers, episodes and the final parameters of the Ray run equal the
+    in-process run's (all three copies in lockstep) bit for bit."""
     factory = functools.partial(training_env, FILTERED, 0.1, 0.3)
-    local, local_params, local_infos = _learn(ParallelVecEnv([factory] * 2,
+    local, local_params, local_infos = _learn(ParallelVecEnv([factory] * 3,
                                                              success_key="goal_reached"))
     remote, remote_params, remote_infos = _learn(
-        RayVecEnv([factory] * 2, workers=2, success_key="goal_reached", cpus_per_worker=CPUS))
+        RayVecEnv([factory] * 3, workers=2, success_key="goal_reached", cpus_per_worker=CPUS))
     assert len(local.rollouts) == len(remote.rollouts) == 3
     for a, b in zip(local.rollouts, remote.rollouts, strict=True):
         assert a.keys() == b.keys()

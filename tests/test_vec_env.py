@@ -286,3 +286,24 @@ def test_a_stopping_callback_stops_the_copy_rollout_at_its_step():
     model.learn(10 * 12 * venv.num_envs, callback=StopAt())
     assert model.num_timesteps == 5 * venv.num_envs  # SB3 counts the step it stopped at
     assert venv.env_steps == 12 * 2  # the copies ran their whole rollout
+
+
+def test_a_slots_host_steps_its_copies_in_lockstep_as_they_step_alone():
+    from train.agent_slots import AgentSlots, SlotsHost
+
+    host = SlotsHost()
+    for k in range(2):
+        host.add(k, functools.partial(LineEnv, n_agents=2), None)
+    alone = [AgentSlots(LineEnv(n_agents=2)) for _ in range(2)]
+    for k, slots in enumerate(alone):
+        host.call(k, "reset", k, {})
+        slots.reset(k, {})
+    actions = [np.full((2, 1), 0.5), np.full((2, 1), -0.5)]
+    for together, slots, a in zip(host.call(None, "steps", [0, 1], actions), alone, actions,
+                                  strict=True):
+        own = slots.step(a)
+        for i in (0, 1, 2, 4):  # observations, rewards, dones, acted
+            np.testing.assert_array_equal(together[i], own[i])
+        assert [info.keys() for info in together[3]] == [info.keys() for info in own[3]]
+    with pytest.raises(ValueError, match="host method"):
+        host.call(None, "close")

@@ -176,9 +176,28 @@ class SlotsHost:
         """Build copy ``index`` with ``factory()``."""
         self._slots[index] = AgentSlots(factory(), success_key)
 
-    def call(self, index: int, method: str, *args: Any) -> Any:
-        """``AgentSlots.<method>(*args)`` of copy ``index``."""
+    def call(self, index: int | None, method: str, *args: Any) -> Any:
+        """``AgentSlots.<method>(*args)`` of copy ``index``; ``index=None``: this host's own
+        :meth:`rollouts` or :meth:`steps` (several of its copies in lockstep)."""
+        if index is None:
+            if method not in ("rollouts", "steps"):
+                raise ValueError(f"SlotsHost: no host method {method!r}")
+            return getattr(self, method)(*args)
         return getattr(self._slots[index], method)(*args)
+
+    def rollouts(self, indices: list[int], policy: bytes, n_steps: int,
+                 observations: list[np.ndarray], gamma: float,
+                 seeds: list[int | None]) -> list[copy_rollout.CopyRollout]:
+        """:meth:`AgentSlots.rollout` of the copies ``indices``, in lockstep
+        (:func:`train.copy_rollout.collect_together`, one copy of the policy for all)."""
+        return copy_rollout.collect_together([self._slots[i] for i in indices],
+                                             pickle.loads(policy), n_steps, observations, gamma,
+                                             seeds)
+
+    def steps(self, indices: list[int], actions: list[np.ndarray]) -> list[CopyStep]:
+        """:meth:`AgentSlots.step` of the copies ``indices``, in lockstep."""
+        return lockstep.drive_together([self._slots[i].stepping(a)
+                                        for i, a in zip(indices, actions, strict=True)])
 
     def call_pickled(self, index: int, method: str, *args: Any) -> bytes:
         """:meth:`call`, its value pickled here: one bytes object crosses to the caller, which

@@ -51,9 +51,12 @@ from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from typing import Any
 
+import numpy as np
+
 from experiments.parallel import init_ray
-from train.agent_slots import SlotsHost, reply_value
-from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv
+from train.agent_slots import CopyStep, SlotsHost, reply_value
+from train.copy_rollout import CopyRollout
+from train.vec_env import EnvCopy, EnvFactory, ParallelVecEnv, collect_results
 
 
 class ActorLost(RuntimeError):
@@ -83,8 +86,11 @@ class _RayCopy:
         self._ray, self._actor, self._index = ray, actor, index
         self._pending: Any = None
 
-    def request(self, method: str, *args: Any) -> None:
-        self._pending = self._actor.call_pickled.remote(self._index, method, *args)
+    def request(self, method: str, *args: Any, host: bool = False) -> None:
+        """Start ``method`` of the copy, or with ``host=True`` of its actor
+        (:meth:`SlotsHost.call` with no index)."""
+        self._pending = self._actor.call_pickled.remote(None if host else self._index, method,
+                                                        *args)
 
     def result(self) -> Any:
         pending, self._pending = self._pending, None
@@ -104,10 +110,11 @@ class _SocketCopy:
     def __init__(self, ray: Any, actor: Any, connection: Connection, index: int) -> None:
         self._ray, self._actor, self._connection, self._index = ray, actor, connection, index
 
-    def request(self, method: str, *args: Any) -> None:
+    def request(self, method: str, *args: Any, host: bool = False) -> None:
+        """Send ``method`` of the copy, or with ``host=True`` of its actor."""
         try:
-            self._connection.send_bytes(pickle.dumps((self._index, method, args),
-                                                     protocol=pickle.HIGHEST_PROTOCOL))
+            self._connection.send_bytes(pickle.dumps((None if host else self._index, method,
+                                                      args), protocol=pickle.HIGHEST_PROTOCOL))
         except OSError:
             self._actor_error()
             raise
@@ -240,6 +247,38 @@ class RayVecEnv(ParallelVecEnv):
                 self._connections.append(connection)
             connections.append(connection)
         return connections
+
+    def _rollouts(self, policy: bytes, n_steps: int, observations: list[np.ndarray],
+                  gamma: float, seeds: list[int | None]) -> list[CopyRollout]:
+        """One call per actor: its copies' rollouts in lockstep (:meth:`SlotsHost.rollouts`)."""
+        groups = self._actor_groups()
+        for copies in groups:
+            self._copies[copies[0]].request(
+                "rollouts", copies, policy, n_steps, [observations[k] for k in copies], gamma,
+                [seeds[k] for k in copies], host=True)
+        return self._ungrouped(groups, collect_results(
+            [self._copies[c[0]] for c in groups]))
+
+    def _steps(self, actions: list[np.ndarray]) -> list[CopyStep]:
+        """One call per actor: its copies' steps in lockstep (:meth:`SlotsHost.steps`)."""
+        groups = self._actor_groups()
+        for copies in groups:
+            self._copies[copies[0]].request("steps", copies, [actions[k] for k in copies],
+                                            host=True)
+        return self._ungrouped(groups, collect_results(
+            [self._copies[c[0]] for c in groups]))
+
+    def _actor_groups(self) -> list[list[int]]:
+        """The copies of every actor (copy ``k`` lives on actor ``k % workers``)."""
+        return [list(range(a, len(self._copies), self.workers)) for a in range(self.workers)]
+
+    def _ungrouped(self, groups: list[list[int]], values: list[list[Any]]) -> list[Any]:
+        """Per-actor lists of per-copy values, in copy order."""
+        ordered: list[Any] = [None] * len(self._copies)
+        for copies, part in zip(groups, values, strict=True):
+            for k, value in zip(copies, part, strict=True):
+                ordered[k] = value
+        return ordered
 
     def worker_pids(self) -> list[int]:
         """The process id of every actor (e.g. to check that the copies are spread out)."""

@@ -240,15 +240,7 @@ class ParallelVecEnv(VecEnv):
         # plain pickle for every backend: the copies act with a copy of the policy
         policy_bytes = pickle.dumps(policy, protocol=pickle.HIGHEST_PROTOCOL)
         per_copy = [observations[k * n:(k + 1) * n] for k in range(len(self._copies))]
-        local = self._local_slots()
-        parts: list[CopyRollout]
-        if local is not None:
-            parts = collect_together(local, pickle.loads(policy_bytes), n_steps, per_copy, gamma,
-                                     self._sampling_seeds)
-        else:
-            parts = self._call_all("rollout", per_copy=[
-                (policy_bytes, n_steps, observation, gamma, seed)
-                for observation, seed in zip(per_copy, self._sampling_seeds, strict=True)])
+        parts = self._rollouts(policy_bytes, n_steps, per_copy, gamma, self._sampling_seeds)
         self._sampling_seeds = [None] * len(self._copies)
         acted = np.concatenate([part.acted for part in parts], axis=1)
         self.acting_mask = acted[-1].copy()
@@ -262,14 +254,8 @@ class ParallelVecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         assert self._actions is not None, "step_async must be called before step_wait"
         n = self.n_agents
-        actions = [self._actions[k * n:(k + 1) * n] for k in range(len(self._copies))]
-        local = self._local_slots()
-        results: list[CopyStep]
-        if local is not None:
-            results = drive_together([slots.stepping(a)
-                                      for slots, a in zip(local, actions, strict=True)])
-        else:
-            results = self._call_all("step", per_copy=[(a,) for a in actions])
+        results = self._steps([self._actions[k * n:(k + 1) * n]
+                               for k in range(len(self._copies))])
         self._actions = None
         obs, rewards, dones, infos, acted = zip(*results, strict=True)
         self.acting_mask = np.concatenate(acted)
@@ -302,9 +288,31 @@ class ParallelVecEnv(VecEnv):
         """One rendered frame per env copy (not per slot)."""
         return self._call_all("render")
 
+    def _rollouts(self, policy: bytes, n_steps: int, observations: list[np.ndarray],
+                  gamma: float, seeds: list[int | None]) -> list[CopyRollout]:
+        """Every copy's rollout part, in copy order (the backend hook of
+        :meth:`copy_rollouts`): in-process copies in lockstep, worker processes each their
+        own."""
+        local = self._local_slots()
+        if local is not None:
+            return collect_together(local, pickle.loads(policy), n_steps, observations, gamma,
+                                    seeds)
+        return self._call_all("rollout", per_copy=[
+            (policy, n_steps, observation, gamma, seed)
+            for observation, seed in zip(observations, seeds, strict=True)])
+
+    def _steps(self, actions: list[np.ndarray]) -> list[CopyStep]:
+        """Every copy's step with its action rows, in copy order (the backend hook of
+        ``step_wait``): in-process copies in lockstep."""
+        local = self._local_slots()
+        if local is not None:
+            return drive_together([slots.stepping(a)
+                                   for slots, a in zip(local, actions, strict=True)])
+        return self._call_all("step", per_copy=[(a,) for a in actions])
+
     def _local_slots(self) -> list[AgentSlots] | None:
-        """Every copy's :class:`AgentSlots` if all of them are in this process (they then
-        step in lockstep, their robots certified together), else ``None``."""
+        """Every copy's :class:`AgentSlots` if all of them are in this process, else
+        ``None``."""
         if not all(isinstance(copy, _LocalCopy) for copy in self._copies):
             return None
         return [copy.slots for copy in self._copies if isinstance(copy, _LocalCopy)]
@@ -313,7 +321,7 @@ class ParallelVecEnv(VecEnv):
         """Call ``method`` on every copy (concurrently for workers) and collect the results."""
         for k, copy in enumerate(self._copies):
             copy.request(method, *(per_copy[k] if per_copy is not None else ()))
-        return _collect(self._copies)
+        return collect_results(self._copies)
 
     def _per_slot(self, indices: VecEnvIndices, method: str, *args: Any) -> list[Any]:
         slots: Iterable[int] = self._get_indices(indices)
@@ -321,11 +329,12 @@ class ParallelVecEnv(VecEnv):
         distinct = sorted(set(slot_copies))
         for k in distinct:
             self._copies[k].request(method, *args)
-        values = dict(zip(distinct, _collect([self._copies[k] for k in distinct]), strict=True))
+        values = dict(zip(distinct, collect_results([self._copies[k] for k in distinct]),
+                          strict=True))
         return [values[k] for k in slot_copies]
 
 
-def _collect(copies: Sequence[EnvCopy]) -> list[Any]:
+def collect_results(copies: Sequence[EnvCopy]) -> list[Any]:
     """Every copy's pending result; the first error is raised after all are read (the pipes
     stay in step)."""
     results, first_error = [], None
