@@ -23,9 +23,9 @@ actions, rewards, infos)``) for records of its own (DAgger labels, solver compar
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -34,6 +34,11 @@ from agents.run import RunSpec
 INTERVENTION_TOLERANCE = 1e-3
 """A filtered step without an ``intervened`` flag counts as an intervention when the correction
 ``|a_safe - a_nominal|`` exceeds this (normalised action units, the ``[-1, 1]^m`` Box)."""
+LOCKSTEP_EPISODES = 4
+"""Episodes the experiment maps run side by side per call or Ray task
+(:func:`run_episodes_together`, ``experiments.parallel.Executor.map(..., chunk=...)``): the
+safety filter then certifies their robots in one call per step."""
+
 _TIMING_KEYS = ("solve_time", "solve_cpu_time", "total_time")
 _FAR_SIGMAS = 6.0  # pairs farther than this many std devs outside contact get probability 0
 
@@ -104,48 +109,95 @@ def run_episode(spec: RunSpec | None, seed: int, *, env: Any = None, policy: Any
     """
     if spec is None and (env is None or policy is None):
         raise ValueError("run_episode: without a spec, pass both env and policy")
-    own_env = env is None
-    env = spec.make_env() if own_env else env
-    policy = spec.make_policy() if policy is None else policy
-    wall, cpu = time.perf_counter(), time.process_time()
+    return _run([EpisodeJob(spec, seed, observer)], env, policy)[0]
+
+
+class EpisodeJob(NamedTuple):
+    """One episode of :func:`run_episodes_together`: the run, its seed and an observer."""
+
+    spec: RunSpec
+    seed: int
+    observer: Observer | None = None
+
+
+def run_episodes_together(jobs: Sequence[EpisodeJob]) -> list[EpisodeRecord]:
+    """``[run_episode(j.spec, j.seed, observer=j.observer) for j in jobs]``, the same records,
+    with the episodes run side by side in lockstep: at every step each episode's policy acts,
+    then all envs step together (:func:`safety_filter.lockstep.step_together`), so the safety
+    filter certifies the robots of all of them in one call per step. A record's wall and CPU
+    time is its share (by agent-steps) of the whole run's."""
+    return _run(jobs)
+
+
+def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
+         ) -> list[EpisodeRecord]:
+    """The episodes of ``jobs`` in lockstep (``env`` / ``policy``: given for a single job,
+    then not closed)."""
+    from safety_filter.lockstep import step_together
+
+    envs = [job.spec.make_env() for job in jobs] if env is None else [env]
     try:
-        record = _loop(env, policy, seed, observer)
+        policies = [job.spec.make_policy() for job in jobs] if policy is None else [policy]
+        wall, cpu = time.perf_counter(), time.process_time()
+        episodes = [_Episode(e, p, job.seed, job.observer)
+                    for e, p, job in zip(envs, policies, jobs, strict=True)]
+        while running := [e for e in episodes if e.env.agents]:
+            actions = [e.policy.act(e.observations, e.env) for e in running]
+            if len(running) == 1:
+                results = [running[0].env.step(actions[0])]
+            else:
+                results = step_together([e.env for e in running], actions)
+            for episode, a, result in zip(running, actions, results, strict=True):
+                episode.add(a, result)
+        records = [e.finish() for e in episodes]
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
-        if own_env:
-            env.close()
-    record.wall_time_s = time.perf_counter() - wall
-    record.cpu_time_s = time.process_time() - cpu
-    if spec is not None and spec.risk_samples:
-        record.pair_risk, record.pair_names = belief_collision_probability(
-            record.history, spec.risk_samples, np.random.default_rng(seed))
-    return record
+        if env is None:
+            for e in envs:
+                e.close()
+    total = max(sum(r.agent_steps for r in records), 1)
+    for record, job in zip(records, jobs, strict=True):
+        share = record.agent_steps / total if len(records) > 1 else 1.0
+        record.wall_time_s, record.cpu_time_s = wall * share, cpu * share
+        if job.spec is not None and job.spec.risk_samples:
+            record.pair_risk, record.pair_names = belief_collision_probability(
+                record.history, job.spec.risk_samples, np.random.default_rng(job.seed))
+    return records
 
 
-def _loop(env: Any, policy: Any, seed: int, observer: Observer | None) -> EpisodeRecord:
-    observations, _ = env.reset(seed=seed)
-    policy.reset(seed=seed)
-    agents = list(env.possible_agents)
-    index = {a: i for i, a in enumerate(agents)}
-    record = EpisodeRecord(seed, None, {}, np.zeros(len(agents), dtype=int), 0, 0,
-                           [[] for _ in agents], [[] for _ in agents], [[] for _ in agents],
-                           np.zeros(0))
-    fallback = [np.zeros(len(agents), dtype=bool)]
-    while env.agents:
-        actions = policy.act(observations, env)
-        observations, rewards, terminations, truncations, infos = env.step(actions)
-        if observer is not None:
-            observer(env, observations, actions, rewards, infos)
+class _Episode:
+    """One episode's env, policy and record, advanced step by step."""
+
+    def __init__(self, env: Any, policy: Any, seed: int, observer: Observer | None) -> None:
+        self.env, self.policy, self.observer = env, policy, observer
+        self.observations, _ = env.reset(seed=seed)
+        policy.reset(seed=seed)
+        self.agents = list(env.possible_agents)
+        self.index = {a: i for i, a in enumerate(self.agents)}
+        n = len(self.agents)
+        self.record = EpisodeRecord(seed, None, {}, np.zeros(n, dtype=int), 0, 0,
+                                    [[] for _ in range(n)], [[] for _ in range(n)],
+                                    [[] for _ in range(n)], np.zeros(0))
+        self.fallback = [np.zeros(n, dtype=bool)]
+
+    def add(self, actions: Mapping[str, Any], result: tuple) -> None:
+        """Record the step ``env.step(actions)`` returned ``result``."""
+        observations, rewards, terminations, truncations, infos = result
+        self.observations = observations
+        if self.observer is not None:
+            self.observer(self.env, observations, actions, rewards, infos)
+        record = self.record
         record.steps += 1
-        fallback.append(np.zeros(len(agents), dtype=bool))
+        self.fallback.append(np.zeros(len(self.agents), dtype=bool))
         for agent, info in infos.items():
-            i = index[agent]
+            i = self.index[agent]
             record.agent_steps += 1
-            solve = _solve_record(info, policy, agent)
+            solve = _solve_record(info, self.policy, agent)
             if solve is not None:
                 record.mpc_ms[i].append(1e3 * solve["solve_time"])
                 record.mpc_cpu_ms[i].append(1e3 * solve["solve_cpu_time"])
                 record.total_ms[i].append(1e3 * solve["total_time"])
-                fallback[-1][i] = bool(solve["fallback"])
+                self.fallback[-1][i] = bool(solve["fallback"])
             _count_filter(record, filter_readout(info))
             if info.get("collided"):
                 record.outcome[agent] = "collided"
@@ -155,9 +207,11 @@ def _loop(env: Any, policy: Any, seed: int, observer: Observer | None) -> Episod
                 record.outcome.setdefault(agent, "timeout")
             if terminations.get(agent) or truncations.get(agent):
                 record.done_step[i] = record.steps
-    record.fallback = np.array(fallback)
-    record.history = env.unwrapped.history()
-    return record
+
+    def finish(self) -> EpisodeRecord:
+        self.record.fallback = np.array(self.fallback)
+        self.record.history = self.env.unwrapped.history()
+        return self.record
 
 
 def _count_filter(record: EpisodeRecord, readout: FilterReadout | None) -> None:

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from agents.episode import filter_readout, run_episode
+from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, filter_readout, run_episodes_together
 from agents.run import RunSpec
 from safety_filter.config import FilterConfig
 
@@ -204,7 +204,10 @@ def calibrate(
     cells += [(method, float(budget)) for method in methods for budget in budgets]
     items = [(method, budget, seed + i) for method, budget in cells for i in range(episodes)]
     executor = executor if executor is not None else Executor(1, progress=False)
-    mapped = executor.map(functools.partial(_run_item, run), items, "calibration")
+    if isinstance(run, EpisodeRunner):  # episodes in lockstep, LOCKSTEP_EPISODES at a time
+        mapped = executor.map(run.together, items, "calibration", chunk=LOCKSTEP_EPISODES)
+    else:
+        mapped = executor.map(functools.partial(_run_item, run), items, "calibration")
     done: dict[tuple[str, float | None], list[EpisodeRecord]] = {cell: [] for cell in cells}
     for (method, budget, _), record in zip(mapped.items, mapped.results, strict=True):
         done[(method, budget)].append(record)
@@ -328,16 +331,24 @@ class EpisodeRunner:
     spec: RunSpec
 
     def __call__(self, method: str, budget: float | None, seed: int) -> EpisodeRecord:
+        return self.together([(method, budget, seed)])[0]
+
+    def together(self, items: Sequence[tuple[str, float | None, int]]) -> list[EpisodeRecord]:
+        """``[self(*item) for item in items]``, the episodes in lockstep
+        (:func:`agents.episode.run_episodes_together`: the same records)."""
         if self.spec.filter is None:
             raise ValueError("calibration needs a spec with a filter configuration")
-        if method == NOMINAL:
-            spec = self.spec.replace(filter=None)
-        else:
-            spec = self.spec.replace(
-                filter=self.spec.filter.replace(method=method, epsilon=budget))
-        recorder = _Recorder()
-        run_episode(spec, seed, observer=recorder)
-        return recorder.record
+        jobs, recorders = [], []
+        for method, budget, seed in items:
+            if method == NOMINAL:
+                spec = self.spec.replace(filter=None)
+            else:
+                spec = self.spec.replace(
+                    filter=self.spec.filter.replace(method=method, epsilon=budget))
+            recorders.append(_Recorder())
+            jobs.append(EpisodeJob(spec, seed, recorders[-1]))
+        run_episodes_together(jobs)
+        return [recorder.record for recorder in recorders]
 
 
 def make_episode_runner(spec: RunSpec) -> EpisodeRunner:

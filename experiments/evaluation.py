@@ -19,8 +19,10 @@ obstacles for all compared policies). Metrics (``goal_rate`` etc. are fractions 
 * ``wall_time_s`` of the whole evaluation and ``episode_cpu_time_s``, the process CPU time
   summed over its episodes (wherever they ran).
 
-Every episode runs through :func:`agents.episode.run_episode` on a fresh env and policy built
-from the :class:`agents.run.RunSpec`, so the numbers do not depend on ``--workers``.
+Every episode runs on a fresh env and policy built from the :class:`agents.run.RunSpec`,
+:data:`agents.episode.LOCKSTEP_EPISODES` at a time in lockstep
+(:func:`agents.episode.run_episodes_together`, each episode's record that of
+:func:`agents.episode.run_episode`), so the numbers do not depend on ``--workers``.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.episode import EpisodeRecord, run_episode
+from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, EpisodeRecord, run_episodes_together
 from agents.run import BASELINES, RunSpec
 from experiments.parallel import Executor
 from pcc_envs.config import check_seed
@@ -110,13 +112,18 @@ def run_episodes(spec: RunSpec, episodes: int, seed: int = 0, progress: bool = T
     executor = executor or Executor(progress=progress)
     tally = _Tally()
     start = time.perf_counter()
-    mapped = executor.map(functools.partial(run_episode, spec), range(seed, seed + episodes),
-                          desc=label or "evaluate")
+    mapped = executor.map(functools.partial(_episodes, spec), range(seed, seed + episodes),
+                          desc=label or "evaluate", chunk=LOCKSTEP_EPISODES)
     for record in mapped.results:
         tally.add(record)
     return {**tally.metrics(time.perf_counter() - start), "episodes_lost": len(mapped.lost),
             "wall_time_s": time.perf_counter() - start,
             "episode_cpu_time_s": sum(r.cpu_time_s for r in mapped.results)}
+
+
+def _episodes(spec: RunSpec, seeds: list[int]) -> list[EpisodeRecord]:
+    """The episodes of ``seeds``, in lockstep (:func:`agents.episode.run_episodes_together`)."""
+    return run_episodes_together([EpisodeJob(spec, seed) for seed in seeds])
 
 
 def evaluate(spec: RunSpec, episodes: int, seed: int = 0, compare: bool = False,

@@ -7,14 +7,15 @@ not depend on how many workers ran them or in which order they finished.
 
 * ``workers=1`` and no ``ray_address``: a plain loop in this process; Ray is not imported.
 * ``workers=N > 1``: a local Ray with ``N`` CPUs is started (and shut down afterwards) unless
-  one is already running in this process; at most ``N`` episodes run at a time, one per Ray task.
+  one is already running in this process; at most ``N`` Ray tasks run at a time, one per item
+  (or per list of items, ``chunk``: episodes run in lockstep).
 * ``ray_address``: ``ray.init(address=...)`` joins a running cluster (``ray start --head``);
   ``workers`` then caps the tasks in flight (default: the cluster's CPUs).
 
 A task whose worker process dies (killed, out of memory, node lost) is retried ``max_retries``
-times by Ray; an episode still failing then is *lost* and counted in :attr:`Mapped.lost`, never
-silently dropped. An exception raised by ``function`` itself is raised here. Ray is optional
-(``pip install -e '.[distributed]'``).
+times by Ray; an episode still failing then is *lost* (with the other items of its task) and
+counted in :attr:`Mapped.lost`, never silently dropped. An exception raised by ``function``
+itself is raised here. Ray is optional (``pip install -e '.[distributed]'``).
 
 An interrupt (Ctrl-C, ``SIGINT``) while the local Ray starts is held back until ``ray.init``
 returns, then Ray is shut down and the interrupt raised: interrupted half-way, ``ray.init``
@@ -97,28 +98,54 @@ class Executor:
         self._started = True
 
     def map(self, function: Callable[[Any], Any], items: Sequence[Any],
-            desc: str = "episodes") -> Mapped:
-        """``function(item)`` for every item, in item order (see the module docstring)."""
+            desc: str = "episodes", chunk: int = 1) -> Mapped:
+        """``function(item)`` for every item, in item order (see the module docstring).
+
+        With ``chunk > 1``, ``function`` takes a list of up to ``chunk`` consecutive items and
+        returns their results in order (e.g. episodes run in lockstep,
+        :func:`agents.episode.run_episodes_together`): one call, or one Ray task, per list,
+        and a lost task loses all its items.
+        """
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk: must be an integer >= 1, got {chunk!r}")
         items = list(items)
         bar = tqdm(total=len(items), desc=desc, unit="episode", disable=not self.progress,
                    dynamic_ncols=True, leave=False, file=sys.stderr)
+        lists = chunk > 1
         try:
             if not self.parallel:
+                units = _chunks(items, chunk) if lists else items
                 results = []
-                for item in items:
-                    results.append(function(item))
-                    bar.update()
-                return Mapped(results, items)
-            with self:
-                return self._map_ray(function, items, bar)
+                for unit in units:
+                    results.append(function(unit))
+                    bar.update(len(unit) if lists else 1)
+                mapped = Mapped(results, units)
+            else:
+                with self:
+                    # no fewer tasks than the workers can take at once
+                    size = min(chunk, max(-(-len(items) // self._capacity()), 1))
+                    mapped = self._map_ray(function, _chunks(items, size) if lists else items,
+                                           bar, lists)
         finally:
             bar.close()
+        if not lists:
+            return mapped
+        return Mapped([r for part in mapped.results for r in part],
+                      [item for unit in mapped.items for item in unit],
+                      [item for unit in mapped.lost for item in unit])
 
-    def _map_ray(self, function: Callable[[Any], Any], items: list[Any], bar: Any) -> Mapped:
+    def _capacity(self) -> int:
+        """Ray tasks in flight at once: ``workers``, or with ``workers=1`` on a cluster its
+        CPUs."""
+        if self.workers > 1:
+            return self.workers
+        return max(int(self._ray.cluster_resources().get("CPU", 1)), 1)
+
+    def _map_ray(self, function: Callable[[Any], Any], items: list[Any], bar: Any,
+                 lists: bool) -> Mapped:
         ray = self._ray
         remote = ray.remote(max_retries=self.max_retries)(_call)
-        capacity = self.workers if self.workers > 1 else max(
-            int(ray.cluster_resources().get("CPU", 1)), 1)
+        capacity = self._capacity()
         done: dict[int, Any] = {}
         lost: set[int] = set()
         pending: dict[Any, int] = {}
@@ -137,7 +164,7 @@ class Executor:
                 raise error.as_instanceof_cause() from None
             except ray.exceptions.RayError:  # the worker died max_retries + 1 times
                 lost.add(index)
-            bar.update()
+            bar.update(len(items[index]) if lists else 1)
         kept = sorted(done)
         return Mapped([done[i] for i in kept], [items[i] for i in kept],
                       [items[i] for i in sorted(lost)])
@@ -219,6 +246,11 @@ def interrupt_deferred() -> Iterator[list[int]]:
             previous(signal.SIGINT, None)
         elif previous == signal.SIG_DFL:
             raise KeyboardInterrupt
+
+
+def _chunks(items: list[Any], size: int) -> list[list[Any]]:
+    """``items`` in consecutive lists of ``size``."""
+    return [items[i:i + size] for i in range(0, len(items), size)]
 
 
 def _call(function: Callable[[Any], Any], item: Any) -> Any:

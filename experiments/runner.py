@@ -10,7 +10,8 @@ Who drives the robots (``mode``, :attr:`agents.run.RunSpec.mode`):
 * ``"nominal"`` -- the goal-seeking controller unfiltered (the baseline the filter fixes).
 
 :func:`with_mode` sets one on a spec. Episode ``i`` of :func:`run` is reset with ``seed + i`` and
-runs through :func:`agents.episode.run_episode` (in parallel with an
+runs through :func:`agents.episode.run_episodes_together` (the records of
+:func:`agents.episode.run_episode`, episodes in lockstep; in parallel with an
 :class:`experiments.parallel.Executor`). Metrics per episode (ground truth unless said
 otherwise; metres, seconds):
 
@@ -45,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.episode import EpisodeRecord, run_episode
+from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, EpisodeRecord, run_episodes_together
 from agents.run import RunSpec
 from experiments.parallel import Executor
 from pcc_envs.config import check_seed
@@ -159,7 +160,8 @@ def run_specs(specs: list[RunSpec], runs: int, seed: int = 0, progress: bool = T
     items = [(k, seed + i) for k in range(len(specs)) for i in range(runs)]
     start = time.perf_counter()
     desc = labels[0] if labels and len(specs) == 1 else f"{len(specs)} cells"
-    mapped = executor.map(functools.partial(_spec_episode, specs), items, desc)
+    mapped = executor.map(functools.partial(_spec_episodes, specs), items, desc,
+                          chunk=LOCKSTEP_EPISODES)
     wall = time.perf_counter() - start
     results = []
     for k, spec in enumerate(specs):
@@ -174,9 +176,10 @@ def run_specs(specs: list[RunSpec], runs: int, seed: int = 0, progress: bool = T
     return results
 
 
-def _spec_episode(specs: list[RunSpec], item: tuple[int, int]) -> EpisodeRecord:
-    index, seed = item
-    return run_episode(specs[index], seed)
+def _spec_episodes(specs: list[RunSpec], items: list[tuple[int, int]]) -> list[EpisodeRecord]:
+    """The episodes ``(spec index, seed)`` of ``items``, in lockstep
+    (:func:`agents.episode.run_episodes_together`)."""
+    return run_episodes_together([EpisodeJob(specs[index], seed) for index, seed in items])
 
 
 def run_grid(

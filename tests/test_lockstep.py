@@ -164,3 +164,30 @@ def test_step_together_refuses_an_env_twice_and_mismatched_actions():
         lockstep.step_together([env, env], [actions, actions])
     with pytest.raises(ValueError, match="actions"):
         lockstep.step_together([env], [actions, actions])
+
+
+def _record_fields(record) -> dict:
+    """An EpisodeRecord's fields without its wall-clock figures (its history's arrays too)."""
+    import dataclasses
+
+    fields = {f.name: getattr(record, f.name) for f in dataclasses.fields(record)
+              if not f.name.endswith("_ms") and not f.name.endswith("_time_s")}
+    fields["history"] = dataclasses.asdict(fields["history"])
+    return fields
+
+
+@pytest.mark.parametrize("policy", ["goal_seeking", "mpc_only"])
+def test_episodes_run_together_give_the_records_of_their_own_runs(policy):
+    from agents.episode import EpisodeJob, run_episode, run_episodes_together
+    from agents.run import RunSpec
+
+    spec = RunSpec(n_agents=3, scenario="random", policy=policy, filter=FilterConfig(),
+                   env_options={"max_steps": 200}, risk_samples=100)
+    seeds = [4, 5, 6]
+    together = run_episodes_together([EpisodeJob(spec, seed) for seed in seeds])
+    alone = [run_episode(spec, seed) for seed in seeds]
+    assert len({record.steps for record in alone}) > 1  # episodes of different lengths
+    for a, b in zip(together, alone, strict=True):
+        _assert_same(_record_fields(a), _record_fields(b), f"seed {b.seed}")
+    total = sum(r.cpu_time_s for r in together)
+    assert total > 0 and all(r.cpu_time_s > 0 for r in together)  # shares of the whole run

@@ -199,3 +199,32 @@ def test_an_error_in_the_episode_is_raised(ray_session):
 
     with Executor(2, progress=False) as executor, pytest.raises(ValueError, match="bad seed"):
         executor.map(episode, [0])
+
+
+def test_a_chunked_map_calls_the_function_on_lists_and_keeps_item_order():
+    calls = []
+
+    def squares(seeds: list[int]) -> list[int]:
+        calls.append(list(seeds))
+        return [seed * seed for seed in seeds]
+
+    mapped = Executor(progress=False).map(squares, [3, 1, 2, 5, 4], chunk=2)
+    assert calls == [[3, 1], [2, 5], [4]]
+    assert mapped.results == [9, 1, 4, 25, 16] and mapped.items == [3, 1, 2, 5, 4]
+    for chunk in (0, 1.5, True):
+        with pytest.raises(ValueError, match="chunk"):
+            Executor(progress=False).map(squares, [1], chunk=chunk)
+
+
+@pytest.mark.ray
+def test_a_chunked_map_on_ray_spreads_over_the_workers_and_loses_whole_chunks(ray_session):
+    def episodes(seeds: list[int]) -> list[int]:
+        if 4 in seeds:
+            os._exit(1)
+        return [seed + 100 for seed in seeds]
+
+    with Executor(2, progress=False, max_retries=0) as executor:
+        spread = executor.map(lambda seeds: [len(seeds)] * len(seeds), range(4), chunk=4)
+        mapped = executor.map(episodes, range(6), chunk=2)
+    assert spread.results == [2, 2, 2, 2]  # two tasks of two: both workers busy
+    assert mapped.results == [100, 101, 102, 103] and mapped.lost == [4, 5]
