@@ -73,8 +73,9 @@ def stepping(env: Any, actions: Any) -> Stepping:
 
 
 def _plain(env: Any, actions: Any) -> Stepping:
+    """``env.step(actions)`` as a generator that yields nothing."""
+    yield from ()
     return env.step(actions)
-    yield  # a generator that never yields  # noqa: B901 (unreachable on purpose)
 
 
 def run(step: Stepping) -> Any:
@@ -86,7 +87,7 @@ def run(step: Stepping) -> Any:
         while True:
             try:
                 results = certify_together(requests)
-            except BaseException as error:  # noqa: BLE001 (handed to the step, which re-raises)
+            except BaseException as error:  # handed to the step, which restores and re-raises
                 requests = step.throw(error)
             else:
                 requests = step.send(results)
