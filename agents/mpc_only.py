@@ -5,7 +5,9 @@ under the same chance constraints, fallback and report as the safety filter) aga
 others' communicated plans (``coordination="simultaneous"``, as in the paper: the previous
 step's; ``"sequential"``: this step's of the robots that planned before it,
 :mod:`safety_filter.coordination`); after all robots have planned, each plan is published to
-the env (``env.unwrapped.publish_plan``). The per-agent reports of the last call are in
+the env (``env.unwrapped.publish_plan``). Robots that plan simultaneously plan in one
+:func:`safety_filter.filter.plan_together` call (the same numbers as one ``plan_to_goal`` call
+each, with the work outside the solves shared). The per-agent reports of the last call are in
 ``last_infos``.
 
 Ground robots (``Kinematics.drives_around_obstacles``) with ``route_around_obstacles``
@@ -24,7 +26,7 @@ import numpy as np
 from agents.routing import Router
 from safety_filter.config import FilterConfig, make_config
 from safety_filter.coordination import StepPlans
-from safety_filter.filter import SafetyFilter, SolveInfo
+from safety_filter.filter import SafetyFilter, SolveInfo, plan_together
 
 
 class MPCOnly:
@@ -68,13 +70,18 @@ class MPCOnly:
             goals = self.router.aims(base, means, goals)
         actions, infos = {}, {}
         plans = StepPlans()
-        for agent, goal, destination in zip(agents, goals, destinations, strict=True):
-            safety_filter = self._filter(agent, base)
-            u, infos[agent] = safety_filter.plan_to_goal(
-                base.belief(agent), goal,
-                plans.neighbours(base, agent, safety_filter.horizon), destination)
-            actions[agent] = np.clip(base.input_to_action(u), -1.0, 1.0)
-            plans.add(agent, safety_filter.coordination, infos[agent])
+        filters = [self._filter(agent, base) for agent in agents]
+        # simultaneous robots plan together (the same numbers as one call each)
+        together = all(f.coordination == "simultaneous" for f in filters)
+        for group in [range(len(agents))] if together else [[i] for i in range(len(agents))]:
+            results = plan_together([
+                (filters[i], base.belief(agents[i]), goals[i],
+                 plans.neighbours(base, agents[i], filters[i].horizon), destinations[i])
+                for i in group])
+            for i, (u, info) in zip(group, results, strict=True):
+                infos[agents[i]] = info
+                actions[agents[i]] = np.clip(base.input_to_action(u), -1.0, 1.0)
+                plans.add(agents[i], filters[i].coordination, info)
         for agent, info in infos.items():
             base.publish_plan(agent, info.plan_means, info.publish_covs)
         self.last_infos = infos

@@ -485,13 +485,18 @@ class SafetyFilter:
         ``certify_action``'s; default ``goal`` (pass the real goal when ``goal`` is a point on
         the way, such as a route's aim point).
         """
+        return plan_together([(self, belief, goal, neighbours, destination)])[0]
+
+    def _plan_request(
+        self, belief: Any, goal: Any, neighbours: Sequence[Any], destination: Any,
+    ) -> _StartRequest:
+        """:meth:`plan_to_goal`'s arguments checked, as the request of its step."""
         goal = self._checked_position("goal", goal)
         destination = goal if destination is None else self._checked_position(
             "destination", destination)
         cost = goal_cost(self.model, self.horizon, goal)
-        started = _started_together([self], [_StartRequest(
-            belief, neighbours, cost, self.model.fallback_input, None, destination)])
-        return _solve_together([self], _prepared_together([self], started))[0]
+        return _StartRequest(belief, neighbours, cost, self.model.fallback_input, None,
+                             destination)
 
     # ------------------------------------------------------------------ internals
     def _checked_position(self, name: str, position: Any) -> np.ndarray:
@@ -895,6 +900,23 @@ def certify_together(requests: Sequence[CertifyRequest]) -> list[tuple[np.ndarra
     started = _started_together(filters, [
         f._certify_request(belief, u_nominal, neighbours, destination)
         for f, belief, u_nominal, neighbours, destination in requests])
+    return _solve_together(filters, _prepared_together(filters, started))
+
+
+#: One robot's :meth:`SafetyFilter.plan_to_goal` arguments: the filter, the belief, the goal,
+#: the neighbours and the destination (``None``: the goal).
+PlanRequest = tuple["SafetyFilter", Any, Any, Sequence[Any], "np.ndarray | None"]
+
+
+def plan_together(requests: Sequence[PlanRequest]) -> list[tuple[np.ndarray, SolveInfo]]:
+    """:meth:`SafetyFilter.plan_to_goal` of several robots of one step, in order, with the
+    work outside the solves done for all of them at once, as :func:`certify_together` does
+    for :meth:`SafetyFilter.certify_action` (the same conditions: robots that do not see each
+    other's plans of this step; the same numbers as one call each)."""
+    filters = [request[0] for request in requests]
+    started = _started_together(filters, [
+        f._plan_request(belief, goal, neighbours, destination)
+        for f, belief, goal, neighbours, destination in requests])
     return _solve_together(filters, _prepared_together(filters, started))
 
 

@@ -61,3 +61,28 @@ def test_mpc_only_quadrotor_steps():
     history = _run(MPCOnly(), env)
     assert not history.collided.any()
     assert np.all(np.isfinite(history.true_positions))
+
+
+def test_mpc_only_plans_simultaneous_robots_together_with_their_own_numbers():
+    # MPCOnly plans all simultaneous robots in one plan_together call; a reference of one
+    # plan_to_goal call per robot on its own filters gives the same plans bit for bit
+    from safety_filter.filter import SafetyFilter
+
+    together, alone = (pcc_envs.parallel_env(model="unicycle", n_agents=4, scenario="random")
+                       for _ in range(2))
+    policy = MPCOnly(route_around_obstacles=False)
+    observations, _ = together.reset(seed=3)
+    alone.reset(seed=3)
+    filters = {agent: SafetyFilter.for_env(alone) for agent in alone.possible_agents}
+    for _ in range(8):
+        actions = policy.act(observations, together)
+        reference = {agent: filters[agent].plan_to_goal(
+            alone.belief(agent), alone.goal(agent),
+            alone.neighbour_predictions(agent, filters[agent].horizon)) for agent in alone.agents}
+        for agent, (u, info) in reference.items():
+            alone.publish_plan(agent, info.plan_means, info.publish_covs)
+            np.testing.assert_array_equal(policy.last_infos[agent].plan_inputs, info.plan_inputs)
+            np.testing.assert_array_equal(actions[agent],
+                                          np.clip(alone.input_to_action(u), -1.0, 1.0))
+        observations, *_ = together.step(actions)
+        alone.step(actions)

@@ -38,26 +38,23 @@ def test_coordination_defaults_to_the_model_and_is_validated():
 
 def _seen_neighbours(monkeypatch, coordination: str, policy_kind: str):
     """One step of a 3-unicycle swap; what each robot planned against, and its plan."""
+    from agents import mpc_only
     from safety_filter import lockstep
 
     seen = {}
-    original = SafetyFilter.plan_to_goal  # MPCOnly's
 
-    def record(self, belief, target, neighbours, destination=None):
-        u, info = original(self, belief, target, neighbours, destination)
-        seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
-        return u, info
+    def recorded(together):
+        def record_together(requests):
+            results = together(requests)
+            for (_, _, _, neighbours, _), (_, info) in zip(requests, results, strict=True):
+                seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours},
+                                   info.plan_means)
+            return results
+        return record_together
 
-    together = lockstep.certify_together  # what the wrapper's step is certified by
-
-    def record_together(requests):
-        results = together(requests)
-        for (_, _, _, neighbours, _), (_, info) in zip(requests, results, strict=True):
-            seen[len(seen)] = ({n.name: n.means.copy() for n in neighbours}, info.plan_means)
-        return results
-
-    monkeypatch.setattr(SafetyFilter, "plan_to_goal", record)
-    monkeypatch.setattr(lockstep, "certify_together", record_together)
+    # what the wrapper's step is certified by, and what MPCOnly plans with
+    monkeypatch.setattr(lockstep, "certify_together", recorded(lockstep.certify_together))
+    monkeypatch.setattr(mpc_only, "plan_together", recorded(mpc_only.plan_together))
     env = pcc_envs.parallel_env(model="unicycle", n_agents=3, scenario="swap", max_steps=5)
     config = FilterConfig(coordination=coordination)
     if policy_kind == "wrapper":
