@@ -29,6 +29,12 @@ baseline: the same value computed by evaluating the exact probability and ``pcc_
 every pair whose half-space bound is not negligible (the accounting before it skipped what a
 bound decides): CPU microseconds per call, their ratio and the largest difference.
 
+``--lockstep K`` adds, for the 4-unicycle and 6-quadrotor swaps, ``K`` swaps (seeds
+``seed..seed+K-1``) run one after the other and the same ``K`` swaps stepped together
+(:func:`safety_filter.lockstep.step_together`, all their robots certified in one call per
+round; the same plans), twice each in the order together, alone, alone, together: the whole
+call's median per robot-step alone and together,
+their QP medians, the outside-the-QP shares and the ratio ``together / alone``.
 ``--propagation`` adds the covariance propagation of every filter solve of the 4-unicycle and
 6-quadrotor swaps (:func:`pcc_envs.ekf.propagate_covariance`: the Riccati recursion over the
 horizon with the expected measurements, one CasADi function), recorded in the swap and
@@ -64,6 +70,8 @@ def register(subparsers: argparse._SubParsersAction, bench_subparsers) -> None:
                         help="also run the scaling sweep, write a PNG")
     parser.add_argument("--risk", action="store_true",
                         help="also time the risk accounting against its baseline")
+    parser.add_argument("--lockstep", type=int, default=0, metavar="K",
+                        help="also time K swaps stepped together against the same K alone")
     parser.add_argument("--propagation", action="store_true",
                         help="also time the covariance propagation against its baseline")
     parser.set_defaults(func=run)
@@ -100,6 +108,56 @@ def _episode(model: str, n_agents: int, seed: int, max_steps: int,
             steps += [(*_timings(info), info["filter"]["refinements"] > 0,
                        info["filter"]["fallback"]) for info in infos.values()]
     return steps, env_time, agent_steps
+
+
+def _together(model: str, n_agents: int, seeds: list[int], max_steps: int
+              ) -> list[tuple[float, float]]:
+    """Per robot-step (whole, solves) times (s) of the swaps of ``seeds`` stepped together."""
+    import pcc_envs
+    from agents.goal_seeking import GoalSeeking
+    from safety_filter.lockstep import step_together
+    from safety_filter.wrappers import SafetyFilterWrapper
+
+    envs = [SafetyFilterWrapper(pcc_envs.parallel_env(model=model, n_agents=n_agents,
+                                                      scenario="swap", max_steps=max_steps),
+                                timings=True) for _ in seeds]
+    observations = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds, strict=True)]
+    policy, steps = GoalSeeking(keep_right=0.5), []
+    while running := [k for k, env in enumerate(envs) if env.agents]:
+        results = step_together([envs[k] for k in running],
+                                [policy.act(observations[k], envs[k]) for k in running])
+        for k, result in zip(running, results, strict=True):
+            observations[k] = result[0]
+            steps += [_timings(info) for info in result[4].values()]
+    return steps
+
+
+def lockstep_setup(model: str, n_agents: int, swaps: int, seed: int = 0,
+                   max_steps: int = 60) -> dict[str, Any]:
+    """One row of ``--lockstep``: ``swaps`` swaps alone and stepped together, twice each (in
+    the order together, alone, alone, together)."""
+    import numpy as np
+
+    seeds = list(range(seed, seed + swaps))
+    together: list[tuple[float, float]] = []
+    alone: list[tuple[float, float]] = []
+    for first in ("together", "alone"):  # twice each, in both orders (the machine drifts)
+        for kind in (first, "alone" if first == "together" else "together"):
+            if kind == "together":
+                together += _together(model, n_agents, seeds, max_steps)
+            else:
+                alone += [step[:2] for k in seeds
+                          for step in _episode(model, n_agents, k, max_steps, filtered=True)[0]]
+    row: dict[str, Any] = {"setup": f"{model}-{n_agents}-swap", "model": model,
+                           "robots": n_agents, "swaps": swaps,
+                           "robot_steps": len(together) // 2}
+    for name, steps in (("alone", alone), ("together", together)):
+        whole, solves = (1e3 * np.array([step[k] for step in steps]) for k in (0, 1))
+        row[f"{name}_whole_median_ms"] = float(np.median(whole))
+        row[f"{name}_qp_median_ms"] = float(np.median(solves))
+        row[f"{name}_outside_qp_share"] = float(1.0 - solves.sum() / whole.sum())
+    row["together_over_alone"] = row["together_whole_median_ms"] / row["alone_whole_median_ms"]
+    return row
 
 
 def bench_setup(model: str, n_agents: int, seed: int = 0, max_steps: int = 150) -> dict[str, Any]:
@@ -309,6 +367,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.max_steps < 1:
         raise ValueError(f"--max-steps must be a positive integer, got {args.max_steps}")
+    if args.lockstep < 0 or args.lockstep == 1:
+        raise ValueError(f"--lockstep must be 0 (off) or at least 2 swaps, got {args.lockstep}")
     rows = []
     for model, n in SETUPS:
         print(f"bench filter: {model}-{n}-swap", file=sys.stderr)
@@ -323,6 +383,9 @@ def run(args: argparse.Namespace) -> int:
     if args.propagation:
         result["propagation"] = [propagation(model, n, args.seed, min(args.max_steps, 60))
                                  for model, n in SETUPS[:2]]
+    if args.lockstep:
+        result["lockstep"] = [lockstep_setup(model, n, args.lockstep, args.seed,
+                                             min(args.max_steps, 60)) for model, n in SETUPS[:2]]
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
         return 0
@@ -337,6 +400,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"risk accounting {row['setup']}: {row['ours_cpu_us']:.0f} us per robot-step "
               f"against the baseline's {row['baseline_cpu_us']:.0f} us "
               f"({row['speedup']:.1f}x, CPU; largest difference {row['max_abs_diff']:.1g})")
+    for row in result.get("lockstep", []):
+        print(f"{row['swaps']} x {row['setup']} stepped together: "
+              f"{row['together_whole_median_ms']:.2f} ms per robot-step against "
+              f"{row['alone_whole_median_ms']:.2f} ms alone ({row['together_over_alone']:.2f}x; "
+              f"outside the QP {row['together_outside_qp_share']:.0%} against "
+              f"{row['alone_outside_qp_share']:.0%})")
     for row in result.get("propagation", []):
         print(f"covariance propagation {row['setup']}: {row['ours_cpu_us']:.0f} us per solve "
               f"against the numpy baseline's {row['baseline_cpu_us']:.0f} us "

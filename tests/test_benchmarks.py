@@ -38,8 +38,22 @@ def test_bench_filter_propagation_row_matches_its_numpy_baseline(model):
     assert row["max_rel_diff"] < 1e-12 and row["ours_cpu_us"] > 0 and row["baseline_cpu_us"] > 0
 
 
+@pytest.mark.parametrize("model", ["unicycle", "quadrotor"])
+def test_bench_filter_lockstep_row_times_the_same_swaps_alone_and_together(model):
+    from benchmarks.filter_bench import lockstep_setup
+
+    row = lockstep_setup(model, 2, swaps=2, seed=0, max_steps=5)
+    assert row["setup"] == f"{model}-2-swap" and row["robot_steps"] == 2 * 2 * 5
+    for kind in ("alone", "together"):
+        assert 0 < row[f"{kind}_qp_median_ms"] <= row[f"{kind}_whole_median_ms"]
+        assert 0.0 < row[f"{kind}_outside_qp_share"] < 1.0
+    assert row["together_over_alone"] == pytest.approx(
+        row["together_whole_median_ms"] / row["alone_whole_median_ms"])
+
+
 @pytest.mark.parametrize("argv, message", [
     (["bench", "filter", "--max-steps", "0"], "--max-steps must be a positive integer"),
+    (["bench", "filter", "--lockstep", "1"], "--lockstep must be 0"),
     (["bench", "constraints", "--repeats", "0"], "--repeats must be a positive integer"),
     (["bench", "constraints", "--methods", "exact"], "unknown method 'exact'"),
 ])
