@@ -133,6 +133,7 @@ def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
          ) -> list[EpisodeRecord]:
     """The episodes of ``jobs`` in lockstep (``env`` / ``policy``: given for a single job,
     then not closed)."""
+    from agents.policy import act_together
     from safety_filter.lockstep import step_together
 
     envs = [job.spec.make_env() for job in jobs] if env is None else [env]
@@ -142,7 +143,8 @@ def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
         episodes = [_Episode(e, p, job.seed, job.observer)
                     for e, p, job in zip(envs, policies, jobs, strict=True)]
         while running := [e for e in episodes if e.env.agents]:
-            actions = [e.policy.act(e.observations, e.env) for e in running]
+            actions = act_together([e.policy for e in running],
+                                   [e.observations for e in running], [e.env for e in running])
             if len(running) == 1:
                 results = [running[0].env.step(actions[0])]
             else:

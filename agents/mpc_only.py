@@ -7,8 +7,9 @@ step's; ``"sequential"``: this step's of the robots that planned before it,
 :mod:`safety_filter.coordination`); after all robots have planned, each plan is published to
 the env (``env.unwrapped.publish_plan``). Robots that plan simultaneously plan in one
 :func:`safety_filter.filter.plan_together` call (the same numbers as one ``plan_to_goal`` call
-each, with the work outside the solves shared). The per-agent reports of the last call are in
-``last_infos``.
+each, with the work outside the solves shared), and so do the robots of several envs acting
+through :meth:`MPCOnly.act_together` (episodes run side by side). The per-agent reports of the
+last call are in ``last_infos``.
 
 Ground robots (``Kinematics.drives_around_obstacles``) with ``route_around_obstacles``
 (default) track the goal-seeking nominal's aim point instead of the goal wherever the straight
@@ -19,6 +20,7 @@ front of it. Use one instance per episode (``reset`` between episodes), as the r
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -61,33 +63,72 @@ class MPCOnly:
 
     def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """Plan every agent in ``observations`` to its goal; publish the plans."""
-        base = env.unwrapped
-        agents = list(observations)
-        goals = destinations = np.array([base.goal(a) for a in agents]).reshape(len(agents), -1)
-        if agents and self.route_around_obstacles and \
-                base.model.kinematics.drives_around_obstacles:
-            means = np.array([base.belief(a).mean for a in agents])
-            goals = self.router.aims(base, means, goals)
-        actions, infos = {}, {}
-        plans = StepPlans()
-        filters = [self._filter(agent, base) for agent in agents]
-        # simultaneous robots plan together (the same numbers as one call each)
-        together = all(f.coordination == "simultaneous" for f in filters)
-        for group in [range(len(agents))] if together else [[i] for i in range(len(agents))]:
-            results = plan_together([
-                (filters[i], base.belief(agents[i]), goals[i],
-                 plans.neighbours(base, agents[i], filters[i].horizon), destinations[i])
-                for i in group])
-            for i, (u, info) in zip(group, results, strict=True):
-                infos[agents[i]] = info
-                actions[agents[i]] = np.clip(base.input_to_action(u), -1.0, 1.0)
-                plans.add(agents[i], filters[i].coordination, info)
-        for agent, info in infos.items():
-            base.publish_plan(agent, info.plan_means, info.publish_covs)
-        self.last_infos = infos
-        return actions
+        return MPCOnly.act_together([self], [observations], [env])[0]
+
+    @staticmethod
+    def act_together(policies: Sequence[MPCOnly], observations: Sequence[dict[str, np.ndarray]],
+                     envs: Sequence[Any]) -> list[dict[str, np.ndarray]]:
+        """``[p.act(o, env) for p, o, env in zip(policies, observations, envs)]``, the same
+        actions and plans, for the policies of separate envs (episodes run side by side,
+        :func:`agents.episode.run_episodes_together`): when every robot plans simultaneously,
+        all robots of all envs plan in one :func:`~safety_filter.filter.plan_together` call;
+        otherwise robot ``i`` of every env plans in round ``i``, after robots ``< i`` of its
+        env (``coordination="sequential"``)."""
+        acts = [_Acting(p, o, env) for p, o, env in zip(policies, observations, envs,
+                                                         strict=True)]
+        if all(act.simultaneous for act in acts):
+            rounds = [[(act, i) for act in acts for i in range(len(act.agents))]]
+        else:
+            width = max((len(act.agents) for act in acts), default=0)
+            rounds = [[(act, i) for act in acts if i < len(act.agents)] for i in range(width)]
+        for members in rounds:
+            results = plan_together([act.request(i) for act, i in members])
+            for (act, i), result in zip(members, results, strict=True):
+                act.take(i, *result)
+        return [act.finish() for act in acts]
 
     def _filter(self, agent: str, base: Any) -> SafetyFilter:
         if agent not in self.filters:
             self.filters[agent] = SafetyFilter.for_env(base, self.config)
         return self.filters[agent]
+
+
+class _Acting:
+    """One :meth:`MPCOnly.act` in progress: its robots' goals, filters and plans so far."""
+
+    def __init__(self, policy: MPCOnly, observations: dict[str, np.ndarray], env: Any) -> None:
+        self.policy, self.base = policy, env.unwrapped
+        self.agents = agents = list(observations)
+        self.destinations = np.array([self.base.goal(a) for a in agents]).reshape(
+            len(agents), -1)
+        self.goals = self.destinations
+        if agents and policy.route_around_obstacles and \
+                self.base.model.kinematics.drives_around_obstacles:
+            means = np.array([self.base.belief(a).mean for a in agents])
+            self.goals = policy.router.aims(self.base, means, self.destinations)
+        self.filters = [policy._filter(agent, self.base) for agent in agents]
+        self.simultaneous = all(f.coordination == "simultaneous" for f in self.filters)
+        self.plans = StepPlans()
+        self.actions: dict[str, np.ndarray] = {}
+        self.infos: dict[str, SolveInfo] = {}
+
+    def request(self, i: int) -> tuple:
+        """Robot ``i``'s :func:`~safety_filter.filter.plan_together` request."""
+        agent, safety_filter = self.agents[i], self.filters[i]
+        return (safety_filter, self.base.belief(agent), self.goals[i],
+                self.plans.neighbours(self.base, agent, safety_filter.horizon),
+                self.destinations[i])
+
+    def take(self, i: int, u: np.ndarray, info: SolveInfo) -> None:
+        """Robot ``i``'s plan: its action, and its plan for the robots after it."""
+        agent = self.agents[i]
+        self.infos[agent] = info
+        self.actions[agent] = np.clip(self.base.input_to_action(u), -1.0, 1.0)
+        self.plans.add(agent, self.filters[i].coordination, info)
+
+    def finish(self) -> dict[str, np.ndarray]:
+        """Publish every plan (after all robots planned); the actions."""
+        for agent, info in self.infos.items():
+            self.base.publish_plan(agent, info.plan_means, info.publish_covs)
+        self.policy.last_infos = self.infos
+        return self.actions

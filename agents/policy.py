@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,3 +23,16 @@ class Policy(Protocol):
 
     def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """Actions for every agent present in ``observations``."""
+
+
+def act_together(policies: Sequence[Any], observations: Sequence[dict[str, np.ndarray]],
+                 envs: Sequence[Any]) -> list[dict[str, np.ndarray]]:
+    """``[p.act(o, env) for p, o, env in zip(policies, observations, envs)]`` for the policies
+    of separate envs; policies of one class that has an ``act_together`` of this signature
+    (e.g. :meth:`agents.mpc_only.MPCOnly.act_together`, which plans the robots of all envs
+    together) act through it, with the same actions."""
+    kind = type(policies[0]) if policies else None
+    if len(policies) > 1 and all(type(p) is kind for p in policies) and hasattr(
+            kind, "act_together"):
+        return kind.act_together(policies, observations, envs)
+    return [p.act(o, env) for p, o, env in zip(policies, observations, envs, strict=True)]

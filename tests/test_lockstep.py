@@ -176,12 +176,15 @@ def _record_fields(record) -> dict:
     return fields
 
 
-@pytest.mark.parametrize("policy", ["goal_seeking", "mpc_only"])
-def test_episodes_run_together_give_the_records_of_their_own_runs(policy):
+@pytest.mark.parametrize(("policy", "coordination"), [
+    ("goal_seeking", None), ("mpc_only", None), ("mpc_only", "sequential")])
+def test_episodes_run_together_give_the_records_of_their_own_runs(policy, coordination):
+    # the filtered envs step together; MPC-only policies plan together (MPCOnly.act_together)
     from agents.episode import EpisodeJob, run_episode, run_episodes_together
     from agents.run import RunSpec
 
-    spec = RunSpec(n_agents=3, scenario="random", policy=policy, filter=FilterConfig(),
+    spec = RunSpec(n_agents=3, scenario="random", policy=policy,
+                   filter=FilterConfig(coordination=coordination),
                    env_options={"max_steps": 200}, risk_samples=100)
     seeds = [4, 5, 6]
     together = run_episodes_together([EpisodeJob(spec, seed) for seed in seeds])
