@@ -51,10 +51,24 @@ def test_bench_filter_lockstep_row_times_the_same_swaps_alone_and_together(model
         row["together_whole_median_ms"] / row["alone_whole_median_ms"])
 
 
+def test_bench_ppo_repeats_report_medians_and_each_rounds_share(capsys):
+    import json
+    import statistics
+
+    assert main(["bench", "ppo", "--agents", "2", "--timesteps", "64", "--repeats", "3",
+                 "--env", "max_steps=10", "--json", "--no-progress"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows["repeats"] == 3 and len(rows["filtered_share_rounds"]) == 3
+    assert rows["filtered_share"] == statistics.median(rows["filtered_share_rounds"])
+    assert rows["slowdown"] == pytest.approx(1 / rows["filtered_share"])
+    assert isinstance(rows["filter"]["timesteps"], int) and rows["filter"]["timesteps"] >= 64
+
+
 @pytest.mark.parametrize("argv, message", [
     (["bench", "filter", "--max-steps", "0"], "--max-steps must be a positive integer"),
     (["bench", "filter", "--lockstep", "1"], "--lockstep must be 0"),
     (["bench", "constraints", "--repeats", "0"], "--repeats must be a positive integer"),
+    (["bench", "ppo", "--repeats", "0"], "--repeats must be a positive integer"),
     (["bench", "constraints", "--methods", "exact"], "unknown method 'exact'"),
 ])
 def test_bench_bad_arguments_exit_2(argv, message, capsys):

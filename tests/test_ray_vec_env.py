@@ -238,7 +238,7 @@ def test_bench_ppo_adds_the_ray_row_with_workers(ray_instance, capsys):
                  "--env", "max_steps=10", "--json", "--no-progress"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert set(rows) == {"no_filter", "filter", "filter_ray", "slowdown", "filtered_share",
-                         "ray_speedup", "filtered_ray_share"}
+                         "ray_speedup", "filtered_ray_share", "repeats"}
     assert rows["filter_ray"]["workers"] == 2
     assert rows["filter_ray"]["timesteps"] == rows["filter"]["timesteps"]  # one rollout at least
     assert rows["ray_speedup"] == pytest.approx(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 from dataclasses import replace
@@ -69,6 +70,9 @@ def register(subparsers: argparse._SubParsersAction,
     bench.add_argument("--timesteps", type=int, default=8192,
                        help="SB3 timesteps per measured run (default 8192)")
     bench.add_argument("--config", type=Path)
+    bench.add_argument("--repeats", type=int, default=1,
+                       help="rounds of the runs, alternating their order; medians, and the "
+                            "shares as the median of each round's own (default 1)")
     options.add_parallel_options(bench, what="env copies (Ray actors) of an extra filtered row")
     _add_output_arguments(bench)
     bench.set_defaults(func=_bench)
@@ -196,29 +200,42 @@ def _bench(args: argparse.Namespace) -> int:
     from train.config import load_config
     from train.training import TrainOptions, train
 
+    options.positive("--repeats", args.repeats)
     config = load_config(args.config)
     runs = [("no_filter", False, 1, None), ("filter", True, 1, None)]
     if args.workers > 1 or args.ray_address is not None:
         runs.append(("filter_ray", True, args.workers, args.ray_address))
-    rows: dict[str, Any] = {}
+    rounds: list[dict[str, dict[str, Any]]] = []
+    keys = ("timesteps", "wall_time_s", "env_steps_per_s", "agent_steps_per_s")
     with tempfile.TemporaryDirectory() as tmp:
-        for name, filtered, workers, address in runs:
-            spec = _run_spec(args, RunSpec())
-            spec = replace(spec, filter=options.filter_config(args) if filtered else None)
-            summary = train(TrainOptions(env=spec, timesteps=args.timesteps, seed=0,
-                                         out=Path(tmp) / name, config=config,
-                                         progress=not args.no_progress, workers=workers,
-                                         ray_address=address))
-            rows[name] = {k: summary[k] for k in ("timesteps", "wall_time_s", "env_steps_per_s",
-                                                  "agent_steps_per_s")}
-    unfiltered = rows["no_filter"]["agent_steps_per_s"]
-    rows["slowdown"] = unfiltered / rows["filter"]["agent_steps_per_s"]
-    rows["filtered_share"] = rows["filter"]["agent_steps_per_s"] / unfiltered
+        for r in range(args.repeats):  # odd rounds in reverse order: the machine drifts
+            measured = {}
+            for name, filtered, workers, address in runs if r % 2 == 0 else runs[::-1]:
+                spec = _run_spec(args, RunSpec())
+                spec = replace(spec, filter=options.filter_config(args) if filtered else None)
+                summary = train(TrainOptions(env=spec, timesteps=args.timesteps, seed=0,
+                                             out=Path(tmp) / f"{name}_{r}", config=config,
+                                             progress=not args.no_progress, workers=workers,
+                                             ray_address=address))
+                measured[name] = {k: summary[k] for k in keys}
+            rounds.append(measured)
+    rows: dict[str, Any] = {name: {k: rounds[0][name][k] if k == "timesteps" else
+                                   statistics.median(m[name][k] for m in rounds)
+                                   for k in keys} for name, *_ in runs}
+    shares = {"filtered_share": [m["filter"]["agent_steps_per_s"]
+                                 / m["no_filter"]["agent_steps_per_s"] for m in rounds]}
     if "filter_ray" in rows:
         rows["filter_ray"]["workers"] = args.workers
-        rows["ray_speedup"] = (rows["filter_ray"]["env_steps_per_s"]
-                               / rows["filter"]["env_steps_per_s"])
-        rows["filtered_ray_share"] = rows["filter_ray"]["agent_steps_per_s"] / unfiltered
+        shares["ray_speedup"] = [m["filter_ray"]["env_steps_per_s"]
+                                 / m["filter"]["env_steps_per_s"] for m in rounds]
+        shares["filtered_ray_share"] = [m["filter_ray"]["agent_steps_per_s"]
+                                        / m["no_filter"]["agent_steps_per_s"] for m in rounds]
+    for name, values in shares.items():
+        rows[name] = statistics.median(values)
+        if args.repeats > 1:
+            rows[f"{name}_rounds"] = values
+    rows["slowdown"] = 1.0 / rows["filtered_share"]
+    rows["repeats"] = args.repeats
     if args.json:
         options.print_json(rows)
     else:
