@@ -194,3 +194,20 @@ def test_episodes_run_together_give_the_records_of_their_own_runs(policy, coordi
         _assert_same(_record_fields(a), _record_fields(b), f"seed {b.seed}")
     total = sum(r.cpu_time_s for r in together)
     assert total > 0 and all(r.cpu_time_s > 0 for r in together)  # shares of the whole run
+
+
+def test_envs_of_different_models_and_sizes_step_together_as_alone():
+    # one round holds a unicycle env (simultaneous) and a quadrotor env (sequential) of other
+    # sizes: certify_together groups their robots by model and shape
+    def make():
+        return [_filtered("unicycle", 3, 0), _filtered("quadrotor", 2, 1),
+                _filtered("unicycle", 2, 2)]
+
+    together, alone = make(), make()
+    policy = GoalSeeking()
+    for _ in range(4):
+        actions = [policy.act(observations, env) for env, observations in together]
+        results = lockstep.step_together([env for env, _ in together], actions)
+        for k, ((env, _), a, result) in enumerate(zip(alone, actions, results, strict=True)):
+            _assert_same(result, env.step(a), f"env {k}")
+            together[k] = (together[k][0], result[0])
