@@ -145,10 +145,7 @@ def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
         while running := [e for e in episodes if e.env.agents]:
             actions = act_together([e.policy for e in running],
                                    [e.observations for e in running], [e.env for e in running])
-            if len(running) == 1:
-                results = [running[0].env.step(actions[0])]
-            else:
-                results = step_together([e.env for e in running], actions)
+            results = step_together([e.env for e in running], actions)
             for episode, a, result in zip(running, actions, results, strict=True):
                 episode.add(a, result)
         records = [e.finish() for e in episodes]

@@ -30,7 +30,7 @@ correctly, and in one call as far as its wrappers allow.
 
 from __future__ import annotations
 
-from collections.abc import Generator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from typing import Any
 
 from pettingzoo.utils import BaseParallelWrapper
@@ -148,25 +148,15 @@ def drive_together(steps: Sequence[Stepping]) -> list[Any]:
             advance(k)
         while pending:
             round_ = list(pending.items())
-            joined = [request for _, requests in round_ for request in requests]
-            snapshots = [request[0].snapshot() for request in joined]
-            try:
-                results = certify_together(joined)
-            except Exception:  # certify each env alone: the error goes to its own step
-                for request, snapshot in zip(joined, snapshots, strict=True):
-                    request[0].restore(snapshot)
-                for k, requests in round_:
-                    try:
-                        own = certify_together(requests)
-                    except Exception as error:
-                        advance(k, error=error)
-                    else:
-                        advance(k, send=own)
+            if len(round_) > 1 and _joined(round_, advance):
                 continue
-            start = 0
-            for k, requests in round_:
-                advance(k, send=results[start:start + len(requests)])
-                start += len(requests)
+            for k, requests in round_:  # each env alone: an error goes to its own step
+                try:
+                    own = certify_together(requests)
+                except Exception as error:
+                    advance(k, error=error)
+                else:
+                    advance(k, send=own)
     except BaseException:
         for k in list(pending):
             steps[k].close()
@@ -175,3 +165,23 @@ def drive_together(steps: Sequence[Stepping]) -> list[Any]:
         if error is not None:
             raise error
     return values
+
+
+def _joined(round_: list[tuple[int, list[CertifyRequest]]],
+            advance: Callable[..., None]) -> bool:
+    """Certify the requests of every env of ``round_`` in one call and send each env its
+    results; ``False`` (every filter restored to its state before the call) if the call
+    raised, so that each env is certified alone."""
+    joined = [request for _, requests in round_ for request in requests]
+    snapshots = [request[0].snapshot() for request in joined]
+    try:
+        results = certify_together(joined)
+    except Exception:
+        for request, snapshot in zip(joined, snapshots, strict=True):
+            request[0].restore(snapshot)
+        return False
+    start = 0
+    for k, requests in round_:
+        advance(k, send=results[start:start + len(requests)])
+        start += len(requests)
+    return True

@@ -56,6 +56,18 @@ def _joined_sizes(monkeypatch) -> tuple[list[int], list[bool]]:
     return sizes, recording
 
 
+def _assert_steps_match(together: list, alone: list, steps: int) -> None:
+    """Step the ``(env, observations)`` pairs of ``together`` with ``step_together`` and those
+    of ``alone`` one by one, with the same goal-seeking actions; every step's values equal."""
+    policy = GoalSeeking()
+    for _ in range(steps):
+        actions = [policy.act(observations, env) for env, observations in together]
+        results = lockstep.step_together([env for env, _ in together], actions)
+        for k, ((env, _), a, result) in enumerate(zip(alone, actions, results, strict=True)):
+            _assert_same(result, env.step(a), f"env {k}")
+            together[k] = (together[k][0], result[0])
+
+
 @pytest.mark.parametrize(("model", "coordination"), [
     ("unicycle", "simultaneous"), ("unicycle", "sequential"), ("quadrotor", "sequential")])
 def test_envs_stepped_together_match_their_own_steps(monkeypatch, model, coordination):
@@ -146,15 +158,8 @@ class _Tagged(BaseParallelWrapper):
     lambda env: ProximityPenalty(_Tagged(env), 0.1, 0.3),
 ], ids=["lockstep-stack", "user-wrapper-inside"])
 def test_stacks_of_wrappers_step_together_as_they_step_alone(wrap):
-    together = [_filtered("unicycle", 3, seed, wrap=wrap) for seed in (0, 1)]
-    alone = [_filtered("unicycle", 3, seed, wrap=wrap) for seed in (0, 1)]
-    policy = GoalSeeking()
-    for _ in range(3):
-        actions = [policy.act(observations, env) for env, observations in together]
-        results = lockstep.step_together([env for env, _ in together], actions)
-        for k, ((env, _), a, result) in enumerate(zip(alone, actions, results, strict=True)):
-            _assert_same(result, env.step(a), f"env {k}")
-            together[k] = (together[k][0], result[0])
+    _assert_steps_match([_filtered("unicycle", 3, seed, wrap=wrap) for seed in (0, 1)],
+                        [_filtered("unicycle", 3, seed, wrap=wrap) for seed in (0, 1)], 3)
 
 
 def test_step_together_refuses_an_env_twice_and_mismatched_actions():
@@ -203,11 +208,4 @@ def test_envs_of_different_models_and_sizes_step_together_as_alone():
         return [_filtered("unicycle", 3, 0), _filtered("quadrotor", 2, 1),
                 _filtered("unicycle", 2, 2)]
 
-    together, alone = make(), make()
-    policy = GoalSeeking()
-    for _ in range(4):
-        actions = [policy.act(observations, env) for env, observations in together]
-        results = lockstep.step_together([env for env, _ in together], actions)
-        for k, ((env, _), a, result) in enumerate(zip(alone, actions, results, strict=True)):
-            _assert_same(result, env.step(a), f"env {k}")
-            together[k] = (together[k][0], result[0])
+    _assert_steps_match(make(), make(), 4)

@@ -251,31 +251,23 @@ class RayVecEnv(ParallelVecEnv):
     def _rollouts(self, policy: bytes, n_steps: int, observations: list[np.ndarray],
                   gamma: float, seeds: list[int | None]) -> list[CopyRollout]:
         """One call per actor: its copies' rollouts in lockstep (:meth:`SlotsHost.rollouts`)."""
-        groups = self._actor_groups()
-        for copies in groups:
-            self._copies[copies[0]].request(
-                "rollouts", copies, policy, n_steps, [observations[k] for k in copies], gamma,
-                [seeds[k] for k in copies], host=True)
-        return self._ungrouped(groups, collect_results(
-            [self._copies[c[0]] for c in groups]))
+        return self._per_actor("rollouts", lambda copies: (
+            copies, policy, n_steps, [observations[k] for k in copies], gamma,
+            [seeds[k] for k in copies]))
 
     def _steps(self, actions: list[np.ndarray]) -> list[CopyStep]:
         """One call per actor: its copies' steps in lockstep (:meth:`SlotsHost.steps`)."""
-        groups = self._actor_groups()
-        for copies in groups:
-            self._copies[copies[0]].request("steps", copies, [actions[k] for k in copies],
-                                            host=True)
-        return self._ungrouped(groups, collect_results(
-            [self._copies[c[0]] for c in groups]))
+        return self._per_actor("steps", lambda copies: (copies, [actions[k] for k in copies]))
 
-    def _actor_groups(self) -> list[list[int]]:
-        """The copies of every actor (copy ``k`` lives on actor ``k % workers``)."""
-        return [list(range(a, len(self._copies), self.workers)) for a in range(self.workers)]
-
-    def _ungrouped(self, groups: list[list[int]], values: list[list[Any]]) -> list[Any]:
-        """Per-actor lists of per-copy values, in copy order."""
+    def _per_actor(self, method: str, arguments: Callable[[list[int]], tuple]) -> list[Any]:
+        """The :class:`SlotsHost` ``method`` of every actor with ``arguments(its copies)``,
+        all actors at once; the per-copy values, in copy order."""
+        groups = [list(range(a, len(self._copies), self.workers)) for a in range(self.workers)]
+        for copies in groups:  # copy k lives on actor k % workers
+            self._copies[copies[0]].request(method, *arguments(copies), host=True)
         ordered: list[Any] = [None] * len(self._copies)
-        for copies, part in zip(groups, values, strict=True):
+        for copies, part in zip(groups, collect_results([self._copies[c[0]] for c in groups]),
+                                strict=True):
             for k, value in zip(copies, part, strict=True):
                 ordered[k] = value
         return ordered
