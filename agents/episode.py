@@ -109,7 +109,8 @@ def run_episode(spec: RunSpec | None, seed: int, *, env: Any = None, policy: Any
     """
     if spec is None and (env is None or policy is None):
         raise ValueError("run_episode: without a spec, pass both env and policy")
-    return _run([EpisodeJob(spec, seed, observer)], env, policy)[0]
+    return _run([EpisodeJob(spec, seed, observer)],
+                None if env is None else [env], None if policy is None else [policy])[0]
 
 
 class EpisodeJob(NamedTuple):
@@ -120,25 +121,39 @@ class EpisodeJob(NamedTuple):
     observer: Observer | None = None
 
 
-def run_episodes_together(jobs: Sequence[EpisodeJob]) -> list[EpisodeRecord]:
-    """``[run_episode(j.spec, j.seed, observer=j.observer) for j in jobs]``, the same records,
-    with the episodes run side by side in lockstep: at every step each episode's policy acts,
-    then all envs step together (:func:`safety_filter.lockstep.step_together`), so the safety
-    filter certifies the robots of all of them in one call per step. A record's wall and CPU
-    time is its share (by agent-steps) of the whole run's."""
-    return _run(jobs)
+def run_episodes_together(jobs: Sequence[EpisodeJob], *, envs: Sequence[Any] | None = None,
+                          policies: Sequence[Any] | None = None) -> list[EpisodeRecord]:
+    """``[run_episode(j.spec, j.seed, env=e, policy=p, observer=j.observer) for ...]``, the
+    same records, with the episodes run side by side in lockstep: at every step each episode's
+    policy acts (:func:`agents.policy.act_together`), then all envs step together
+    (:func:`safety_filter.lockstep.step_together`), so the safety filter certifies the robots
+    of all of them in one call per step. A record's wall and CPU time is its share (by
+    agent-steps) of the whole run's.
+
+    ``envs`` / ``policies``: one distinct env / policy per job to use instead of the specs'
+    fresh ones (given envs are not closed; a job's spec may then be ``None``, as in
+    :func:`run_episode`)."""
+    for name, given in (("envs", envs), ("policies", policies)):
+        if given is not None and len(given) != len(jobs):
+            raise ValueError(f"run_episodes_together: {len(jobs)} jobs but {len(given)} {name}")
+        if given is not None and len({id(item) for item in given}) != len(given):
+            raise ValueError(f"run_episodes_together: {name} must be distinct objects")
+    if any(job.spec is None for job in jobs) and (envs is None or policies is None):
+        raise ValueError("run_episodes_together: a job without a spec needs given envs and "
+                         "policies")
+    return _run(jobs, envs, policies)
 
 
-def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
-         ) -> list[EpisodeRecord]:
-    """The episodes of ``jobs`` in lockstep (``env`` / ``policy``: given for a single job,
-    then not closed)."""
+def _run(jobs: Sequence[EpisodeJob], given_envs: Sequence[Any] | None = None,
+         given_policies: Sequence[Any] | None = None) -> list[EpisodeRecord]:
+    """The episodes of ``jobs`` in lockstep (given envs are not closed)."""
     from agents.policy import act_together
     from safety_filter.lockstep import step_together
 
-    envs = [job.spec.make_env() for job in jobs] if env is None else [env]
+    envs = [job.spec.make_env() for job in jobs] if given_envs is None else list(given_envs)
     try:
-        policies = [job.spec.make_policy() for job in jobs] if policy is None else [policy]
+        policies = ([job.spec.make_policy() for job in jobs] if given_policies is None
+                    else list(given_policies))
         wall, cpu = time.perf_counter(), time.process_time()
         episodes = [_Episode(e, p, job.seed, job.observer)
                     for e, p, job in zip(envs, policies, jobs, strict=True)]
@@ -151,7 +166,7 @@ def _run(jobs: Sequence[EpisodeJob], env: Any = None, policy: Any = None
         records = [e.finish() for e in episodes]
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
-        if env is None:
+        if given_envs is None:
             for e in envs:
                 e.close()
     total = max(sum(r.agent_steps for r in records), 1)

@@ -27,6 +27,10 @@ def fresh_model(seed: int = 0) -> MaskedPPO:
                      **config.ppo_kwargs())
 
 
+def goal_seeking(spec: RunSpec) -> imitation.Source:
+    return lambda: (spec.make_env(), GoalSeeking())
+
+
 def assert_labels(data: imitation.Demonstrations, observations: dict, expected: dict) -> None:
     """Every robot's row at ``observations`` is labelled with its ``expected`` action."""
     for agent, obs in observations.items():
@@ -38,8 +42,8 @@ def assert_labels(data: imitation.Demonstrations, observations: dict, expected: 
 
 def test_collect_labels_every_live_robot_step_and_is_seeded():
     env = SHORT.make_env()
-    first = imitation.collect([(env, GoalSeeking())], episodes=2, seed=5)
-    again = imitation.collect([(env, GoalSeeking())], episodes=2, seed=5)
+    first = imitation.collect([goal_seeking(SHORT)], episodes=2, seed=5)
+    again = imitation.collect([goal_seeking(SHORT)], episodes=2, seed=5)
     assert 2 * 4 <= len(first) <= 2 * 4 * 25  # every robot, at most max_steps each
     assert first.observations.shape == (len(first), env.observation_space("robot_0").shape[0])
     assert first.actions.shape == (len(first), 2) and np.all(np.abs(first.actions) <= 1)
@@ -55,7 +59,7 @@ def test_collect_labels_every_live_robot_step_and_is_seeded():
 def test_returns_are_discounted_sums_of_the_rewards():
     env = SHORT.make_env()
     gamma = 0.9
-    data = imitation.collect([(env, GoalSeeking())], episodes=1, seed=0, gamma=gamma)
+    data = imitation.collect([goal_seeking(SHORT)], episodes=1, seed=0, gamma=gamma)
     # replay: the same episode, one robot's rewards (one policy: its routes are planned once)
     obs, _ = env.reset(seed=imitation.imitation_seed(0, 0, 0))
     policy, rewards = GoalSeeking(), []
@@ -69,12 +73,10 @@ def test_returns_are_discounted_sums_of_the_rewards():
 
 
 def test_dagger_round_executes_the_learner_but_records_expert_labels():
-    env = SHORT.make_env()
-
     def stand_still(observations: np.ndarray) -> np.ndarray:
         return np.tile([-1.0, 0.0], (len(observations), 1))  # v = v_min = 0
 
-    data = imitation.collect([(env, GoalSeeking())], episodes=1, seed=1, round_index=1,
+    data = imitation.collect([goal_seeking(SHORT)], episodes=1, seed=1, round_index=1,
                              learner=stand_still, learner_probability=1.0)
     assert len(data) == 4 * 25  # nobody moves: every robot times out
     assert data.stats[0]["goal_rate"] == 0.0
@@ -84,8 +86,7 @@ def test_dagger_round_executes_the_learner_but_records_expert_labels():
 
 
 def test_behaviour_cloning_fits_the_expert_on_its_data():
-    env = SHORT.make_env()
-    data = imitation.collect([(env, GoalSeeking())], episodes=6, seed=2)
+    data = imitation.collect([goal_seeking(SHORT)], episodes=6, seed=2)
     model = fresh_model()
     before = imitation.action_error(model.policy, data)
     losses = imitation.behaviour_clone(model.policy, data, epochs=60, batch_size=128,
@@ -99,9 +100,8 @@ def test_behaviour_cloning_fits_the_expert_on_its_data():
 
 
 def test_each_dagger_round_fits_the_initial_network_afresh_on_the_aggregate():
-    env = SHORT.make_env()
     model = fresh_model()
-    data, record = imitation.imitate(model.policy, [(env, GoalSeeking())], rounds=2, episodes=2,
+    data, record = imitation.imitate(model.policy, [goal_seeking(SHORT)], rounds=2, episodes=2,
                                      beta=0.5, epochs=3, batch_size=64, learning_rate=1e-3,
                                      gamma=0.99, seed=4)
     assert record["rounds"][-1]["total_samples"] == len(data)
@@ -114,7 +114,7 @@ def test_each_dagger_round_fits_the_initial_network_afresh_on_the_aggregate():
 
 
 def test_cloning_steps_after_each_ppo_update_pull_the_policy_to_the_demonstrations():
-    data = imitation.collect([(SHORT.make_env(), GoalSeeking())], episodes=3, seed=3)
+    data = imitation.collect([goal_seeking(SHORT)], episodes=3, seed=3)
     model = fresh_model()
     model.set_logger(configure(None, []))
     before = imitation.action_error(model.policy, data)
@@ -195,13 +195,51 @@ def test_same_seed_same_clone(tmp_path):
 
 
 def test_collect_runs_episode_i_on_source_i_mod_len():
-    sparse = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 0}).make_env()
-    dense = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 6}).make_env()
-    data = imitation.collect([(sparse, GoalSeeking()), (dense, GoalSeeking())], episodes=3,
-                             seed=6)
+    sparse = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 0})
+    dense = SHORT.replace(env_options={"max_steps": 25, "n_obstacles": 6})
+    data = imitation.collect([goal_seeking(sparse), goal_seeking(dense)], episodes=3, seed=6)
+    sparse, dense = sparse.make_env(), dense.make_env()
     for episode, env in ((0, sparse), (1, dense), (2, sparse)):
         obs, _ = env.reset(seed=imitation.imitation_seed(6, 0, episode))
         assert_labels(data, obs, GoalSeeking().act(obs, env))
     assert data.stats[0]["episodes"] == 3
     with pytest.raises(ValueError, match="^sources:"):
         imitation.collect([], episodes=1, seed=0)
+
+
+def test_collection_side_by_side_gives_the_data_of_one_episode_at_a_time(monkeypatch):
+    # a DAgger round with MPC-only experts on two variants: every episode's coins are its own,
+    # and the experts of the episodes run together plan in one call per step
+    import agents.mpc_only
+
+    calls = []
+    plan_together = agents.mpc_only.plan_together
+
+    def counted(requests):
+        calls.append(len(requests))
+        return plan_together(requests)
+
+    monkeypatch.setattr(agents.mpc_only, "plan_together", counted)
+    short = RunSpec(env_options={"max_steps": 12})
+    variants = [short, short.replace(env_options={"max_steps": 12, "n_obstacles": 0})]
+
+    def source(spec: RunSpec) -> imitation.Source:
+        return lambda: (spec.make_env(), MPCOnly())
+
+    def learner(observations: np.ndarray) -> np.ndarray:
+        return np.tanh(observations[:, :2])
+
+    runs = []
+    for together in (1, 3):
+        calls.clear()
+        runs.append(imitation.collect([source(v) for v in variants], episodes=5, seed=8,
+                                      round_index=1, learner=learner, learner_probability=0.5,
+                                      together=together))
+        assert max(calls) == 4 * together  # the 4 robots of every episode running
+    one, side_by_side = runs
+    for name in ("observations", "actions", "returns"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(side_by_side, name), name)
+    assert {k: v for k, v in one.stats[0].items() if k != "wall_time_s"} == {
+        k: v for k, v in side_by_side.stats[0].items() if k != "wall_time_s"}
+    with pytest.raises(ValueError, match="^together:"):
+        imitation.collect([source(short)], episodes=1, seed=0, together=0)

@@ -209,3 +209,25 @@ def test_envs_of_different_models_and_sizes_step_together_as_alone():
                 _filtered("unicycle", 2, 2)]
 
     _assert_steps_match(make(), make(), 4)
+
+
+def test_episodes_together_take_given_envs_and_policies_and_check_them():
+    from agents.episode import EpisodeJob, run_episode, run_episodes_together
+    from agents.goal_seeking import GoalSeeking
+    from agents.run import RunSpec
+
+    spec = RunSpec(n_agents=3, env_options={"max_steps": 30})
+    envs = [spec.make_env(), spec.make_env()]
+    jobs = [EpisodeJob(None, 3), EpisodeJob(None, 4)]
+    together = run_episodes_together(jobs, envs=envs, policies=[GoalSeeking(), GoalSeeking()])
+    assert all(env.possible_agents for env in envs)  # given envs are not closed
+    for record, seed in zip(together, (3, 4), strict=True):
+        alone = run_episode(None, seed, env=spec.make_env(), policy=GoalSeeking())
+        _assert_same(_record_fields(record), _record_fields(alone), f"seed {seed}")
+    with pytest.raises(ValueError, match="2 jobs but 1 envs"):
+        run_episodes_together(jobs, envs=envs[:1], policies=[GoalSeeking(), GoalSeeking()])
+    with pytest.raises(ValueError, match="envs must be distinct"):
+        run_episodes_together(jobs, envs=[envs[0], envs[0]],
+                              policies=[GoalSeeking(), GoalSeeking()])
+    with pytest.raises(ValueError, match="without a spec needs given envs and policies"):
+        run_episodes_together(jobs, envs=envs)

@@ -26,8 +26,10 @@ round's clone gives the first round's states many more passes than the last roun
 fits the aggregate's earliest, expert-driven states best (``docs/training.md`` compares the two).
 
 Everything is seeded: episode ``i`` of round ``r`` is reset with
-``imitation_seed(seed, r, i)`` (far from evaluation's seeds 1000..), the DAgger coin flips and
-the minibatch order come from ``numpy`` generators seeded with ``seed``.
+``imitation_seed(seed, r, i)`` (far from evaluation's seeds 1000..) and flips its DAgger coins
+with a ``numpy`` generator seeded ``[seed, r, i]``; the minibatch order comes from one seeded
+with ``seed``. Collection runs episodes side by side (:func:`collect`'s ``together``), with
+the data of one episode at a time.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from agents.episode import run_episode
+from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, run_episodes_together
 
 _SEED_BASE = 10_000_000
 
@@ -83,8 +85,9 @@ Actor = Callable[[np.ndarray], np.ndarray]
 
 
 class _DAggerDriver:
-    """The executed policy of one collection round: the expert's clipped labels, each replaced
-    by the learner's action with probability ``learner_probability`` (module docstring)."""
+    """The executed policy of one collection episode: the expert's clipped labels, each
+    replaced by the learner's action with probability ``learner_probability`` (module
+    docstring), the coin flipped with the episode's own ``rng``."""
 
     def __init__(self, expert: Any, learner: Actor | None, learner_probability: float,
                  rng: np.random.Generator) -> None:
@@ -97,9 +100,26 @@ class _DAggerDriver:
         self.expert.reset(seed=seed)
 
     def act(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
-        agents = list(env.agents)  # ``observations`` also holds the robots that just finished
-        self.observations = {a: observations[a] for a in agents}
-        labels = self.expert.act(self.observations, env)
+        return _DAggerDriver.act_together([self], [observations], [env])[0]
+
+    @staticmethod
+    def act_together(drivers: Sequence[_DAggerDriver],
+                     observations: Sequence[dict[str, np.ndarray]],
+                     envs: Sequence[Any]) -> list[dict[str, np.ndarray]]:
+        """``act`` of the drivers of episodes run side by side: the experts label through
+        :func:`agents.policy.act_together` (MPC-only experts plan the robots of all episodes
+        together), then each episode's coins and learner, as alone."""
+        from agents.policy import act_together
+
+        live = [list(env.agents) for env in envs]  # observations also hold robots just done
+        for driver, obs, agents in zip(drivers, observations, live, strict=True):
+            driver.observations = {a: obs[a] for a in agents}
+        labels = act_together([d.expert for d in drivers], [d.observations for d in drivers],
+                              envs)
+        return [driver._executed(agents, own)
+                for driver, agents, own in zip(drivers, live, labels, strict=True)]
+
+    def _executed(self, agents: list[str], labels: dict[str, Any]) -> dict[str, np.ndarray]:
         self.labels = {a: np.clip(np.asarray(labels[a], dtype=np.float32), -1.0, 1.0)
                        for a in agents}
         executed = dict(self.labels)
@@ -113,57 +133,85 @@ class _DAggerDriver:
         return executed
 
 
-Source = tuple[Any, Any]
-"""``(env, expert)``: a ``pcc_envs`` ParallelEnv (or wrapper) and the
-:class:`agents.policy.Policy` that labels its robot-steps (it gets the env for ``act``)."""
+class _Trajectories:
+    """One collection episode's observer: every live robot's (observation, label, reward)."""
+
+    def __init__(self, driver: _DAggerDriver, counts: dict[str, int]) -> None:
+        self.driver, self.counts = driver, counts
+        self.steps: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+
+    def __call__(self, env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
+        for agent, obs in self.driver.observations.items():
+            self.steps.setdefault(agent, []).append(
+                (np.asarray(obs, dtype=np.float32), self.driver.labels[agent],
+                 float(rewards[agent])))
+            if agent not in env.agents:
+                self.counts["agent_episodes"] += 1
+                self.counts["goals"] += bool(infos[agent].get("goal_reached"))
+
+
+Source = Callable[[], tuple[Any, Any]]
+"""Makes an ``(env, expert)`` pair: a ``pcc_envs`` ParallelEnv (or wrapper) and the
+:class:`agents.policy.Policy` that labels its robot-steps (it gets the env for ``act``).
+:func:`collect` makes one pair per episode it runs at a time and closes their envs."""
 
 
 def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: int = 0,
             learner: Actor | None = None, learner_probability: float = 0.0,
-            gamma: float = 0.99, on_episode: Callable[[], None] | None = None) -> Demonstrations:
+            gamma: float = 0.99, on_episode: Callable[[], None] | None = None,
+            together: int = LOCKSTEP_EPISODES) -> Demonstrations:
     """Expert labels of every live robot-step of ``episodes`` seeded episodes.
 
     Args:
-        sources: episode ``i`` runs on ``sources[i % len(sources)]`` (one source per env
-            variant, :attr:`train.config.TrainConfig.env_variants`).
+        sources: episode ``i`` runs on a pair made by ``sources[i % len(sources)]`` (one
+            source per env variant, :attr:`train.config.TrainConfig.env_variants`).
         episodes, seed, round_index: episode ``i`` is reset with
-            ``imitation_seed(seed, round_index, i)``.
+            ``imitation_seed(seed, round_index, i)`` and flips its DAgger coins with a
+            generator seeded ``[seed, round_index, i]``.
         learner: the current clone, or ``None`` (execute the expert).
         learner_probability: chance per robot-step that the learner's action is executed.
         gamma: discount of the recorded returns.
         on_episode: called after every episode (a progress bar's update).
+        together: episodes run side by side (:func:`agents.episode.run_episodes_together`;
+            MPC-only experts then plan the robots of all of them in one call per step). The
+            data is the same for every value: in episode order, each episode's own.
     """
     if not sources:
-        raise ValueError("sources: need at least one (env, expert) pair")
-    rng = np.random.default_rng([seed, round_index])  # one coin-flip stream for all sources
-    drivers = [_DAggerDriver(expert, learner, learner_probability, rng) for _, expert in sources]
+        raise ValueError("sources: need at least one (env, expert) source")
+    if isinstance(together, bool) or not isinstance(together, int) or together < 1:
+        raise ValueError(f"together: must be a positive integer, got {together!r}")
     observations, actions, returns = [], [], []
     counts = {"goals": 0, "agent_episodes": 0}
     start = time.perf_counter()
-    trajectories: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
-
-    driver = drivers[0]  # the current episode's (set in the loop below)
-
-    def record(env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
-        for agent, obs in driver.observations.items():
-            trajectories.setdefault(agent, []).append(
-                (np.asarray(obs, dtype=np.float32), driver.labels[agent],
-                 float(rewards[agent])))
-            if agent not in env.agents:
-                counts["agent_episodes"] += 1
-                counts["goals"] += bool(infos[agent].get("goal_reached"))
-
-    for episode in range(episodes):
-        env, driver = sources[episode % len(sources)][0], drivers[episode % len(sources)]
-        trajectories.clear()
-        run_episode(None, imitation_seed(seed, round_index, episode), env=env, policy=driver,
-                    observer=record)
-        for steps in trajectories.values():
-            observations.extend(step[0] for step in steps)
-            actions.extend(step[1] for step in steps)
-            returns.extend(_discounted([step[2] for step in steps], gamma))
-        if on_episode is not None:
-            on_episode()
+    made: dict[tuple[int, int], tuple[Any, Any]] = {}  # (source, slot) -> (env, expert)
+    try:
+        for first in range(0, episodes, together):
+            group = range(first, min(first + together, episodes))
+            pairs, slots = [], dict.fromkeys(range(len(sources)), 0)
+            for episode in group:
+                key = (episode % len(sources), slots[episode % len(sources)])
+                slots[key[0]] += 1
+                if key not in made:
+                    made[key] = sources[key[0]]()
+                pairs.append(made[key])
+            drivers = [_DAggerDriver(expert, learner, learner_probability,
+                                     np.random.default_rng([seed, round_index, episode]))
+                       for (_, expert), episode in zip(pairs, group, strict=True)]
+            labelled = [_Trajectories(driver, counts) for driver in drivers]
+            run_episodes_together(
+                [EpisodeJob(None, imitation_seed(seed, round_index, episode), observer)
+                 for episode, observer in zip(group, labelled, strict=True)],
+                envs=[env for env, _ in pairs], policies=drivers)
+            for trajectories in labelled:
+                for steps in trajectories.steps.values():
+                    observations.extend(step[0] for step in steps)
+                    actions.extend(step[1] for step in steps)
+                    returns.extend(_discounted([step[2] for step in steps], gamma))
+                if on_episode is not None:
+                    on_episode()
+    finally:
+        for env, _ in made.values():
+            env.close()
     stats = {"round": round_index, "episodes": episodes, "samples": len(observations),
              "learner_probability": learner_probability,
              "goal_rate": counts["goals"] / max(counts["agent_episodes"], 1),

@@ -250,19 +250,17 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int, out: Pat
 
     from train import imitation
 
-    sources = []  # one env and expert per variant: an expert's MPCs are built for its env
-    try:
-        for variant in variant_specs(spec, config):
-            sources.append((training_env(variant.replace(filter=None), config.proximity_weight,
-                                         config.proximity_distance, config.route_observations),
-                            variant.replace(policy="mpc_only").make_policy()))
-        data, record = imitation.imitate(
-            model.policy, sources, config.imitation_rounds, config.imitation_episodes,
-            config.imitation_beta, config.bc_epochs, config.bc_batch_size,
-            config.bc_learning_rate, config.gamma, seed, progress)
-    finally:
-        for env, _ in sources:
-            env.close()
+    def source(variant: RunSpec) -> imitation.Source:
+        # an env and its expert: an expert's MPCs are built for its env
+        return lambda: (training_env(variant.replace(filter=None), config.proximity_weight,
+                                     config.proximity_distance, config.route_observations),
+                        variant.replace(policy="mpc_only").make_policy())
+
+    data, record = imitation.imitate(
+        model.policy, [source(variant) for variant in variant_specs(spec, config)],
+        config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
+        config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma, seed,
+        progress)
     model.save(out / "imitation.zip")
     np.savez_compressed(out / "demonstrations.npz", observations=data.observations,
                         actions=data.actions, returns=data.returns)
