@@ -58,16 +58,24 @@ class Executor:
         ray_address: address of a running Ray cluster (``"auto"``, ``"ray://host:10001"`` ...).
         progress: tqdm bar on stderr, advanced as items finish.
         max_retries: Ray retries of a task whose worker died.
+        task_cpus: the Ray CPUs each task reserves. ``0`` lets tasks run beside actors that
+            hold every CPU of the Ray instance but are idle meanwhile (``pcc train``'s DAgger
+            collection beside its env actors); the tasks in flight are still capped at
+            ``workers``.
     """
 
     def __init__(self, workers: int = 1, ray_address: str | None = None, progress: bool = True,
-                 max_retries: int = MAX_RETRIES) -> None:
+                 max_retries: int = MAX_RETRIES, task_cpus: float = 1.0) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
+        if isinstance(task_cpus, bool) or not isinstance(task_cpus, (int, float)) \
+                or not 0 <= task_cpus < float("inf"):
+            raise ValueError(f"task_cpus: must be a finite number >= 0, got {task_cpus!r}")
         self.workers = workers
         self.ray_address = ray_address
         self.progress = progress
         self.max_retries = max_retries
+        self.task_cpus = float(task_cpus)
         self._ray: Any = None
         self._started = False
         self._depth = 0
@@ -144,7 +152,7 @@ class Executor:
     def _map_ray(self, function: Callable[[Any], Any], items: list[Any], bar: Any,
                  lists: bool) -> Mapped:
         ray = self._ray
-        remote = ray.remote(max_retries=self.max_retries)(_call)
+        remote = ray.remote(max_retries=self.max_retries, num_cpus=self.task_cpus)(_call)
         capacity = self._capacity()
         done: dict[int, Any] = {}
         lost: set[int] = set()

@@ -243,3 +243,38 @@ def test_collection_side_by_side_gives_the_data_of_one_episode_at_a_time(monkeyp
         k: v for k, v in side_by_side.stats[0].items() if k != "wall_time_s"}
     with pytest.raises(ValueError, match="^together:"):
         imitation.collect([source(short)], episodes=1, seed=0, together=0)
+
+
+@pytest.mark.ray
+def test_collection_on_ray_workers_beside_actors_that_hold_every_cpu(ray_session):
+    # pcc train --workers N: the env copies' actors hold the CPUs while DAgger collects, so
+    # the collection's tasks reserve none; the data is that of the in-process collection
+    from experiments.parallel import Executor
+
+    def learner(observations: np.ndarray) -> np.ndarray:
+        return np.tanh(observations[:, 2:4])
+
+    def collect(executor: Executor | None) -> imitation.Demonstrations:
+        return imitation.collect([goal_seeking(SHORT), goal_seeking(SHORT.replace(
+            env_options={"max_steps": 25, "n_obstacles": 0}))], episodes=5, seed=9,
+            round_index=2, learner=learner, learner_probability=0.75, together=2,
+            executor=executor)
+
+    alone = collect(None)
+
+    class Holder:
+        def ping(self) -> int:
+            return 1
+
+    holder = ray_session.remote(num_cpus=ray_session.cluster_resources()["CPU"])(Holder).remote()
+    try:
+        ray_session.get(holder.ping.remote())
+        assert ray_session.available_resources().get("CPU", 0.0) == 0.0
+        with Executor(2, progress=False, task_cpus=0) as executor:
+            on_ray = collect(executor)
+    finally:
+        ray_session.kill(holder)
+    for name in ("observations", "actions", "returns"):
+        np.testing.assert_array_equal(getattr(alone, name), getattr(on_ray, name), name)
+    assert on_ray.stats[0]["lost_episodes"] == 0
+    assert on_ray.stats[0]["goal_rate"] == alone.stats[0]["goal_rate"]

@@ -228,3 +228,9 @@ def test_a_chunked_map_on_ray_spreads_over_the_workers_and_loses_whole_chunks(ra
         mapped = executor.map(episodes, range(6), chunk=2)
     assert spread.results == [2, 2, 2, 2]  # two tasks of two: both workers busy
     assert mapped.results == [100, 101, 102, 103] and mapped.lost == [4, 5]
+
+
+@pytest.mark.parametrize("cpus", [-1, float("inf"), float("nan"), True, "1"])
+def test_a_bad_task_cpu_count_is_refused(cpus):
+    with pytest.raises(ValueError, match="^task_cpus: must be a finite number >= 0"):
+        Executor(2, progress=False, task_cpus=cpus)

@@ -38,13 +38,13 @@ import copy
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, run_episodes_together
+from experiments.parallel import Executor
 
 _SEED_BASE = 10_000_000
 
@@ -136,9 +136,10 @@ class _DAggerDriver:
 class _Trajectories:
     """One collection episode's observer: every live robot's (observation, label, reward)."""
 
-    def __init__(self, driver: _DAggerDriver, counts: dict[str, int]) -> None:
-        self.driver, self.counts = driver, counts
+    def __init__(self, driver: _DAggerDriver) -> None:
+        self.driver = driver
         self.steps: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+        self.agent_episodes = self.goals = 0
 
     def __call__(self, env: Any, _next: Any, _actions: Any, rewards: Any, infos: Any) -> None:
         for agent, obs in self.driver.observations.items():
@@ -146,20 +147,79 @@ class _Trajectories:
                 (np.asarray(obs, dtype=np.float32), self.driver.labels[agent],
                  float(rewards[agent])))
             if agent not in env.agents:
-                self.counts["agent_episodes"] += 1
-                self.counts["goals"] += bool(infos[agent].get("goal_reached"))
+                self.agent_episodes += 1
+                self.goals += bool(infos[agent].get("goal_reached"))
+
+
+class _Labelled(NamedTuple):
+    """One collection episode's rows (robot by robot) and outcome counts."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    returns: np.ndarray
+    agent_episodes: int
+    goals: int
 
 
 Source = Callable[[], tuple[Any, Any]]
 """Makes an ``(env, expert)`` pair: a ``pcc_envs`` ParallelEnv (or wrapper) and the
 :class:`agents.policy.Policy` that labels its robot-steps (it gets the env for ``act``).
-:func:`collect` makes one pair per episode it runs at a time and closes their envs."""
+:func:`collect` makes one pair per episode it runs at a time and closes their envs (on a Ray
+worker, the source and the learner are pickled there)."""
+
+
+@dataclass(frozen=True)
+class _Round:
+    """The episodes of one collection round, as :meth:`experiments.parallel.Executor.map`
+    runs them: a list of episode indices at a time, side by side."""
+
+    sources: Sequence[Source]
+    seed: int
+    round_index: int
+    learner: Actor | None
+    learner_probability: float
+    gamma: float
+
+    def __call__(self, episodes: list[int]) -> list[_Labelled]:
+        made: dict[tuple[int, int], tuple[Any, Any]] = {}  # (source, slot) -> (env, expert)
+        pairs, slots = [], [0] * len(self.sources)
+        try:
+            for episode in episodes:
+                key = (episode % len(self.sources), slots[episode % len(self.sources)])
+                slots[key[0]] += 1
+                made[key] = self.sources[key[0]]()
+                pairs.append(made[key])
+            drivers = [_DAggerDriver(expert, self.learner, self.learner_probability,
+                                     np.random.default_rng([self.seed, self.round_index, i]))
+                       for (_, expert), i in zip(pairs, episodes, strict=True)]
+            labelled = [_Trajectories(driver) for driver in drivers]
+            run_episodes_together(
+                [EpisodeJob(None, imitation_seed(self.seed, self.round_index, i), observer)
+                 for i, observer in zip(episodes, labelled, strict=True)],
+                envs=[env for env, _ in pairs], policies=drivers)
+        finally:
+            for env, _ in made.values():
+                env.close()
+        return [self._rows(trajectories) for trajectories in labelled]
+
+    def one(self, episode: int) -> _Labelled:
+        """One episode alone (``Executor.map`` without lists)."""
+        return self([episode])[0]
+
+    def _rows(self, trajectories: _Trajectories) -> _Labelled:
+        steps = [step for robot in trajectories.steps.values() for step in robot]
+        returns = [r for robot in trajectories.steps.values()
+                   for r in _discounted([step[2] for step in robot], self.gamma)]
+        return _Labelled(np.array([s[0] for s in steps], dtype=np.float32).reshape(len(steps), -1),
+                         np.array([s[1] for s in steps], dtype=np.float32).reshape(len(steps), -1),
+                         np.array(returns, dtype=np.float32), trajectories.agent_episodes,
+                         trajectories.goals)
 
 
 def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: int = 0,
             learner: Actor | None = None, learner_probability: float = 0.0,
-            gamma: float = 0.99, on_episode: Callable[[], None] | None = None,
-            together: int = LOCKSTEP_EPISODES) -> Demonstrations:
+            gamma: float = 0.99, together: int = LOCKSTEP_EPISODES,
+            executor: Executor | None = None) -> Demonstrations:
     """Expert labels of every live robot-step of ``episodes`` seeded episodes.
 
     Args:
@@ -171,54 +231,35 @@ def collect(sources: Sequence[Source], episodes: int, seed: int, round_index: in
         learner: the current clone, or ``None`` (execute the expert).
         learner_probability: chance per robot-step that the learner's action is executed.
         gamma: discount of the recorded returns.
-        on_episode: called after every episode (a progress bar's update).
         together: episodes run side by side (:func:`agents.episode.run_episodes_together`;
-            MPC-only experts then plan the robots of all of them in one call per step). The
-            data is the same for every value: in episode order, each episode's own.
+            MPC-only experts then plan the robots of all of them in one call per step).
+        executor: where the episodes run (:class:`experiments.parallel.Executor`: Ray
+            workers; default in this process). The data is the same for every ``together``
+            and executor: each episode's own rows, in episode order. Episodes whose Ray task
+            was lost are left out and counted in the round's ``lost_episodes``.
     """
     if not sources:
         raise ValueError("sources: need at least one (env, expert) source")
     if isinstance(together, bool) or not isinstance(together, int) or together < 1:
         raise ValueError(f"together: must be a positive integer, got {together!r}")
-    observations, actions, returns = [], [], []
-    counts = {"goals": 0, "agent_episodes": 0}
     start = time.perf_counter()
-    made: dict[tuple[int, int], tuple[Any, Any]] = {}  # (source, slot) -> (env, expert)
-    try:
-        for first in range(0, episodes, together):
-            group = range(first, min(first + together, episodes))
-            pairs, slots = [], dict.fromkeys(range(len(sources)), 0)
-            for episode in group:
-                key = (episode % len(sources), slots[episode % len(sources)])
-                slots[key[0]] += 1
-                if key not in made:
-                    made[key] = sources[key[0]]()
-                pairs.append(made[key])
-            drivers = [_DAggerDriver(expert, learner, learner_probability,
-                                     np.random.default_rng([seed, round_index, episode]))
-                       for (_, expert), episode in zip(pairs, group, strict=True)]
-            labelled = [_Trajectories(driver, counts) for driver in drivers]
-            run_episodes_together(
-                [EpisodeJob(None, imitation_seed(seed, round_index, episode), observer)
-                 for episode, observer in zip(group, labelled, strict=True)],
-                envs=[env for env, _ in pairs], policies=drivers)
-            for trajectories in labelled:
-                for steps in trajectories.steps.values():
-                    observations.extend(step[0] for step in steps)
-                    actions.extend(step[1] for step in steps)
-                    returns.extend(_discounted([step[2] for step in steps], gamma))
-                if on_episode is not None:
-                    on_episode()
-    finally:
-        for env, _ in made.values():
-            env.close()
-    stats = {"round": round_index, "episodes": episodes, "samples": len(observations),
-             "learner_probability": learner_probability,
-             "goal_rate": counts["goals"] / max(counts["agent_episodes"], 1),
+    executor = executor if executor is not None else Executor(progress=False)
+    labelling = _Round(tuple(sources), seed, round_index, learner, learner_probability, gamma)
+    mapped = executor.map(labelling if together > 1 else labelling.one, range(episodes),
+                          desc=f"pcc train: DAgger round {round_index}", chunk=together)
+    rows: list[_Labelled] = mapped.results
+    observations = [r.observations for r in rows]
+    samples = sum(len(o) for o in observations)
+    agent_episodes = sum(r.agent_episodes for r in rows)
+    stats = {"round": round_index, "episodes": episodes, "lost_episodes": len(mapped.lost),
+             "samples": samples, "learner_probability": learner_probability,
+             "goal_rate": sum(r.goals for r in rows) / max(agent_episodes, 1),
              "wall_time_s": time.perf_counter() - start}
-    return Demonstrations(np.array(observations, dtype=np.float32).reshape(len(observations), -1),
-                          np.array(actions, dtype=np.float32).reshape(len(actions), -1),
-                          np.array(returns, dtype=np.float32), [stats])
+    if not rows:
+        raise ValueError(f"workers: every episode of DAgger round {round_index} was lost (the "
+                         "workers running them died)")
+    return Demonstrations(np.concatenate(observations), np.concatenate([r.actions for r in rows]),
+                          np.concatenate([r.returns for r in rows]), [stats])
 
 
 def _discounted(rewards: list[float], gamma: float) -> list[float]:
@@ -291,24 +332,25 @@ def deterministic_actor(policy: Any) -> Actor:
 
 def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, beta: float,
             epochs: int, batch_size: int, learning_rate: float, gamma: float,
-            seed: int, progress: bool = False) -> tuple[Demonstrations, dict[str, Any]]:
+            seed: int, progress: bool = False, executor: Executor | None = None
+            ) -> tuple[Demonstrations, dict[str, Any]]:
     """``rounds`` DAgger rounds (collection from ``sources``, :func:`collect`, then cloning;
     module docstring) into ``policy``; each round's clone starts from ``policy``'s weights at
-    the call. ``progress`` shows a tqdm bar over the episodes on stderr.
+    the call. The episodes run on ``executor`` (default: in this process, with a tqdm bar per
+    round on stderr when ``progress``).
 
     Returns all demonstrations and a JSON-ready record: per round the collection figures,
     the cloning loss after the first and last epoch, and the wall time.
     """
+    executor = executor if executor is not None else Executor(progress=progress)
     data: Demonstrations | None = None
     record: dict[str, Any] = {"rounds": []}
     initial = copy.deepcopy(policy.state_dict())
     start = time.perf_counter()
-    bar = tqdm(total=rounds * episodes, unit="episode", desc="pcc train: imitation",
-               disable=not progress, dynamic_ncols=True)
     for r in range(rounds):
         learner = deterministic_actor(policy) if r > 0 else None
         new = collect(sources, episodes, seed, r, learner,
-                      1.0 - beta ** r if r > 0 else 0.0, gamma, on_episode=bar.update)
+                      1.0 - beta ** r if r > 0 else 0.0, gamma, executor=executor)
         data = new if data is None else data.extend(new)
         policy.load_state_dict(initial)
         losses = behaviour_clone(policy, data, epochs, batch_size, learning_rate,
@@ -316,7 +358,6 @@ def imitate(policy: Any, sources: Sequence[Source], rounds: int, episodes: int, 
         record["rounds"].append({**new.stats[0], "total_samples": len(data),
                                  "bc_loss_first_epoch": losses[0],
                                  "bc_loss_last_epoch": losses[-1]})
-    bar.close()
     assert data is not None
     record["samples"] = len(data)
     record["wall_time_s"] = time.perf_counter() - start

@@ -157,7 +157,7 @@ def _start(options: TrainOptions, spec: RunSpec, venv: Any, checkpoint: Path | N
         model = MaskedPPO("MlpPolicy", venv, seed=options.seed, device="cpu", verbose=0,
                           tensorboard_log=str(out / "tb"), **config.ppo_kwargs())
         model.route_observations = config.route_observations  # saved with the model
-        return model, [], _imitate(model, spec, config, options.seed, out, options.progress)
+        return model, [], _imitate(model, spec, options)
     model = MaskedPPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
     if bool(getattr(model, "route_observations", False)) != config.route_observations:
         raise ValueError(f"route_observations: the checkpoint {checkpoint} was trained with "
@@ -239,15 +239,20 @@ def training_env(spec: RunSpec, proximity_weight: float, proximity_distance: flo
     return env
 
 
-def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int, out: Path,
-             progress: bool) -> dict[str, Any] | None:
+def _imitate(model: Any, spec: RunSpec, options: TrainOptions) -> dict[str, Any] | None:
     """DAgger of MPC-only into ``model`` (:mod:`train.imitation`) when
     ``config.imitation_rounds > 0``; saves ``imitation.zip`` (the clone) and
-    ``demonstrations.npz``, and sets up the cloning steps of ``config.bc_coef``."""
+    ``demonstrations.npz``, and sets up the cloning steps of ``config.bc_coef``.
+
+    With ``workers > 1`` or a ``ray_address`` the episodes run as Ray tasks, at most
+    ``workers`` at a time, reserving no CPU: the env copies' actors hold the CPUs but wait
+    while the demonstrations are collected."""
+    config, seed, out = options.config, options.seed, Path(options.out)
     if config.imitation_rounds == 0:
         return None
     import numpy as np
 
+    from experiments.parallel import Executor
     from train import imitation
 
     def source(variant: RunSpec) -> imitation.Source:
@@ -260,7 +265,7 @@ def _imitate(model: Any, spec: RunSpec, config: TrainConfig, seed: int, out: Pat
         model.policy, [source(variant) for variant in variant_specs(spec, config)],
         config.imitation_rounds, config.imitation_episodes, config.imitation_beta,
         config.bc_epochs, config.bc_batch_size, config.bc_learning_rate, config.gamma, seed,
-        progress)
+        executor=Executor(options.workers, options.ray_address, options.progress, task_cpus=0))
     model.save(out / "imitation.zip")
     np.savez_compressed(out / "demonstrations.npz", observations=data.observations,
                         actions=data.actions, returns=data.returns)
