@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -269,6 +270,10 @@ def test_collection_on_ray_workers_beside_actors_that_hold_every_cpu(ray_session
     holder = ray_session.remote(num_cpus=ray_session.cluster_resources()["CPU"])(Holder).remote()
     try:
         ray_session.get(holder.ping.remote())
+        for _ in range(100):  # Ray's resource view lags behind the placement
+            if ray_session.available_resources().get("CPU", 0.0) == 0.0:
+                break
+            time.sleep(0.1)
         assert ray_session.available_resources().get("CPU", 0.0) == 0.0
         with Executor(2, progress=False, task_cpus=0) as executor:
             on_ray = collect(executor)

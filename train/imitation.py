@@ -181,14 +181,10 @@ class _Round:
     gamma: float
 
     def __call__(self, episodes: list[int]) -> list[_Labelled]:
-        made: dict[tuple[int, int], tuple[Any, Any]] = {}  # (source, slot) -> (env, expert)
-        pairs, slots = [], [0] * len(self.sources)
+        pairs: list[tuple[Any, Any]] = []  # (env, expert) of every episode
         try:
             for episode in episodes:
-                key = (episode % len(self.sources), slots[episode % len(self.sources)])
-                slots[key[0]] += 1
-                made[key] = self.sources[key[0]]()
-                pairs.append(made[key])
+                pairs.append(self.sources[episode % len(self.sources)]())
             drivers = [_DAggerDriver(expert, self.learner, self.learner_probability,
                                      np.random.default_rng([self.seed, self.round_index, i]))
                        for (_, expert), i in zip(pairs, episodes, strict=True)]
@@ -198,7 +194,7 @@ class _Round:
                  for i, observer in zip(episodes, labelled, strict=True)],
                 envs=[env for env, _ in pairs], policies=drivers)
         finally:
-            for env, _ in made.values():
+            for env, _ in pairs:
                 env.close()
         return [self._rows(trajectories) for trajectories in labelled]
 
