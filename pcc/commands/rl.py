@@ -137,8 +137,10 @@ def _train(args: argparse.Namespace) -> int:
         final = summary["final_rollout"]
         if summary["imitation"]:
             record = summary["imitation"]
+            lost = sum(r.get("lost_episodes", 0) for r in record["rounds"])
             print(f"imitation: {len(record['rounds'])} DAgger rounds, {record['samples']} "
-                  f"expert-labelled robot-steps in {record['wall_time_s']:.0f} s")
+                  f"expert-labelled robot-steps in {record['wall_time_s']:.0f} s"
+                  + (f" ({lost} episodes lost with their workers)" if lost else ""))
         print(f"{summary['timesteps']} timesteps in {summary['wall_time_s']:.0f} s "
               f"(filter {'on' if run.env.filtered else 'off'}): "
               f"{summary['env_steps_per_s']:.0f} env-steps/s, "
