@@ -283,3 +283,27 @@ def test_collection_on_ray_workers_beside_actors_that_hold_every_cpu(ray_session
         np.testing.assert_array_equal(getattr(alone, name), getattr(on_ray, name), name)
     assert on_ray.stats[0]["lost_episodes"] == 0
     assert on_ray.stats[0]["goal_rate"] == alone.stats[0]["goal_rate"]
+
+
+@pytest.mark.ray
+def test_episodes_lost_with_their_workers_are_counted_and_the_round_goes_on(ray_session,
+                                                                            tmp_path):
+    import os
+
+    from experiments.parallel import Executor
+
+    marker = tmp_path / "died"
+
+    def source() -> tuple:
+        if not marker.exists():  # the first episode started anywhere kills its worker
+            marker.write_text("once")
+            os._exit(1)
+        return SHORT.make_env(), GoalSeeking()
+
+    with Executor(2, progress=False, max_retries=0, task_cpus=0) as executor:
+        data = imitation.collect([source], episodes=3, seed=5, together=1, executor=executor)
+    full = imitation.collect([goal_seeking(SHORT)], episodes=3, seed=5)
+    assert data.stats[0]["lost_episodes"] == 1 and data.stats[0]["episodes"] == 3
+    assert 0 < len(data) < len(full)
+    kept = {row.tobytes() for row in data.observations}
+    assert kept <= {row.tobytes() for row in full.observations}  # the others' own rows
