@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction,
                        help="step env copies in worker processes (overrides the config)")
     train.add_argument("--force", action="store_true",
                        help="overwrite an existing OUT/model.zip")
-    options.add_parallel_options(train, what="env copies (Ray actors)")
+    options.add_parallel_options(train, what="env copies (Ray actors) and DAgger episodes")
     _add_output_arguments(train)
     train.set_defaults(func=_train)
 
