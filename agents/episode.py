@@ -114,9 +114,10 @@ def run_episode(spec: RunSpec | None, seed: int, *, env: Any = None, policy: Any
 
 
 class EpisodeJob(NamedTuple):
-    """One episode of :func:`run_episodes_together`: the run, its seed and an observer."""
+    """One episode of :func:`run_episodes_together`: the run (``None`` with given envs and
+    policies), its seed and an observer."""
 
-    spec: RunSpec
+    spec: RunSpec | None
     seed: int
     observer: Observer | None = None
 

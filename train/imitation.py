@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from agents.episode import LOCKSTEP_EPISODES, EpisodeJob, run_episodes_together
+from agents.policy import act_together
 from experiments.parallel import Executor
 
 _SEED_BASE = 10_000_000
@@ -109,8 +110,6 @@ class _DAggerDriver:
         """``act`` of the drivers of episodes run side by side: the experts label through
         :func:`agents.policy.act_together` (MPC-only experts plan the robots of all episodes
         together), then each episode's coins and learner, as alone."""
-        from agents.policy import act_together
-
         live = [list(env.agents) for env in envs]  # observations also hold robots just done
         for driver, obs, agents in zip(drivers, observations, live, strict=True):
             driver.observations = {a: obs[a] for a in agents}
