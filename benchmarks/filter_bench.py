@@ -19,6 +19,9 @@ solve and every RTI refinement, ``SolveInfo.solves_time``). Per setup
 * the baseline in the same process: ``env_step_ms_per_agent``, the bare env's step per agent
   (same setup, same nominal, no filter), and ``filter_over_env``, the ratio of the two medians.
 
+Beside the rows, ``blasfeo`` says which BLASFEO HPIPM ran on (``"casadi"`` or the library of
+``PCC_BLASFEO``, :mod:`safety_filter.blasfeo`).
+
 ``--plot FILE`` adds the scaling sweep (per-robot whole-call median against the number of
 neighbours: 2-16 unicycles, 2-10 quadrotors) and draws it.
 
@@ -365,6 +368,8 @@ def plot_scaling(rows: list[dict[str, Any]], path: str) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    from safety_filter import blasfeo
+
     if args.max_steps < 1:
         raise ValueError(f"--max-steps must be a positive integer, got {args.max_steps}")
     if args.lockstep < 0 or args.lockstep == 1:
@@ -373,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
     for model, n in SETUPS:
         print(f"bench filter: {model}-{n}-swap", file=sys.stderr)
         rows.append(bench_setup(model, n, args.seed, args.max_steps))
-    result: dict[str, Any] = {"rows": rows}
+    result: dict[str, Any] = {"rows": rows, "blasfeo": blasfeo.in_use()}
     if args.plot:
         result["scaling"] = scaling(args.seed)
         plot_scaling(result["scaling"], args.plot)

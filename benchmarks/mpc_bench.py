@@ -19,7 +19,10 @@ packing, QP data and QP, the MPC call) and the very same problem (parameters and
   (not turned away): what one RTI step gives away;
 * ``filter_median_ms`` / ``filter_p95_ms`` -- the whole ``certify_action`` (covariance
   propagation and constraint coefficients included);
-* episode outcome (steps, goals reached, collisions).
+* episode outcome (steps, goals reached, collisions);
+* ``blasfeo`` -- which BLASFEO HPIPM ran on (``"casadi"``, the generic build CasADi ships, or
+  the library of ``PCC_BLASFEO``, :mod:`safety_filter.blasfeo`; ``null`` for other solvers).
+  One process holds one BLASFEO, so comparing the two takes two runs, alternated.
 """
 
 from __future__ import annotations
@@ -83,6 +86,7 @@ def _bench(model: str, n_agents: int, config: Any, seed: int, episodes: int,
 
     from agents.episode import run_episode
     from agents.run import RunSpec
+    from safety_filter import blasfeo
 
     spec = RunSpec(model=model, n_agents=n_agents, scenario="swap", filter=config,
                    keep_right=0.5)
@@ -104,6 +108,7 @@ def _bench(model: str, n_agents: int, config: Any, seed: int, episodes: int,
     outcomes = [kind for r in records for kind in r.outcome.values()]
     return {
         "solver": config.solver,
+        "blasfeo": blasfeo.in_use() if config.solver == "hpipm" else None,
         "n_agents": n_agents,
         "neighbours": n_agents - 1,
         "horizon": env.filters[env.possible_agents[0]].horizon,

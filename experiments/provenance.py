@@ -10,9 +10,13 @@ from typing import Any
 
 
 def machine() -> dict[str, Any]:
-    """CPU model and count, versions and the git commit (nothing else of the environment)."""
+    """CPU model and count, versions, the git commit and the BLASFEO that HPIPM runs on
+    (``PCC_BLASFEO``; it changes the numbers at round-off level), nothing else of the
+    environment."""
     import casadi
     import numpy
+
+    from safety_filter import blasfeo
 
     cpu = platform.processor() or platform.machine()
     cpuinfo = Path("/proc/cpuinfo")
@@ -24,7 +28,8 @@ def machine() -> dict[str, Any]:
     if _git("status", "--porcelain", "--untracked-files=no"):
         commit += " + uncommitted changes"
     return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(),
-            "casadi": casadi.__version__, "numpy": numpy.__version__, "commit": commit}
+            "casadi": casadi.__version__, "numpy": numpy.__version__,
+            "blasfeo": blasfeo.in_use(), "commit": commit}
 
 
 def _git(*args: str) -> str | None:

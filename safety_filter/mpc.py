@@ -56,7 +56,8 @@ dynamics and rows, the part of the RTI outside the QP solver) is compiled to C o
 size and machine, in the background, and cached on disk (:mod:`pcc_envs.codegen`;
 ``PCC_CODEGEN=0`` switches it off, ``PCC_CODEGEN=sync`` waits for the compiler); until it is
 ready, and wherever there is no C compiler, the interpreted function is used, with the same
-results.
+results. ``PCC_BLASFEO`` runs HPIPM on a BLASFEO built for the CPU instead of the generic one
+CasADi ships (:mod:`safety_filter.blasfeo`).
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ import numpy as np
 from pcc_envs import codegen
 from pcc_envs.models import BufferedFunction, RobotModel
 from pcc_envs.scripted import level_out_rollout
+from safety_filter import blasfeo
 from safety_filter.constraints import casadi_constraint
 
 SOLVERS = ("hpipm", "piqp", "ipopt")
@@ -716,6 +718,7 @@ def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX,
         nx, nu = model.state_dim, model.input_dim
         n_c = nu + 1 + int(n_l > 0)  # stage controls: inputs, collision (and limit) slack
         options.update(N=n, nx=[nx] * (n + 1), nu=[n_c] * n + [0], ng=[m + n_l] * n + [0])
+        blasfeo.use_configured()  # before CasADi loads its HPIPM plugin (PCC_BLASFEO)
     qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
     w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
     lbx_in, ubx_in = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)
