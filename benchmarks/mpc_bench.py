@@ -20,6 +20,8 @@ packing, QP data and QP, the MPC call) and the very same problem (parameters and
 * ``filter_median_ms`` / ``filter_p95_ms`` -- the whole ``certify_action`` (covariance
   propagation and constraint coefficients included);
 * episode outcome (steps, goals reached, collisions);
+* ``paper_mpc_ms_mean`` -- the paper's mean MPC time for the robot type (its ACADO-generated
+  MPC on an Intel i7-6500U, ``experiments.paper.HARDWARE``; a mean, beside our median);
 * ``blasfeo`` -- which BLASFEO HPIPM ran on (``"casadi"``, the generic build CasADi ships, or
   the library of ``PCC_BLASFEO``, :mod:`safety_filter.blasfeo`; ``null`` for other solvers).
   One process holds one BLASFEO, so comparing the two takes two runs, alternated.
@@ -66,16 +68,17 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(
         f"{'model':<10} {'median':>7} {'p95':>7} {'cpu p95':>8} {'IPOPT':>8} {'speedup':>8} "
-        f"{'success':>8} {'filter':>7} {'solves':>7}"
+        f"{'success':>8} {'filter':>7} {'paper':>7} {'solves':>7}"
     )
     for model, row in report.items():
         print(
             f"{model:<10} {row['median_ms']:>7.2f} {row['p95_ms']:>7.2f} "
             f"{row['cpu_p95_ms']:>8.2f} {row['ipopt_median_ms']:>8.2f} "
             f"{row['speedup_vs_ipopt']:>7.1f}x {row['success_rate']:>8.3f} "
-            f"{row['filter_median_ms']:>7.2f} {row['solves']:>7}"
+            f"{row['filter_median_ms']:>7.2f} {row['paper_mpc_ms_mean']:>7.2f} {row['solves']:>7}"
         )
-    print("(ms per robot per step; filter = the whole certify_action, median)")
+    print("(ms per robot per step; filter = the whole certify_action, median; paper = its mean "
+          "MPC time, ACADO on an i7-6500U)")
     return 0
 
 
@@ -86,6 +89,7 @@ def _bench(model: str, n_agents: int, config: Any, seed: int, episodes: int,
 
     from agents.episode import run_episode
     from agents.run import RunSpec
+    from experiments import paper
     from safety_filter import blasfeo
 
     spec = RunSpec(model=model, n_agents=n_agents, scenario="swap", filter=config,
@@ -128,6 +132,7 @@ def _bench(model: str, n_agents: int, config: Any, seed: int, episodes: int,
         "filter_median_ms": float(np.median(filter_ms)),
         "filter_p95_ms": float(np.percentile(filter_ms, 95)),
         "target_median_ms": _TARGETS[model],
+        "paper_mpc_ms_mean": (paper.swap(model, n_agents) or {}).get("mpc_ms_mean"),
         "episodes": episodes,
         "steps": sum(r.steps for r in records),
         "goals_reached": outcomes.count("goal"),

@@ -134,10 +134,13 @@ def _overlay(path: Path, hpipm: Path) -> Path:
     target = root / key
     if (target / _HPIPM).is_file() and (target / _BLASFEO).is_file():
         return target
-    root.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=root))
-    shutil.copyfile(hpipm, staging / _HPIPM)
-    shutil.copyfile(path, staging / _BLASFEO)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=root))
+        shutil.copyfile(hpipm, staging / _HPIPM)
+        shutil.copyfile(path, staging / _BLASFEO)
+    except OSError as error:
+        raise ValueError(f"{ENV_VAR}: cannot place the libraries in {root}: {error}") from None
     try:
         staging.rename(target)  # atomic; another process may have made it meanwhile
     except OSError:

@@ -18,6 +18,17 @@ def test_bench_filter_row_is_consistent():
     assert row["whole_p95_ms_plain"] == row["whole_p95_ms"]
 
 
+def test_bench_mpc_row_has_ipopt_and_the_paper_beside_ours():
+    from benchmarks.mpc_bench import _bench
+    from safety_filter import FilterConfig, blasfeo
+
+    row = _bench("unicycle", 2, FilterConfig(), seed=0, episodes=1, progress=False)
+    assert 0 < row["solves"] <= 2 * row["steps"] and row["goals_reached"] == 2
+    assert row["speedup_vs_ipopt"] == pytest.approx(row["ipopt_median_ms"] / row["median_ms"])
+    assert row["paper_mpc_ms_mean"] == 9.50  # the paper's mobile-robot mean (its Sec. V)
+    assert row["blasfeo"] == blasfeo.in_use()
+
+
 def test_bench_filter_risk_row_matches_its_baseline():
     """The risk accounting and its baseline charge the same numbers on the recorded steps."""
     from benchmarks.filter_bench import risk_accounting

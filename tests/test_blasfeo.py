@@ -131,6 +131,15 @@ def test_incompatible_library_is_refused(tmp_path):
     assert "misses the exact solution of a test QP by 0.5" in result.stderr
 
 
+def test_unusable_cache_directory_is_a_clear_error(tmp_path):
+    copy = tmp_path / "libblasfeo_copy.so"
+    shutil.copyfile(_CASADI_BLASFEO, copy)
+    (tmp_path / "cache").write_text("a file where the cache directory should be\n")
+    result = _run(_USE, tmp_path, copy, check=False)
+    assert result.returncode != 0
+    assert "ValueError: PCC_BLASFEO: cannot place the libraries in " in result.stderr
+
+
 def test_setting_it_after_hpipm_was_loaded_is_refused(tmp_path):
     copy = tmp_path / "libblasfeo_copy.so"
     shutil.copyfile(_CASADI_BLASFEO, copy)
