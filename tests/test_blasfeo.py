@@ -22,7 +22,7 @@ import pytest
 
 from safety_filter import blasfeo
 
-_CASADI_BLASFEO = Path(ca.__file__).resolve().parent / "libblasfeo.so.0"
+_CASADI_BLASFEO = (Path(ca.__file__).resolve().parent / "libblasfeo.so.0").resolve()
 
 _SWAP = textwrap.dedent("""
     import json
