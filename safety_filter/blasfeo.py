@@ -8,7 +8,7 @@ runs the same algorithms with vector kernels. Setting ``PCC_BLASFEO`` to such a 
 
 How: CasADi's HPIPM plugin finds ``libhpipm.so`` and ``libblasfeo.so.0`` by name, and the
 dynamic loader reuses a library of that name that is already loaded. So before the first HPIPM
-problem is built, :func:`use_configured` copies CasADi's ``libhpipm.so`` and the given library
+problem is built, :func:`in_use` copies CasADi's ``libhpipm.so`` and the given library
 (as ``libblasfeo.so.0``) into ``$PCC_CACHE_DIR/blasfeo/<key>`` and loads them globally, with
 every symbol resolved at once; the plugin then binds to them. This only works before CasADi
 has loaded its own BLASFEO in the process, which is checked.
@@ -61,14 +61,9 @@ def configured() -> Path | None:
 
 def in_use() -> str:
     """Which BLASFEO this process's HPIPM runs on: ``"casadi"`` (the one CasADi ships) or the
-    path of the library of ``PCC_BLASFEO``; decided (and loaded) by the first call of this or
-    :func:`use_configured`."""
-    return use_configured()
-
-
-def use_configured() -> str:
-    """Make HPIPM use the library of ``PCC_BLASFEO`` if one is set (once per process; later
-    calls return the first call's answer). Returns :func:`in_use`'s value."""
+    path of the library of ``PCC_BLASFEO``. The first call decides, and loads that library
+    (before CasADi loads its HPIPM plugin, so :mod:`safety_filter.mpc` calls it before it
+    builds an HPIPM solver); later calls return the first call's answer."""
     global _in_use
     if _in_use is None:
         path = configured()

@@ -718,7 +718,7 @@ def _rti(model: RobotModel, rows: _Rows, cost: ca.SX, p: ca.SX, jac: ca.SX,
         nx, nu = model.state_dim, model.input_dim
         n_c = nu + 1 + int(n_l > 0)  # stage controls: inputs, collision (and limit) slack
         options.update(N=n, nx=[nx] * (n + 1), nu=[n_c] * n + [0], ng=[m + n_l] * n + [0])
-        blasfeo.use_configured()  # before CasADi loads its HPIPM plugin (PCC_BLASFEO)
+        blasfeo.in_use()  # loads PCC_BLASFEO's library before CasADi loads its HPIPM plugin
     qp = ca.conic("pcc_mpc_qp", solver, {"h": hess.sparsity(), "a": a.sparsity()}, options)
     w_in, p_in = ca.MX.sym("w_bar", n_w), ca.MX.sym("p", p.numel())
     lbx_in, ubx_in = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)

@@ -60,6 +60,15 @@ def _swap(tmp_path: Path, library: str | Path | None) -> dict:
     return json.loads(_run(_SWAP, tmp_path, library).stdout)
 
 
+@pytest.fixture
+def casadi_copy(tmp_path) -> Path:
+    """A copy of CasADi's own BLASFEO, outside CasADi's directory."""
+    copy = tmp_path / "mine" / "libblasfeo_copy.so"
+    copy.parent.mkdir()
+    shutil.copyfile(_CASADI_BLASFEO, copy)
+    return copy
+
+
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux only")
 
 
@@ -69,18 +78,15 @@ def test_unset_runs_on_casadis_blasfeo(tmp_path):
     assert result["maps"] == [str(_CASADI_BLASFEO)]
 
 
-def test_given_library_is_the_one_hpipm_runs_on_with_the_same_plans(tmp_path):
-    copy = tmp_path / "mine" / "libblasfeo_copy.so"
-    copy.parent.mkdir()
-    shutil.copyfile(_CASADI_BLASFEO, copy)
-    default, given = _swap(tmp_path, None), _swap(tmp_path, copy)
-    assert given["in_use"] == str(copy)
+def test_given_library_is_the_one_hpipm_runs_on_with_the_same_plans(tmp_path, casadi_copy):
+    default, given = _swap(tmp_path, None), _swap(tmp_path, casadi_copy)
+    assert given["in_use"] == str(casadi_copy)
     (mapped,) = given["maps"]  # CasADi's own BLASFEO is not loaded at all
     assert Path(mapped).parent.parent == tmp_path / "cache" / "blasfeo"
-    assert Path(mapped).read_bytes() == copy.read_bytes()
+    assert Path(mapped).read_bytes() == casadi_copy.read_bytes()
     assert given["plans"] == default["plans"]  # the same code: the same numbers, bit for bit
     assert len(default["plans"]) == 6 * (4 + 3)
-    again = _swap(tmp_path, copy)  # the overlay is reused
+    again = _swap(tmp_path, casadi_copy)  # the overlay is reused
     assert again["maps"] == given["maps"] and again["plans"] == default["plans"]
 
 
@@ -96,7 +102,7 @@ def test_missing_file_is_a_clear_error(monkeypatch, tmp_path):
     assert blasfeo.configured() is None
 
 
-_USE = "from safety_filter import blasfeo\nblasfeo.use_configured()\n"
+_USE = "from safety_filter import blasfeo\nblasfeo.in_use()\n"
 
 
 @pytest.mark.parametrize("content, message", [
@@ -121,36 +127,30 @@ def test_bad_library_is_a_clear_error(tmp_path, content, message):
     assert re.search(message, last), last
 
 
-def test_incompatible_library_is_refused(tmp_path):
-    copy = tmp_path / "libblasfeo_copy.so"
-    shutil.copyfile(_CASADI_BLASFEO, copy)
+def test_incompatible_library_is_refused(tmp_path, casadi_copy):
     code = ("from safety_filter import blasfeo\nblasfeo._check_error = lambda: 0.5\n"
-            "blasfeo.use_configured()\n")
-    result = _run(code, tmp_path, copy, check=False)
+            "blasfeo.in_use()\n")
+    result = _run(code, tmp_path, casadi_copy, check=False)
     assert result.returncode != 0
     assert "misses the exact solution of a test QP by 0.5" in result.stderr
 
 
-def test_unusable_cache_directory_is_a_clear_error(tmp_path):
-    copy = tmp_path / "libblasfeo_copy.so"
-    shutil.copyfile(_CASADI_BLASFEO, copy)
+def test_unusable_cache_directory_is_a_clear_error(tmp_path, casadi_copy):
     (tmp_path / "cache").write_text("a file where the cache directory should be\n")
-    result = _run(_USE, tmp_path, copy, check=False)
+    result = _run(_USE, tmp_path, casadi_copy, check=False)
     assert result.returncode != 0
     assert "ValueError: PCC_BLASFEO: cannot place the libraries in " in result.stderr
 
 
-def test_setting_it_after_hpipm_was_loaded_is_refused(tmp_path):
-    copy = tmp_path / "libblasfeo_copy.so"
-    shutil.copyfile(_CASADI_BLASFEO, copy)
+def test_setting_it_after_hpipm_was_loaded_is_refused(tmp_path, casadi_copy):
     code = textwrap.dedent(f"""
         import os
         import casadi as ca
         ca.conic("q", "hpipm", {{"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}},
                  {{"N": 0, "nx": [1], "nu": [0], "ng": [0]}})
-        os.environ["PCC_BLASFEO"] = {str(copy)!r}
+        os.environ["PCC_BLASFEO"] = {str(casadi_copy)!r}
         from safety_filter import blasfeo
-        blasfeo.use_configured()
+        blasfeo.in_use()
     """)
     result = _run(code, tmp_path, None, check=False)
     assert result.returncode != 0
